@@ -17,6 +17,7 @@ from sbax.clustering import ClusteringOptions
 from sbax.evaluator import Evaluator, EvaluatorOptions
 from sbax.linear_solvers import LinearSolverOptions, LinearSolverType, make_linear_solver
 from sbax.minimizers import TrustRegionMinimizer, TrustRegionOptions, TrustRegionStrategyType
+from sbax.minimizers.state import TrustRegionState
 from sbax.minimizers.stba import StbaDriver, StbaOptions
 from sbax.problem import Problem
 from sbax.summary import SolverSummary
@@ -83,10 +84,14 @@ class SolverOptions:
 
 
 def solve(problem: Problem, options: SolverOptions | None = None, callbacks=None, linear_solver=None,
-          before_iteration=None) -> tuple[dict[str, torch.Tensor], SolverSummary]:
+          before_iteration=None, *, state_callbacks=None, resume: TrustRegionState | None = None
+          ) -> tuple[dict[str, torch.Tensor], SolverSummary]:
     """Minimises ½ Σ ρ(‖r‖²) from the problem's current values. Returns the best values and a summary.
 
     The problem itself is not changed; call ``problem.set_values(values)`` to keep the result.
+    ``state_callbacks`` see the loop's :class:`TrustRegionState` at the top of every iteration
+    (a checkpoint keeps the last); ``resume`` continues from such a state, with the same problem
+    and options, to the result of the unbroken solve.
     """
     options = options or SolverOptions()
     if options.method == Method.DOGLEG and options.trust_region.strategy != TrustRegionStrategyType.DOGLEG:
@@ -109,10 +114,16 @@ def solve(problem: Problem, options: SolverOptions | None = None, callbacks=None
             before_iteration = driver.before_iteration
     else:
         solver = linear_solver or make_linear_solver(problem, options.linear_solver)
-    minimizer = TrustRegionMinimizer(problem, evaluator, solver, options.trust_region, callbacks, before_iteration)
+    minimizer = TrustRegionMinimizer(problem, evaluator, solver, options.trust_region, callbacks, before_iteration,
+                                     state_callbacks=state_callbacks,
+                                     components={"clustering": driver} if driver is not None else None)
     if driver is not None:
         driver.minimizer = minimizer
-    values, summary = minimizer.minimize(problem.values())
+    if resume is not None:
+        check_state_fits(problem, resume)
+        first = next(iter(problem.parameter_groups.values())).values
+        resume = resume.to(first.device, first.dtype)
+    values, summary = minimizer.minimize(problem.values(), state=resume)
     summary.options_given = options.given()
     used = dict(summary.options_given)
     if getattr(solver, "used", ""):
@@ -122,3 +133,16 @@ def solve(problem: Problem, options: SolverOptions | None = None, callbacks=None
         used["linear_solver"] = "cluster-schur"
     summary.options_used = used
     return values, summary
+
+
+def check_state_fits(problem: Problem, state: TrustRegionState) -> None:
+    """Raises ValueError when a saved state's parameter groups differ from the problem's."""
+    for name, group in problem.parameter_groups.items():
+        if name not in state.values:
+            raise ValueError(f"the saved state has no parameter group {name!r}")
+        if tuple(state.values[name].shape) != tuple(group.values.shape):
+            raise ValueError(f"parameter group {name!r}: the saved state has shape {tuple(state.values[name].shape)}, "
+                             f"the problem {tuple(group.values.shape)}")
+    extra = set(state.values) - set(problem.parameter_groups)
+    if extra:
+        raise ValueError(f"the saved state has parameter groups the problem lacks: {sorted(extra)}")

@@ -13,7 +13,8 @@ class TerminationType(StrEnum):
     CONVERGENCE = "CONVERGENCE"  # a tolerance was reached
     NO_CONVERGENCE = "NO_CONVERGENCE"  # iteration or time limit
     FAILURE = "FAILURE"  # too many invalid steps, or a non-finite initial cost
-    USER_SUCCESS = "USER_SUCCESS"  # stopped by a callback (e.g. Ctrl-C); the best state is kept
+    USER_SUCCESS = "USER_SUCCESS"  # stopped by a callback; the best state is kept
+    USER_INTERRUPT = "USER_INTERRUPT"  # Ctrl-C (SIGINT); the best state reached is kept
 
 
 @dataclass

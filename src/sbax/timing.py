@@ -30,5 +30,10 @@ class PhaseTimes:
             self.times[name] = self.times.get(name, 0.0) + time.perf_counter() - start
             self.calls[name] = self.calls.get(name, 0) + 1
 
+    def restore(self, saved: dict[str, dict[str, float]]) -> None:
+        """Continues from ``to_dict()`` output (a resumed solve adds to the times before it)."""
+        self.times = {k: float(v["time_s"]) for k, v in saved.items()}
+        self.calls = {k: int(v["calls"]) for k, v in saved.items()}
+
     def to_dict(self) -> dict[str, dict[str, float]]:
         return {k: {"time_s": self.times[k], "calls": self.calls[k]} for k in self.times}

@@ -150,6 +150,21 @@ class Clusterer:
     def is_stochastic(self) -> bool:
         return self.options.clustering_type in _STOCHASTIC_TYPES
 
+    def state_dict(self) -> dict:
+        """The memory across iterations (the clustering returned last and its iteration), for a
+        checkpoint; the draws themselves depend only on the seed and the iteration number."""
+        labels = None if self._labels is None else self._labels.tolist()
+        return {"labels": labels, "iteration": self._iteration}
+
+    def load_state_dict(self, state: dict) -> None:
+        labels = state.get("labels")
+        if labels is not None:
+            labels = np.asarray(labels, dtype=np.int64)
+            if labels.shape != (self.num_nodes,):
+                raise ValueError(f"the saved clustering has {labels.shape[0]} labels, the graph {self.num_nodes} nodes")
+            labels.setflags(write=False)
+        self._labels, self._iteration = labels, state.get("iteration")
+
     def rng(self, iteration: int) -> np.random.Generator:
         return np.random.default_rng([self.seed, iteration])
 

@@ -57,6 +57,14 @@ class StbaDriver:
         self.min_lambda = min_lambda_for_correction
         self.minimizer = None
 
+    def state_dict(self) -> dict:
+        """The clusterer's memory across iterations (a checkpoint's ``components["clustering"]``)."""
+        return {} if self.clusterer is None else self.clusterer.state_dict()
+
+    def load_state_dict(self, state: dict) -> None:
+        if self.clusterer is not None and state:
+            self.clusterer.load_state_dict(state)
+
     def before_iteration(self, iteration: int) -> None:
         if self.single:
             if self.solver.num_clusters != 1:

@@ -50,6 +50,13 @@ class TrustRegionStrategy:
     def step_accepted(self, rho: float) -> None: ...
     def step_rejected(self, rho: float) -> None: ...
 
+    def state_dict(self) -> dict[str, float | bool]:
+        """What the strategy carries from one iteration to the next (for a checkpoint)."""
+        return {"radius": self.radius}
+
+    def load_state_dict(self, state: dict[str, float | bool]) -> None:
+        self.radius = float(state["radius"])
+
     def step_is_invalid(self) -> None:
         self.step_rejected(0.0)
 
@@ -70,6 +77,13 @@ class LevenbergMarquardtStrategy(TrustRegionStrategy):
         damping = {n: diag[n] / (self.radius * scaling[n] ** 2) for n in diag}
         step, summary = self.linear_solver.solve(lin, damping, eta=self.options.eta)
         return StepResult(step, summary)
+
+    def state_dict(self) -> dict[str, float | bool]:
+        return {"radius": self.radius, "decrease_factor": self.decrease_factor}
+
+    def load_state_dict(self, state: dict[str, float | bool]) -> None:
+        self.radius = float(state["radius"])
+        self.decrease_factor = float(state["decrease_factor"])
 
     @property
     def lam(self) -> float:
@@ -102,12 +116,26 @@ class DoglegStrategy(TrustRegionStrategy):
     def __init__(self, options, linear_solver):
         super().__init__(options, linear_solver)
         self.mu = self.min_mu
+        self.mu_at_prepare = self.min_mu  # μ when the cached Cauchy / Gauss–Newton steps were computed
         self.reuse = False
         self._cache = None
         self.step_norm = 0.0
 
+    def state_dict(self) -> dict[str, float | bool]:
+        return {"radius": self.radius, "mu": self.mu, "mu_at_prepare": self.mu_at_prepare, "reuse": self.reuse}
+
+    def load_state_dict(self, state: dict[str, float | bool]) -> None:
+        """A reused step is recomputed from the μ it was first computed with (the cache is not
+        stored): the recomputation is deterministic and leaves μ as it was."""
+        self.radius = float(state["radius"])
+        self.reuse = bool(state["reuse"])
+        self.mu_at_prepare = float(state["mu_at_prepare"])
+        self.mu = self.mu_at_prepare if self.reuse else float(state["mu"])
+        self._cache = None
+
     def _prepare(self, lin, scaling):
         """Cauchy point and Gauss–Newton step in z = D̃ y coordinates."""
+        self.mu_at_prepare = self.mu
         D2 = self._scaled_diagonal(lin, scaling)
         D = {n: torch.sqrt(v) for n, v in D2.items()}
         g = lin.gradient

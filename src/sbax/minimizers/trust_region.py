@@ -9,6 +9,12 @@ Ceres's order: the parameter tolerance ‖Δx‖ ≤ (‖x‖ + ε_p) ε_p and t
 which the gradient tolerance ‖x − (x ⊞ −g)‖∞ ≤ ε_g is checked. Iteration and time limits
 give NO_CONVERGENCE. The loop is monotone, so the point it returns is the best seen.
 
+At the top of every iteration the loop's whole state is a :class:`TrustRegionState`; the
+``state_callbacks`` see it (a checkpoint writer keeps it), and ``minimize(values, state=...)``
+continues from one to the same result as the unbroken solve. Ctrl-C (KeyboardInterrupt) ends
+the solve with USER_INTERRUPT and the best point reached; ``self.state`` then is the state at
+the top of the interrupted iteration, from which a resumed solve repeats it exactly.
+
 Levenberg–Marquardt, Dog-leg and STBA are strategies / linear solvers of this one loop.
 """
 
@@ -22,6 +28,7 @@ from typing import Callable
 import torch
 
 from sbax.minimizers.options import StepAcceptance, TrustRegionOptions, TrustRegionStrategyType
+from sbax.minimizers.state import TrustRegionState
 from sbax.minimizers.strategies import DoglegStrategy, LevenbergMarquardtStrategy
 from sbax.summary import IterationSummary, SolverSummary, TerminationType
 from sbax.timing import PhaseTimes
@@ -29,6 +36,7 @@ from sbax.timing import PhaseTimes
 log = logging.getLogger(__name__)
 
 Callback = Callable[[IterationSummary], "bool | None"]  # return False to stop (USER_SUCCESS)
+StateCallback = Callable[[TrustRegionState], None]  # sees the state at the top of each iteration
 
 
 def _plus(problem, values, step):
@@ -57,7 +65,10 @@ class TrustRegionMinimizer:
     """
 
     def __init__(self, problem, evaluator, linear_solver, options: TrustRegionOptions, callbacks: list[Callback] | None = None,
-                 before_iteration: Callable[[int], None] | None = None):
+                 before_iteration: Callable[[int], None] | None = None, state_callbacks: list[StateCallback] | None = None,
+                 components: dict | None = None):
+        """``components``: name -> object with ``state_dict()`` / ``load_state_dict(d)`` whose
+        memory across iterations belongs in the state (STBA's clusterer)."""
         options.validate()
         self.problem = problem
         self.evaluator = evaluator
@@ -65,6 +76,9 @@ class TrustRegionMinimizer:
         self.options = options
         self.callbacks = list(callbacks or [])
         self.before_iteration = before_iteration
+        self.state_callbacks = list(state_callbacks or [])
+        self.components = dict(components or {})
+        self.state: TrustRegionState | None = None
         if options.strategy == TrustRegionStrategyType.DOGLEG:
             self.strategy = DoglegStrategy(options, linear_solver)
         else:
@@ -101,126 +115,160 @@ class TrustRegionMinimizer:
                 keep_going = False
         return keep_going
 
-    def minimize(self, values: dict[str, torch.Tensor]) -> tuple[dict[str, torch.Tensor], SolverSummary]:
+    def _snapshot(self, iteration, x, cost, initial_cost, scaling, invalid_steps, records, elapsed) -> TrustRegionState:
+        """The state at the top of an iteration; tells the state callbacks."""
+        self.state = TrustRegionState(
+            iteration=iteration, values=x, cost=cost, initial_cost=initial_cost, scaling=scaling,
+            strategy=self.strategy.state_dict(), num_consecutive_invalid_steps=invalid_steps, records=list(records),
+            elapsed_s=elapsed, phase_times=self.times.to_dict(),
+            components={name: c.state_dict() for name, c in self.components.items()},
+        )
+        for cb in self.state_callbacks:
+            cb(self.state)
+        return self.state
+
+    def minimize(self, values: dict[str, torch.Tensor], state: TrustRegionState | None = None
+                 ) -> tuple[dict[str, torch.Tensor], SolverSummary]:
+        """Runs the loop from ``values``, or continues from ``state`` (``values`` is then ignored)."""
         o = self.options
         start = time.perf_counter()
-        x = dict(values)
+        elapsed_before = state.elapsed_s if state is not None else 0.0
+
+        def now() -> float:
+            return elapsed_before + time.perf_counter() - start
+
         records: list[IterationSummary] = []
 
-        def finish(termination, message, cost, initial_cost):
-            total = time.perf_counter() - start
+        def finish(termination, message, x, cost, initial_cost):
             usable = math.isfinite(cost) and _all_finite(x)
             return x, SolverSummary(
                 termination_type=termination, message=message, initial_cost=initial_cost, final_cost=cost,
-                iterations=records, phase_times=self.times.to_dict(), total_time_s=total,
+                iterations=records, phase_times=self.times.to_dict(), total_time_s=now(),
                 num_residuals=self.problem.num_residuals, num_parameters=self.problem.num_parameters, usable=usable,
             )
 
-        cost = self._cost(x)
-        initial_cost = cost
-        if not math.isfinite(cost):
-            records.append(IterationSummary(0, cost, step_is_successful=False, step_is_valid=False))
-            return finish(TerminationType.FAILURE, f"Initial cost is not finite: {cost}", cost, initial_cost)
-        lin = self._linearize(x)
-        if o.jacobi_scaling:
-            cn = lin.jacobian_column_norms_squared()
-            scaling = {n: 1.0 / (1.0 + torch.sqrt(v)) for n, v in cn.items()}
+        if state is None:
+            x = dict(values)
+            cost = self._cost(x)
+            initial_cost = cost
+            if not math.isfinite(cost):
+                records.append(IterationSummary(0, cost, step_is_successful=False, step_is_valid=False))
+                return finish(TerminationType.FAILURE, f"Initial cost is not finite: {cost}", x, cost, initial_cost)
+            lin = self._linearize(x)
+            if o.jacobi_scaling:
+                cn = lin.jacobian_column_norms_squared()
+                scaling = {n: 1.0 / (1.0 + torch.sqrt(v)) for n, v in cn.items()}
+            else:
+                scaling = {n: torch.ones_like(v) for n, v in x.items()}
+            grad_norm = self._gradient_norm(x, lin)
+            record = IterationSummary(0, cost, gradient_max_norm=grad_norm, trust_region_radius=self.strategy.radius,
+                                      cumulative_time_s=now(), iteration_time_s=now())
+            records.append(record)
+            self._notify(record)
+            if grad_norm <= o.gradient_tolerance:
+                return finish(TerminationType.CONVERGENCE, f"Gradient tolerance reached. Gradient max norm: {grad_norm:.6e} <= {o.gradient_tolerance:.6e}", x, cost, initial_cost)
+            invalid_steps = 0
+            iteration = 0
         else:
-            scaling = {n: torch.ones_like(v) for n, v in x.items()}
-        grad_norm = self._gradient_norm(x, lin)
-        record = IterationSummary(0, cost, gradient_max_norm=grad_norm, trust_region_radius=self.strategy.radius,
-                                  cumulative_time_s=time.perf_counter() - start, iteration_time_s=time.perf_counter() - start)
-        records.append(record)
-        self._notify(record)
-        if grad_norm <= o.gradient_tolerance:
-            return finish(TerminationType.CONVERGENCE, f"Gradient tolerance reached. Gradient max norm: {grad_norm:.6e} <= {o.gradient_tolerance:.6e}", cost, initial_cost)
+            x, cost, initial_cost = dict(state.values), state.cost, state.initial_cost
+            scaling = dict(state.scaling)
+            records.extend(state.records)
+            invalid_steps, iteration = state.num_consecutive_invalid_steps, state.iteration
+            self.strategy.load_state_dict(state.strategy)
+            for name, component in self.components.items():
+                component.load_state_dict(state.components.get(name, {}))
+            self.times.restore(state.phase_times)
+            lin = self._linearize(x)
+            grad_norm = self._gradient_norm(x, lin)
         x_norm = _norm(x)
-        invalid_steps = 0
-        iteration = 0
 
         def close(record, successful: bool, iter_start: float) -> bool:
             """Completes an iteration's record, stores it and tells the callbacks; False: a callback said stop."""
             record.step_is_successful = successful
             record.gradient_max_norm = grad_norm
             record.iteration_time_s = time.perf_counter() - iter_start
-            record.cumulative_time_s = time.perf_counter() - start
+            record.cumulative_time_s = now()
             records.append(record)
             return self._notify(record)
 
-        while True:
-            if iteration >= o.max_num_iterations:
-                return finish(TerminationType.NO_CONVERGENCE, f"Maximum number of iterations reached. Number of iterations: {iteration}.", cost, initial_cost)
-            elapsed = time.perf_counter() - start
-            if elapsed >= o.max_solver_time_in_seconds:
-                return finish(TerminationType.NO_CONVERGENCE, f"Maximum solver time reached. Total solver time: {elapsed:.3f} >= {o.max_solver_time_in_seconds:.3f}.", cost, initial_cost)
-            iteration += 1
-            iter_start = time.perf_counter()
-            if self.before_iteration is not None:
-                self.before_iteration(iteration)
-            radius_before = self.strategy.radius
-            with self.times.phase("linear_solver", self._device()):
-                result = self.strategy.compute_step(lin, scaling)
-            step = result.step
-            record = IterationSummary(iteration, cost, trust_region_radius=radius_before,
-                                      linear_solver_iterations=result.linear_summary.num_iterations if result.linear_summary else 0,
-                                      num_clusters=getattr(self.linear_solver, "num_clusters", None))
-            model_change = float("nan")
-            if step is not None and _all_finite(step):
-                Js = lin.j(step)
-                model_change = -float(sum(((gl.residuals + 0.5 * y) * y).sum() for gl, y in zip(lin.groups, Js)))
-            by_cost = StepAcceptance(o.step_acceptance) == StepAcceptance.COST_DECREASE
-            valid = step is not None and math.isfinite(model_change) and (model_change > 0.0 or by_cost)
-            if not valid:
-                invalid_steps += 1
-                self.strategy.step_is_invalid()
-                record.trust_region_radius = self.strategy.radius
-                record.step_is_valid = False
-                if not close(record, False, iter_start):
-                    return finish(TerminationType.USER_SUCCESS, "Stopped by a callback.", cost, initial_cost)
-                if invalid_steps > o.max_num_consecutive_invalid_steps:
-                    why = result.linear_summary.message if result.linear_summary else "no step"
-                    return finish(TerminationType.FAILURE, f"Number of consecutive invalid steps more than max_num_consecutive_invalid_steps: {o.max_num_consecutive_invalid_steps} ({why})", cost, initial_cost)
-                continue
-            invalid_steps = 0
-            candidate = _plus(self.problem, x, step)
-            candidate_cost = self._cost(candidate)
-            step_norm = _norm({n: candidate[n] - x[n] for n in x})
-            record.step_norm = step_norm
-            cost_change = cost - candidate_cost
-            record.cost_change = cost_change
-            # Parameter tolerance, then function tolerance, both before accepting (as Ceres).
-            ptol = o.parameter_tolerance * (x_norm + o.parameter_tolerance)
-            if step_norm <= ptol:
-                close(record, False, iter_start)
-                return finish(TerminationType.CONVERGENCE, f"Parameter tolerance reached. Relative step_norm: {step_norm / (x_norm + o.parameter_tolerance):.6e} <= {o.parameter_tolerance:.6e}.", cost, initial_cost)
-            if math.isfinite(candidate_cost) and abs(cost_change) <= o.function_tolerance * cost:
-                close(record, False, iter_start)
-                return finish(TerminationType.CONVERGENCE, f"Function tolerance reached. |cost_change|/cost: {abs(cost_change) / cost:.6e} <= {o.function_tolerance:.6e}", cost, initial_cost)
-            if not math.isfinite(candidate_cost):
-                rho = -math.inf
-            elif model_change > 0.0:
-                rho = cost_change / model_change
-            else:  # only with COST_DECREASE: the model does not decrease, so the ratio says nothing
-                rho = math.copysign(1.0, cost_change) if cost_change != 0 else 0.0
-            record.relative_decrease = rho
-            if by_cost:
-                success = math.isfinite(candidate_cost) and cost_change > 0.0 and _all_finite(candidate)
-            else:
-                success = math.isfinite(candidate_cost) and rho > o.min_relative_decrease and _all_finite(candidate)
-            if success:
-                x = candidate
-                cost = candidate_cost
-                x_norm = _norm(x)
-                self.strategy.step_accepted(rho)
-                lin = self._linearize(x)
-                grad_norm = self._gradient_norm(x, lin)
-            else:
-                self.strategy.step_rejected(rho)
-            record.cost = cost
-            record.trust_region_radius = self.strategy.radius  # at the end of the iteration, as Ceres reports it
-            if not close(record, success, iter_start):
-                return finish(TerminationType.USER_SUCCESS, "Stopped by a callback.", cost, initial_cost)
-            if success and grad_norm <= o.gradient_tolerance:
-                return finish(TerminationType.CONVERGENCE, f"Gradient tolerance reached. Gradient max norm: {grad_norm:.6e} <= {o.gradient_tolerance:.6e}", cost, initial_cost)
-            if self.strategy.radius < o.min_trust_region_radius:
-                return finish(TerminationType.CONVERGENCE, f"Minimum trust region radius reached. Trust region radius: {self.strategy.radius:.6e} <= {o.min_trust_region_radius:.6e}", cost, initial_cost)
+        try:
+            while True:
+                self._snapshot(iteration, x, cost, initial_cost, scaling, invalid_steps, records, now())
+                if iteration >= o.max_num_iterations:
+                    return finish(TerminationType.NO_CONVERGENCE, f"Maximum number of iterations reached. Number of iterations: {iteration}.", x, cost, initial_cost)
+                elapsed = now()
+                if elapsed >= o.max_solver_time_in_seconds:
+                    return finish(TerminationType.NO_CONVERGENCE, f"Maximum solver time reached. Total solver time: {elapsed:.3f} >= {o.max_solver_time_in_seconds:.3f}.", x, cost, initial_cost)
+                iteration += 1
+                iter_start = time.perf_counter()
+                if self.before_iteration is not None:
+                    self.before_iteration(iteration)
+                radius_before = self.strategy.radius
+                with self.times.phase("linear_solver", self._device()):
+                    result = self.strategy.compute_step(lin, scaling)
+                step = result.step
+                record = IterationSummary(iteration, cost, trust_region_radius=radius_before,
+                                          linear_solver_iterations=result.linear_summary.num_iterations if result.linear_summary else 0,
+                                          num_clusters=getattr(self.linear_solver, "num_clusters", None))
+                model_change = float("nan")
+                if step is not None and _all_finite(step):
+                    Js = lin.j(step)
+                    model_change = -float(sum(((gl.residuals + 0.5 * y) * y).sum() for gl, y in zip(lin.groups, Js)))
+                by_cost = StepAcceptance(o.step_acceptance) == StepAcceptance.COST_DECREASE
+                valid = step is not None and math.isfinite(model_change) and (model_change > 0.0 or by_cost)
+                if not valid:
+                    invalid_steps += 1
+                    self.strategy.step_is_invalid()
+                    record.trust_region_radius = self.strategy.radius
+                    record.step_is_valid = False
+                    if not close(record, False, iter_start):
+                        return finish(TerminationType.USER_SUCCESS, "Stopped by a callback.", x, cost, initial_cost)
+                    if invalid_steps > o.max_num_consecutive_invalid_steps:
+                        why = result.linear_summary.message if result.linear_summary else "no step"
+                        return finish(TerminationType.FAILURE, f"Number of consecutive invalid steps more than max_num_consecutive_invalid_steps: {o.max_num_consecutive_invalid_steps} ({why})", x, cost, initial_cost)
+                    continue
+                invalid_steps = 0
+                candidate = _plus(self.problem, x, step)
+                candidate_cost = self._cost(candidate)
+                step_norm = _norm({n: candidate[n] - x[n] for n in x})
+                record.step_norm = step_norm
+                cost_change = cost - candidate_cost
+                record.cost_change = cost_change
+                # Parameter tolerance, then function tolerance, both before accepting (as Ceres).
+                ptol = o.parameter_tolerance * (x_norm + o.parameter_tolerance)
+                if step_norm <= ptol:
+                    close(record, False, iter_start)
+                    return finish(TerminationType.CONVERGENCE, f"Parameter tolerance reached. Relative step_norm: {step_norm / (x_norm + o.parameter_tolerance):.6e} <= {o.parameter_tolerance:.6e}.", x, cost, initial_cost)
+                if math.isfinite(candidate_cost) and abs(cost_change) <= o.function_tolerance * cost:
+                    close(record, False, iter_start)
+                    return finish(TerminationType.CONVERGENCE, f"Function tolerance reached. |cost_change|/cost: {abs(cost_change) / cost:.6e} <= {o.function_tolerance:.6e}", x, cost, initial_cost)
+                if not math.isfinite(candidate_cost):
+                    rho = -math.inf
+                elif model_change > 0.0:
+                    rho = cost_change / model_change
+                else:  # only with COST_DECREASE: the model does not decrease, so the ratio says nothing
+                    rho = math.copysign(1.0, cost_change) if cost_change != 0 else 0.0
+                record.relative_decrease = rho
+                if by_cost:
+                    success = math.isfinite(candidate_cost) and cost_change > 0.0 and _all_finite(candidate)
+                else:
+                    success = math.isfinite(candidate_cost) and rho > o.min_relative_decrease and _all_finite(candidate)
+                if success:
+                    x, cost = candidate, candidate_cost  # one store: an interrupt sees the old point or the new one
+                    x_norm = _norm(x)
+                    self.strategy.step_accepted(rho)
+                    lin = self._linearize(x)
+                    grad_norm = self._gradient_norm(x, lin)
+                else:
+                    self.strategy.step_rejected(rho)
+                record.cost = cost
+                record.trust_region_radius = self.strategy.radius  # at the end of the iteration, as Ceres reports it
+                if not close(record, success, iter_start):
+                    return finish(TerminationType.USER_SUCCESS, "Stopped by a callback.", x, cost, initial_cost)
+                if success and grad_norm <= o.gradient_tolerance:
+                    return finish(TerminationType.CONVERGENCE, f"Gradient tolerance reached. Gradient max norm: {grad_norm:.6e} <= {o.gradient_tolerance:.6e}", x, cost, initial_cost)
+                if self.strategy.radius < o.min_trust_region_radius:
+                    return finish(TerminationType.CONVERGENCE, f"Minimum trust region radius reached. Trust region radius: {self.strategy.radius:.6e} <= {o.min_trust_region_radius:.6e}", x, cost, initial_cost)
+        except KeyboardInterrupt:
+            return finish(TerminationType.USER_INTERRUPT, f"Interrupted (SIGINT) in iteration {iteration}; the best point reached is kept.",
+                          x, cost, initial_cost)
