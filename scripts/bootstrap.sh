@@ -1,12 +1,13 @@
 #!/usr/bin/env bash
 # Installs what sbax needs on a fresh Debian machine, as root or through sudo:
-# Debian packages (SuiteSparse/CHOLMOD, OpenBLAS, Ceres for the benchmark peer, a C++ toolchain)
+# Debian packages (SuiteSparse/CHOLMOD, OpenBLAS, Ceres for the benchmark peer, a C++ toolchain,
+# Chromium for the headless-browser test of `sbax view`)
 # and the virtual environment .venv with sbax and its Python dependencies.
 # Safe to run again: it only installs what is missing.
 set -euo pipefail
 cd "$(dirname "$0")/.."
 
-PACKAGES=(libsuitesparse-dev libopenblas0-pthread libopenblas-pthread-dev libceres-dev cmake g++ python3-venv python3-dev pkg-config)
+PACKAGES=(libsuitesparse-dev libopenblas0-pthread libopenblas-pthread-dev libceres-dev cmake g++ python3-venv python3-dev pkg-config chromium)
 missing=()
 for p in "${PACKAGES[@]}"; do
   dpkg-query -W -f='${Status}' "$p" 2>/dev/null | grep -q "install ok installed" || missing+=("$p")

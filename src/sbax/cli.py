@@ -397,6 +397,10 @@ def build_parser() -> argparse.ArgumentParser:
     from sbax.bench.cli import add_bench_parser
 
     add_bench_parser(sub)
+
+    from sbax.viz.cli import add_viz_parsers
+
+    add_viz_parsers(sub)
     return parser
 
 

@@ -1,0 +1,149 @@
+"""The picture subcommands of ``sbax``: ``view``, ``plot-scene``, ``plot-errors``, ``plot-clusters``.
+
+Parsing imports nothing heavy; plotly and matplotlib are imported when a command runs.
+"""
+
+from __future__ import annotations
+
+import argparse
+from pathlib import Path
+
+COLOURINGS = ["error", "track-length", "cluster"]
+
+
+def _output(path: str, suffix: str) -> Path:
+    out = Path(path)
+    if out.suffix.lower() != suffix:
+        raise ValueError(f"--output {path}: the file name must end in {suffix}")
+    if not out.parent.is_dir():
+        raise ValueError(f"--output {path}: the folder {out.parent} does not exist")
+    return out
+
+
+def _load(path: str):
+    from sbax.io.formats import load_scene
+
+    if not Path(path).exists():
+        raise FileNotFoundError(f"{path}: no such file or folder")
+    return load_scene(path)
+
+
+def _clustering(args):
+    from sbax.viz.scene_data import ClusteringSpec
+
+    if args.max_cluster_size < 0:
+        raise ValueError(f"--max-cluster-size must be >= 0, got {args.max_cluster_size}")
+    return ClusteringSpec(max_cluster_size=args.max_cluster_size, seed=args.cluster_seed)
+
+
+def _scene_datas(args):
+    from sbax.viz.scene_data import scene_data
+
+    clustering = _clustering(args) if args.color == "cluster" else None
+    paths = [args.path] + ([args.compare] if args.compare else [])
+    names = args.names or ([Path(args.path).name] if not args.compare else ["before", "after"])
+    if len(names) != len(paths):
+        raise ValueError(f"--names needs {len(paths)} names, got {len(names)}")
+    return [scene_data(_load(p), n, clustering=clustering) for p, n in zip(paths, names)]
+
+
+def cmd_view(args) -> int:
+    from sbax.viz.html import ViewOptions, write_view_html
+
+    out = _output(args.output, ".html")
+    options = ViewOptions(colouring=args.color, max_points=args.max_points or None, max_cameras=args.max_cameras or None,
+                          seed=args.seed, clustering=_clustering(args), point_size=args.point_size)
+    options.validate()
+    datas = _scene_datas(args)
+    notes = write_view_html(out, datas, options)
+    size = out.stat().st_size / 2**20
+    print(f"wrote {out} ({size:.1f} MB, opens without network): " + (notes and "; ".join(notes) or "all points and cameras shown"))
+    return 0
+
+
+def cmd_plot_scene(args) -> int:
+    from sbax.viz.figures import save_figure, scene_views_figure
+
+    out = _output(args.output, ".png")
+    if args.max_points < 0:
+        raise ValueError(f"--max-points must be >= 0, got {args.max_points}")
+    fig = scene_views_figure(_scene_datas(args), colouring=args.color, max_points=args.max_points or None, seed=args.seed)
+    save_figure(fig, out, dpi=args.dpi)
+    print(f"wrote {out}")
+    return 0
+
+
+def cmd_plot_errors(args) -> int:
+    from sbax.viz.figures import error_histogram_figure, save_figure
+    from sbax.viz.scene_data import scene_data
+
+    out = _output(args.output, ".png")
+    names = args.names or (["before", "after"] if len(args.paths) == 2 else [Path(p).name for p in args.paths])
+    if len(names) != len(args.paths):
+        raise ValueError(f"--names needs {len(args.paths)} names, got {len(names)}")
+    datas = [scene_data(_load(p), n) for p, n in zip(args.paths, names)]
+    save_figure(error_histogram_figure(datas, bins=args.bins), out, dpi=args.dpi)
+    print(f"wrote {out}")
+    return 0
+
+
+def cmd_plot_clusters(args) -> int:
+    from sbax.viz.figures import clusters_figure, save_figure
+
+    out = _output(args.output, ".png")
+    if args.max_cluster_size < 0:
+        raise ValueError(f"--max-cluster-size must be >= 0, got {args.max_cluster_size}")
+    if any(s < 0 for s in args.seeds):
+        raise ValueError(f"--seeds must be non-negative, got {args.seeds}")
+    fig, labels = clusters_figure(_load(args.path), seeds=args.seeds, max_cluster_size=args.max_cluster_size or None,
+                                  name=Path(args.path).name, max_edges=args.max_edges, show_cut_edges=args.cut_edges)
+    save_figure(fig, out, dpi=args.dpi)
+    counts = ", ".join(f"seed {s}: {int(l.max()) + 1 if l.size else 0} clusters" for s, l in zip(args.seeds, labels))
+    print(f"wrote {out} ({counts})")
+    return 0
+
+
+def _add_scene_arguments(p: argparse.ArgumentParser, max_points: int) -> None:
+    p.add_argument("path", help="a scene (BAL, Bundler .out, COLMAP folder, libmv .bin)")
+    p.add_argument("--compare", metavar="OTHER", help="a second scene drawn beside the first (before/after)")
+    p.add_argument("--names", nargs="+", help="titles of the scenes (default: the file name, or before/after)")
+    p.add_argument("--color", default="error", choices=COLOURINGS,
+                   help="points coloured by RMS reprojection error, track length, or camera cluster")
+    p.add_argument("--max-points", type=int, default=max_points, help="decimate larger scenes to this many points (0: all)")
+    p.add_argument("--seed", type=int, default=0, help="seed of the decimation sample")
+    p.add_argument("--max-cluster-size", type=int, default=100, help="--color cluster: Γ, as in sbax solve (0: one cluster)")
+    p.add_argument("--cluster-seed", type=int, default=0, help="--color cluster: the clustering's seed (as sbax solve --seed)")
+
+
+def add_viz_parsers(sub) -> None:
+    """Registers the picture subcommands on the ``sbax`` subparsers."""
+    p = sub.add_parser("view", help="interactive 3D view of a scene (self-contained HTML)")
+    _add_scene_arguments(p, 100_000)
+    p.add_argument("--max-cameras", type=int, default=5000, help="decimate larger scenes to this many cameras (0: all)")
+    p.add_argument("--point-size", type=float, default=2.0)
+    p.add_argument("--output", required=True, help="the .html file to write")
+    p.set_defaults(func=cmd_view)
+
+    p = sub.add_parser("plot-scene", help="top and side views of a scene (PNG), before/after with --compare")
+    _add_scene_arguments(p, 200_000)
+    p.add_argument("--dpi", type=int, default=110)
+    p.add_argument("--output", required=True, help="the .png file to write")
+    p.set_defaults(func=cmd_plot_scene)
+
+    p = sub.add_parser("plot-errors", help="histogram of reprojection errors of one or more scenes (PNG)")
+    p.add_argument("paths", nargs="+", help="scenes, e.g. BEFORE AFTER")
+    p.add_argument("--names", nargs="+")
+    p.add_argument("--bins", type=int, default=60)
+    p.add_argument("--dpi", type=int, default=110)
+    p.add_argument("--output", required=True, help="the .png file to write")
+    p.set_defaults(func=cmd_plot_errors)
+
+    p = sub.add_parser("plot-clusters", help="stochastic clusterings of the camera graph at the camera positions (PNG)")
+    p.add_argument("path")
+    p.add_argument("--seeds", type=int, nargs="+", default=[0], help="one panel per seed")
+    p.add_argument("--max-cluster-size", type=int, default=100, help="Γ (0: one cluster)")
+    p.add_argument("--max-edges", type=int, default=50_000, help="draw at most this many (the heaviest) intra-cluster edges")
+    p.add_argument("--cut-edges", action="store_true", help="also draw the edges between clusters, in grey")
+    p.add_argument("--dpi", type=int, default=100)
+    p.add_argument("--output", required=True, help="the .png file to write")
+    p.set_defaults(func=cmd_plot_clusters)
