@@ -90,7 +90,9 @@ def scene_views_figure(datas: list[SceneData], *, colouring: Colouring | str = C
     bounds = robust_bounds([project(p) for p in shown], [project(d.centres) for d in datas])
     frustum = frustum_size(np.concatenate([d.centres for d in datas]), robust_bounds(shown, [d.centres for d in datas]))
     span = bounds[1] - bounds[0]
-    heights = [max(span[1], 0.3 * span[0]), max(span[2], 0.3 * span[0])]
+    # A flat scene's side view is stretched vertically (and says so) rather than drawn as a sliver.
+    stretch = [1.0, max(1.0, 0.15 * span[0] / max(span[2], 1e-12 * span[0]))]
+    heights = [span[1], span[2] * stretch[1]]
     fig = _figure(width, width / len(datas) * sum(heights) / span[0] + 1.2)
     grid = fig.add_gridspec(2, len(datas), height_ratios=heights)
     palette = cluster_palette()
@@ -98,8 +100,8 @@ def scene_views_figure(datas: list[SceneData], *, colouring: Colouring | str = C
     if colouring == Colouring.TRACK_LENGTH:
         from matplotlib.colors import Normalize
 
-        t = np.concatenate([d.track_lengths for d in datas] or [np.zeros(1)])
-        norm = Normalize(vmin=float(t.min()) if t.size else 0, vmax=float(max(np.quantile(t, 0.99), t.min() + 1)) if t.size else 1)
+        t = np.concatenate([d.track_lengths[d.track_lengths > 0] for d in datas] + [np.ones(1)])
+        norm = Normalize(vmin=float(t.min()), vmax=float(max(np.quantile(t, 0.99), t.min() + 1)))
     notes, mappable = [], None
     for col, (d, sample, pts) in enumerate(zip(datas, samples, shown)):
         label = f"{d.name}: " if d.name else ""
@@ -130,10 +132,10 @@ def scene_views_figure(datas: list[SceneData], *, colouring: Colouring | str = C
             ax.add_collection(LineCollection(seg2[:, :, [h, v]], colors=seg_colours, linewidths=0.7))
             ax.set_xlim(bounds[0, h], bounds[1, h])
             ax.set_ylim(bounds[0, v], bounds[1, v])
-            ax.set_aspect("equal", adjustable="box")
+            ax.set_aspect(stretch[row], adjustable="box")
             ax.tick_params(labelsize=7)
-            ax.set_xlabel(f"principal axis {h + 1}", fontsize=8)
-            ax.set_ylabel(f"{view}: principal axis {v + 1}", fontsize=8)
+            ax.set_xlabel(f"PC{h + 1}", fontsize=8)
+            ax.set_ylabel(f"{view}: PC{v + 1}" + (f" (×{stretch[row]:.2g})" if stretch[row] > 1 else ""), fontsize=8)
             if row == 0:
                 stats = f"RMS error {_rms(d.observation_errors):.3g} px" if d.num_observations else "no observations"
                 ax.set_title(f"{d.name or 'scene'} — {_fmt(d.num_cameras)} cameras, {_fmt(d.num_points)} points, {stats}", fontsize=9)
@@ -143,7 +145,7 @@ def scene_views_figure(datas: list[SceneData], *, colouring: Colouring | str = C
     if mappable is not None:
         what = "RMS reprojection error per point [px]" if colouring == Colouring.ERROR else "track length"
         fig.colorbar(mappable, ax=fig.axes, shrink=0.8, label=what)
-    fig.suptitle("top and side views (principal axes of the scene)" + ("\n" + "; ".join(notes) if notes else ""), fontsize=10)
+    fig.suptitle("top and side views on the principal axes PC1–PC3 of the scene (×k: vertical stretch)" + ("\n" + "; ".join(notes) if notes else ""), fontsize=10)
     return fig
 
 

@@ -172,7 +172,7 @@ def _traces(d: SceneData, axis: _ColourAxis, options: ViewOptions, point_idx, ca
     has_value = finite & np.isfinite(plotted)
     no_value = finite & ~np.isfinite(plotted)
     if no_value.any():
-        why = {Colouring.ERROR: "no observation or a non-finite error", Colouring.TRACK_LENGTH: "no track",
+        why = {Colouring.ERROR: "no observation or a non-finite error", Colouring.TRACK_LENGTH: "no observation",
                Colouring.CLUSTER: "no observation"}[options.colouring]
         notes.append(f"{label}{_fmt(int(no_value.sum()))} points in grey: {why}")
     value_name = {Colouring.ERROR: "RMS error %{customdata[1]:.4g} px", Colouring.TRACK_LENGTH: "track length %{customdata[1]:.0f}",

@@ -83,7 +83,7 @@ class SceneData:
         if colouring == Colouring.ERROR:
             return self.point_errors
         if colouring == Colouring.TRACK_LENGTH:
-            return self.track_lengths.astype(np.float64)
+            return np.where(self.track_lengths > 0, self.track_lengths, np.nan)
         labels = self.point_labels.astype(np.float64)
         labels[self.point_labels < 0] = np.nan
         return labels
