@@ -42,9 +42,12 @@ _VIEWS = (("top", 0, 1), ("side", 0, 2))  # (name, horizontal axis, vertical axi
 
 
 def _figure(width: float, height: float):
+    from matplotlib.backends.backend_agg import FigureCanvasAgg
     from matplotlib.figure import Figure
 
-    return Figure(figsize=(width, height), layout="constrained")
+    fig = Figure(figsize=(width, height), layout="constrained")
+    FigureCanvasAgg(fig)  # rendered by Agg, whatever pyplot's backend
+    return fig
 
 
 def save_figure(fig, path: str | os.PathLike, *, dpi: int = 110) -> None:
