@@ -45,8 +45,13 @@ def _add_solve_options(p: argparse.ArgumentParser) -> None:
     p.add_argument("--dtype", default="float64", choices=["float64", "float32"])
     p.add_argument("--threads", type=int, default=2)
     p.add_argument("--output", help="write the refined problem here (in the input's format unless the suffix says otherwise)")
+    p.add_argument("--overwrite", action="store_true", help="allow --output to name the input (it is replaced atomically)")
     p.add_argument("--report-json", help="write the solver summary as JSON")
     p.add_argument("--log-csv", help="write the per-iteration table as CSV")
+    p.add_argument("--checkpoint", metavar="DIR", help="keep the solver state in DIR (atomically) to --resume a killed solve")
+    p.add_argument("--checkpoint-every", type=int, default=1, metavar="N", help="write the checkpoint every N iterations")
+    p.add_argument("--resume", metavar="DIR", help="continue the solve checkpointed in DIR (same input and options)")
+    p.add_argument("--no-progress", action="store_true", help="no progress line (it shows only on a terminal anyway)")
     p.add_argument("--verbose", type=int, default=2, choices=[0, 1, 2])
 
 
@@ -92,15 +97,16 @@ def _ba_options(args):
     )
 
 
-def _print_table_callback(verbose: int):
+def _print_table_callback(verbose: int, progress=None):
     from sbax.summary import TABLE_HEADER, format_iteration
 
     if verbose < 2:
         return []
-    print(TABLE_HEADER)
+    show = progress.print if progress is not None else (lambda text: print(text, flush=True))
+    show(TABLE_HEADER)
 
     def cb(it):
-        print(format_iteration(it), flush=True)
+        show(format_iteration(it))
 
     return [cb]
 
@@ -151,8 +157,17 @@ def _same_file(a: str, b: str) -> bool:
         return False
 
 
-def run_solve(scene, args, *, input_path: str | None):
-    """Solves a scene with the CLI options. Returns (refined scene, summary)."""
+def _checkpoint_fingerprint(problem, options, args) -> dict[str, str]:
+    from sbax.checkpoint import problem_fingerprint
+
+    extra = {"seed": args.seed, "loss": args.loss, "rotation_update": args.rotation_update, "dtype": args.dtype,
+             "fix_intrinsics": args.fix_intrinsics, "refine_principal_point": args.refine_principal_point}
+    return problem_fingerprint(problem, options.given(), extra)
+
+
+def run_solve(scene, args, *, input_path: str | None, progress=None):
+    """Solves a scene with the CLI options (checkpointing and resuming as they say).
+    Returns (refined scene, summary)."""
     import torch
 
     from sbax.ba import problem_from_scene, scene_with_values
@@ -161,36 +176,93 @@ def run_solve(scene, args, *, input_path: str | None):
     torch.manual_seed(args.seed)
     problem = problem_from_scene(scene, _ba_options(args))
     options = _solver_options(args)
-    values, summary = solve(problem, options, callbacks=_print_table_callback(args.verbose))
+    callbacks = _print_table_callback(args.verbose, progress)
+    if progress is not None:
+        callbacks.append(progress.iteration_callback())
+    checkpoint_dir = getattr(args, "checkpoint", None) or getattr(args, "resume", None)
+    checkpointer, resume = None, None
+    if checkpoint_dir:
+        from sbax.checkpoint import Checkpointer, read_checkpoint
+
+        fingerprint = _checkpoint_fingerprint(problem, options, args)
+        if args.resume:
+            resume = read_checkpoint(args.resume, fingerprint)
+            print(f"sbax: resuming {args.resume} at iteration {resume.iteration}, cost {resume.cost:.9e}", file=sys.stderr)
+            if args.verbose >= 2:
+                from sbax.summary import format_iteration
+
+                for record in resume.records:
+                    (progress.print if progress is not None else print)(format_iteration(record))
+        checkpointer = Checkpointer(checkpoint_dir, fingerprint, every=args.checkpoint_every)
+    try:
+        values, summary = solve(problem, options, callbacks=callbacks,
+                                state_callbacks=[checkpointer] if checkpointer is not None else None, resume=resume)
+    finally:
+        if checkpointer is not None:
+            checkpointer.close()  # the last state reached, also after Ctrl-C
     summary.problem_info = {"num_cameras": scene.num_cameras, "num_points": scene.num_points, "num_observations": scene.num_observations}
     if input_path is not None:
         summary.problem_info["input"] = str(input_path)
+    if resume is not None:
+        summary.problem_info["resumed_from"] = {"checkpoint": str(args.resume), "iteration": resume.iteration}
     refined = scene_with_values(scene, values)
     return refined, summary
 
 
+def _check_outputs(args) -> None:
+    """Nothing is written over the input unless asked: --output only with --overwrite, the
+    report, log and checkpoint never."""
+    if args.output and _same_file(args.output, args.path) and not args.overwrite:
+        raise ValueError(f"--output {args.output} is the input: pass --overwrite to replace it (atomically)")
+    for flag in ("report_json", "log_csv", "checkpoint"):
+        value = getattr(args, flag, None)
+        if value and _same_file(value, args.path):
+            raise ValueError(f"--{flag.replace('_', '-')} {value} is the input file; choose another path")
+    if args.resume and args.checkpoint and not _same_file(args.resume, args.checkpoint):
+        log.warning("--resume %s and --checkpoint %s differ: new checkpoints go to %s", args.resume, args.checkpoint, args.checkpoint)
+
+
 def cmd_solve(args) -> int:
     from sbax.io.formats import load_scene, save_scene
+    from sbax.progress import Progress
+    from sbax.summary import TerminationType
 
-    if args.output and _same_file(args.output, args.path):
-        log.warning("--output names the input file: it will be replaced by the refined problem")
-    scene = load_scene(args.path)
-    refined, summary = run_solve(scene, args, input_path=args.path)
-    if args.verbose >= 1:
-        print(summary.full_report())
-    if args.report_json:
-        report = summary.to_dict()
-        report["peak_rss_mb"] = peak_rss_mb()
-        _write_json(args.report_json, report)
-    if args.log_csv:
-        _write_csv(args.log_csv, summary)
-    if args.output:
-        if summary.usable:
-            save_scene(args.output, refined, like=None if Path(args.output).suffix or Path(args.output).is_dir() else args.path)
-        else:
-            print(f"sbax: not writing {args.output}: the solution is not usable ({summary.message})", file=sys.stderr)
-            return 1
-    return 0 if summary.termination_type != "FAILURE" else 1
+    _check_outputs(args)
+    with Progress(enabled=False if args.no_progress else None, max_num_iterations=args.max_iterations) as progress:
+        with progress.phase(f"loading {args.path}"):
+            scene = load_scene(args.path)
+        if args.verbose >= 1:
+            for warning in _scene_warnings(scene):
+                progress.print(f"sbax: warning: {warning}", sys.stderr)
+        with progress.phase("solving"):
+            refined, summary = run_solve(scene, args, input_path=args.path, progress=progress)
+        if args.verbose >= 1:
+            progress.print(summary.full_report())
+        if args.report_json:
+            report = summary.to_dict()
+            report["peak_rss_mb"] = peak_rss_mb()
+            with progress.phase(f"writing {args.report_json}"):
+                _write_json(args.report_json, report)
+        if args.log_csv:
+            _write_csv(args.log_csv, summary)
+        if args.output:
+            if not summary.usable:
+                progress.print(f"sbax: not writing {args.output}: the solution is not usable ({summary.message})", sys.stderr)
+                return 1
+            with progress.phase(f"writing {args.output}"):
+                save_scene(args.output, refined, like=None if Path(args.output).suffix or Path(args.output).is_dir() else args.path)
+    if summary.termination_type == TerminationType.USER_INTERRUPT:
+        kept = [p for p in (args.output, args.report_json, args.checkpoint or args.resume) if p]
+        print(f"sbax: interrupted; the best point reached is kept{' in ' + ', '.join(kept) if kept else ''}", file=sys.stderr)
+        return 130
+    return 0 if summary.termination_type != TerminationType.FAILURE else 1
+
+
+def _scene_warnings(scene) -> list[str]:
+    """The diagnostics that need no residuals (cheap; printed before a solve)."""
+    from sbax.diagnostics import scene_diagnostics
+
+    return [w.message for w in scene_diagnostics(scene)]
 
 
 def scene_statistics(scene) -> dict:
@@ -219,16 +291,11 @@ def scene_statistics(scene) -> dict:
         "track_length": {"min": int(tracks.min()), "median": float(np.median(tracks)), "mean": float(tracks.mean()), "max": int(tracks.max())} if scene.num_points else {},
         "observations_per_camera": {"min": int(per_cam.min()), "median": float(np.median(per_cam)), "mean": float(per_cam.mean()), "max": int(per_cam.max())} if scene.num_cameras else {},
     }
-    warnings = []
-    if (tracks == 0).any():
-        warnings.append(f"{int((tracks == 0).sum())} points have no observation")
-    if (tracks == 1).any():
-        warnings.append(f"{int((tracks == 1).sum())} points have a single observation (not constrained)")
-    if (per_cam == 0).any():
-        warnings.append(f"{int((per_cam == 0).sum())} cameras have no observation")
-    if not bool(finite.all()):
-        warnings.append(f"{int((~finite).sum())} observations have a non-finite residual")
-    stats["warnings"] = warnings
+    from sbax.diagnostics import scene_diagnostics
+
+    found = scene_diagnostics(scene, torch.sqrt(sq).detach().cpu().numpy())
+    stats["warnings"] = [w.message for w in found]
+    stats["warning_counts"] = {w.kind: w.count for w in found}
     return stats
 
 
@@ -255,6 +322,17 @@ def cmd_info(args) -> int:
     print(f"  RMS reprojection    {stats['rms_reprojection_error']:.6e}")
     for w in stats["warnings"]:
         print(f"  warning: {w}")
+    return 0
+
+
+def cmd_plot(args) -> int:
+    from sbax.convergence_plot import plot_reports
+
+    for report in args.reports:
+        if _same_file(report, args.output):
+            raise ValueError(f"--output {args.output} is one of the reports")
+    out = plot_reports(args.reports, args.output, labels=args.label, title=args.title)
+    print(f"sbax: {len(args.reports)} convergence curve{'s' if len(args.reports) != 1 else ''} -> {out}")
     return 0
 
 
@@ -356,6 +434,13 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("path")
     _add_solve_options(p)
     p.set_defaults(func=cmd_solve)
+
+    p = sub.add_parser("plot", help="convergence curves (cost against time and iteration) of solver reports, as PNG")
+    p.add_argument("reports", nargs="+", metavar="REPORT.json", help="files written by sbax solve --report-json")
+    p.add_argument("--output", required=True, help="the PNG to write")
+    p.add_argument("--label", action="append", help="a legend label per report, in order (default: input, method, solver)")
+    p.add_argument("--title")
+    p.set_defaults(func=cmd_plot)
 
     p = sub.add_parser("check-jacobians", help="analytic vs autodiff vs finite differences")
     p.add_argument("path")

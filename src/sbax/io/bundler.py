@@ -106,9 +106,9 @@ def read_bundler(path: str | os.PathLike) -> Scene:
     if bad_cam.any():
         e = int(np.argmax(bad_cam))
         fail(int(elem[e]), f"camera index {cam[e]:g} out of range [0, {m})")
-    bad_key = (key != np.round(key)) | (key < 0)
+    bad_key = (key != np.round(key)) | (key < 0) | (key >= 2**31)
     if bad_key.any():
-        fail(int(elem[np.argmax(bad_key)]) + 1, "the keypoint index must be a non-negative integer")
+        fail(int(elem[np.argmax(bad_key)]) + 1, "the keypoint index must be an integer in [0, 2^31)")
     cam = cam.astype(np.int64)
     keep = registered[cam]
     renumber = np.cumsum(registered) - 1

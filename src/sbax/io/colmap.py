@@ -321,11 +321,15 @@ def _header_count(path: str, lines: list[bytes], label: bytes, found: int, what:
                                        "(truncated or edited?)", line=k + 1)
 
 
-def _to_int(path: str, token: bytes, line: int, what: str) -> int:
+def _to_int(path: str, token: bytes, line: int, what: str, low: int, high: int) -> int:
+    """``int(token)``, which must lie in [low, high)."""
     try:
-        return int(token)
+        value = int(token)
     except ValueError:
         raise SbaxInputError(path, f"{what} must be an integer (found {token.decode('latin-1')[:40]!r})", line=line) from None
+    if not low <= value < high:
+        raise SbaxInputError(path, f"{what} {value} is out of range [{low}, {high})", line=line)
+    return value
 
 
 def _to_float(path: str, token: bytes, line: int, what: str) -> float:
@@ -356,9 +360,9 @@ def _read_cameras_text(path: str) -> _Cameras:
         expected = _MODEL_NAMES[name][1]
         if len(parts) - 4 != expected:
             raise SbaxInputError(path, f"camera model {name} has {expected} parameters, found {len(parts) - 4}", line=n)
-        ids.append(_to_int(path, parts[0], n, "CAMERA_ID"))
-        widths.append(_to_int(path, parts[2], n, "WIDTH"))
-        heights.append(_to_int(path, parts[3], n, "HEIGHT"))
+        ids.append(_to_int(path, parts[0], n, "CAMERA_ID", -(2**31), 2**31))
+        widths.append(_to_int(path, parts[2], n, "WIDTH", 0, 2**31))
+        heights.append(_to_int(path, parts[3], n, "HEIGHT", 0, 2**31))
         params = np.array([_to_float(path, p, n, "a camera parameter") for p in parts[4:]])
         if not np.all(np.isfinite(params)):
             raise SbaxInputError(path, "non-finite camera parameter", line=n)
@@ -538,6 +542,9 @@ def _read_cameras_bin(path: str) -> _Cameras:
     for i in range(n):  # a loop over cameras
         out.where[i] = off
         cid, model_id, w, h = b.unpack("<iiQQ", off, f"camera {i}")
+        for value, what, at in ((w, "width", off + 8), (h, "height", off + 16)):
+            if value >= 2**31:
+                raise SbaxInputError(path, f"camera {i}: {what} {value} is out of range [0, 2^31)", offset=at)
         if model_id not in _MODEL_IDS:
             raise SbaxInputError(path, f"unknown camera model id {model_id}", offset=off + 4)
         name, k = _MODEL_IDS[model_id]
