@@ -83,7 +83,7 @@ def test_page_check_catches_a_network_request_and_a_blank_canvas(browser, scenes
     fig, _ = scene_figure([scene_data(truth, "truth")], ViewOptions())
     out = tmp_path / "cdn.html"
     out.write_text(fig.to_html(include_plotlyjs="cdn", full_html=True))
-    page = browser.open(out.as_uri(), width=WIDTH, height=HEIGHT, ready_js="window.Plotly", timeout=5)
+    page = browser.open(out.as_uri(), width=WIDTH, height=HEIGHT, ready_js="window.Plotly", timeout=2)
     assert any("cdn.plot.ly" in u for u in page.remote_request_urls), page.request_urls
     pixels, _ = _drawn(_scene_region(_pixels(page.screenshot_png), 0.05, 0.85))
     assert pixels < 50
