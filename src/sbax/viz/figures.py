@@ -213,7 +213,7 @@ def clusters_figure(scene: Scene, *, seeds=(0,), max_cluster_size: int | None = 
     mean, axes = principal_frame([centres])
     projected = (centres - mean) @ axes.T
     xy = projected[:, :2]
-    box = robust_bounds([], [projected])
+    box = robust_bounds([], [projected], margin=0.05)
     lo, hi = box[0, :2], box[1, :2]
     cols = min(len(seeds), 3)
     rows = math.ceil(len(seeds) / cols)

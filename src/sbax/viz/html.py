@@ -167,7 +167,7 @@ def _traces(d: SceneData, axis: _ColourAxis, options: ViewOptions, point_idx, ca
         notes.append(f"{label}{_fmt(int((~finite).sum()))} points with non-finite coordinates not drawn")
     outside = finite & ~((xyz >= bounds[0]) & (xyz <= bounds[1])).all(1)
     if outside.any():
-        notes.append(f"{label}{_fmt(int(outside.sum()))} far point(s) lie outside the axis box (central 99 % of points)")
+        notes.append(f"{label}{_fmt(int(outside.sum()))} far point(s) lie outside the axis box and are not drawn")
     plotted = axis.transform(raw)
     has_value = finite & np.isfinite(plotted)
     no_value = finite & ~np.isfinite(plotted)

@@ -189,15 +189,18 @@ def decimation(num: int, max_num: int | None, seed: int) -> np.ndarray | None:
 
 
 def robust_bounds(point_sets: list[np.ndarray], camera_sets: list[np.ndarray], *,
-                  quantile: float = 0.005, pad: float = 0.05) -> np.ndarray:
+                  quantile: float = 0.02, pad: float = 0.25, margin: float = 0.03) -> np.ndarray:
     """Axis box [2, 3] holding every finite camera centre and the central ``1 − 2·quantile`` of
-    the finite points on each axis (far outliers would otherwise shrink the scene to a dot)."""
+    the finite points on each axis widened by ``pad`` of its span on each side (a few far
+    outliers, which BAL files have, would otherwise shrink the scene to a dot), plus ``margin``."""
     parts = []
     pts = [p[np.isfinite(p).all(1)] for p in point_sets]
     pts = [p for p in pts if p.size]
     if pts:
+        lo, hi = np.quantile(np.concatenate(pts), [quantile, 1 - quantile], axis=0)
+        parts.append(np.stack([lo - pad * (hi - lo), hi + pad * (hi - lo)]))
         allp = np.concatenate(pts)
-        parts.append(np.quantile(allp, [quantile, 1 - quantile], axis=0))
+        parts[-1] = np.stack([np.maximum(parts[-1][0], allp.min(0)), np.minimum(parts[-1][1], allp.max(0))])
     cams = [c[np.isfinite(c).all(1)] for c in camera_sets]
     cams = [c for c in cams if c.size]
     if cams:
@@ -211,7 +214,7 @@ def robust_bounds(point_sets: list[np.ndarray], camera_sets: list[np.ndarray], *
     size = max(float(span.max()), 1e-9)
     span = np.maximum(span, 1e-3 * size)  # a flat scene still gets a box
     mid = 0.5 * (lo + hi)
-    half = 0.5 * span * (1 + 2 * pad)
+    half = 0.5 * span * (1 + 2 * margin)
     return np.stack([mid - half, mid + half])
 
 
