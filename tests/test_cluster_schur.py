@@ -9,7 +9,7 @@ import torch
 from sbax.ba import problem_from_scene
 from sbax.evaluator import Evaluator
 from sbax.io.bal import read_bal
-from sbax.linear_solvers.cluster_schur import ClusterSchurSolver
+from sbax.linear_solvers.cluster_schur import ClusterSchurSolver, padded_cluster_size, solve_cluster_systems
 from sbax.linear_solvers.schur import SparseSchurSolver
 from tests.conftest import DATA
 
@@ -24,8 +24,10 @@ def _setup(path, lam=1e-3):
     return problem, lin, damping
 
 
-def _dense_split_system(problem, lin, damping, labels):
-    """Builds J' = [J_c, J'_p] with one virtual point per (point, cluster), H' = J'ᵀJ' + D', and its Schur complement."""
+def _dense_split_system(problem, lin, damping, labels, corrected_gradient=None):
+    """Builds J' = [J_c, J'_p] with one virtual point per (point, cluster), H' = J'ᵀJ' + D', and its Schur complement.
+
+    ``corrected_gradient`` [nv, 3] replaces the virtual points' gradient (the steepest-descent correction)."""
     rg = problem.residual_groups[0]
     cam, pt = (i.numpy() for i in rg.indices)
     Jc, Jp = (J.numpy() for J in lin.groups[0].jacobians)
@@ -50,17 +52,25 @@ def _dense_split_system(problem, lin, damping, labels):
     H[np.arange(9 * m), np.arange(9 * m)] += d_cam
     H[9 * m + np.arange(3 * nv), 9 * m + np.arange(3 * nv)] += d_v.reshape(-1)
     B, E, C = H[: 9 * m, : 9 * m], H[: 9 * m, 9 * m :], H[9 * m :, 9 * m :]
+    if corrected_gradient is not None:
+        g[9 * m :] = corrected_gradient.reshape(-1)
     S = B - E @ np.linalg.solve(C, E.T)
     b = -g[: 9 * m] + E @ np.linalg.solve(C, g[9 * m :])
     return S, b
 
 
-@pytest.mark.parametrize("labels", [np.array([0, 1, 2]), np.array([0, 0, 1]), np.array([0, 0, 0])], ids=str)
-def test_cluster_blocks_equal_dense_split_system(labels):
+# dense: every cluster by dense Cholesky; max_dense_cluster_size=1: the 2- and 3-camera clusters
+# through the CHOLMOD path beside dense singletons; cholmod: every cluster through CHOLMOD.
+SOLVE_PATHS = [dict(), dict(max_dense_cluster_size=1), dict(cluster_solve="cholmod")]
+
+
+@pytest.mark.parametrize("path", SOLVE_PATHS, ids=["dense", "mixed", "cholmod"])
+@pytest.mark.parametrize("labels", [np.array([0, 1, 2]), np.array([0, 0, 1]), np.array([0, 0, 0]), np.array([4, 1, 4])], ids=str)
+def test_cluster_blocks_equal_dense_split_system(labels, path):
     if not TINY.exists():
         pytest.skip("data not present")
     problem, lin, damping = _setup(TINY)
-    solver = ClusterSchurSolver(problem)
+    solver = ClusterSchurSolver(problem, **path)
     solver.set_clustering(labels)
     A, b = solver.reduced_camera_system(lin, damping)
     S_ref, b_ref = _dense_split_system(problem, lin, damping, labels)
@@ -74,12 +84,96 @@ def test_cluster_blocks_equal_dense_split_system(labels):
                 assert not dense[9 * i : 9 * i + 9, 9 * j : 9 * j + 9].any()
 
 
-def test_one_cluster_is_the_exact_schur_step(ladybug_subset):
+@pytest.mark.parametrize("path", SOLVE_PATHS[::2], ids=["dense", "cholmod"])
+def test_one_cluster_is_the_exact_schur_step(ladybug_subset, path):
     problem, lin, damping = _setup(ladybug_subset)
     ref, _ = SparseSchurSolver(problem).solve(lin, damping)
-    step, _ = ClusterSchurSolver(problem).solve(lin, damping)
+    step, _ = ClusterSchurSolver(problem, **path).solve(lin, damping)
     for k in ref:
         assert float((step[k] - ref[k]).norm() / ref[k].norm()) <= 1e-10
+
+
+@pytest.mark.parametrize("correct", [False, True], ids=["plain", "corrected"])
+def test_solve_paths_agree_on_a_real_clustering(ladybug_subset, correct):
+    """Dense batched Cholesky (clusters of several size classes, padded) and CHOLMOD give the same step,
+    and the step solves the dense split system (Eq. 13) with the point step of Eq. 15."""
+    problem, lin, damping = _setup(ladybug_subset, lam=0.3)
+    labels = np.where(np.arange(49) < 40, np.arange(49) % 7, np.arange(49) - 33)  # 7 clusters of 5-6 cameras, 9 singletons
+    steps = []
+    for path in SOLVE_PATHS:
+        solver = ClusterSchurSolver(problem, **path)
+        solver.set_clustering(labels)
+        solver.correct = correct
+        step, summary = solver.solve(lin, damping)
+        assert summary.termination == "SUCCESS" and solver.num_clusters == 16
+        steps.append(step)
+    for step in steps[1:]:
+        for k in step:
+            assert float((step[k] - steps[0][k]).norm() / steps[0][k].norm()) <= 1e-9
+    A, b = solver.reduced_camera_system(lin, damping)
+    dc = steps[0]["cameras"].numpy().reshape(-1)
+    assert np.linalg.norm(A @ dc - b) <= 1e-9 * np.linalg.norm(b)
+    # Eq. 15: the point step minimises the full damped model for that camera step.
+    _, de_ref = _point_step_reference(problem, lin, damping, steps[0]["cameras"])
+    assert torch.allclose(steps[0]["points"], de_ref, rtol=1e-9, atol=1e-12)
+
+
+def _point_step_reference(problem, lin, damping, dc):
+    rg = problem.residual_groups[0]
+    cam, pt = rg.indices
+    Jc, Jp = lin.groups[0].jacobians
+    n = problem.parameter_groups["points"].num_blocks
+    C = torch.zeros(n, 3, 3, dtype=torch.float64).index_add_(0, pt, Jp.transpose(1, 2) @ Jp) + torch.diag_embed(damping["points"])
+    y = torch.einsum("qrd,qd->qr", Jc, dc[cam])
+    z = torch.zeros(n, 3, dtype=torch.float64).index_add_(0, pt, torch.einsum("qre,qr->qe", Jp, y))
+    return C, torch.linalg.solve(C, -lin.gradient["points"] - z)
+
+
+@pytest.mark.parametrize("path", SOLVE_PATHS, ids=["dense", "mixed", "cholmod"])
+def test_corrected_right_hand_side_equals_dense_split_system(path):
+    """The kernel's closed-form correction gives the b' of the split system with g' = g − Aᵀν (Eq. 9)."""
+    if not TINY.exists():
+        pytest.skip("data not present")
+    problem, lin, damping = _setup(TINY, lam=0.5)
+    labels = np.array([0, 1, 1])
+    solver = ClusterSchurSolver(problem, **path)
+    solver.set_clustering(labels)
+    solver.correct = True
+    V = lin.groups[0].jacobians[1].numpy()
+    r = lin.groups[0].residuals.numpy()
+    cn_v = np.zeros((solver.num_virtual, 3))
+    np.add.at(cn_v, solver.vid, np.einsum("qrd,qrd->qd", V, V))
+    cn_p = lin.jacobian_column_norms_squared()["points"].numpy()[solver.vpoint]
+    damp_v = damping["points"].numpy()[solver.vpoint] * cn_v / cn_p
+    # the reference numbering of virtual points is np.unique's (point, cluster) order
+    keys = solver.vpoint * (labels.max() + 1) + labels[problem.residual_groups[0].indices[0].numpy()[solver.order[solver.vptr[:-1]]]]
+    g_ref = solver.corrected_point_gradient(V, r, cn_v, damp_v)[np.argsort(keys)]
+    A, b = solver.reduced_camera_system(lin, damping)
+    S_ref, b_ref = _dense_split_system(problem, lin, damping, labels, corrected_gradient=g_ref)
+    assert np.allclose(A.toarray(), S_ref, rtol=1e-10, atol=1e-8 * np.abs(S_ref).max())
+    assert np.allclose(b, b_ref, rtol=1e-10, atol=1e-10 * np.abs(b_ref).max())
+    solver.correct = False
+    _, b_plain = solver.reduced_camera_system(lin, damping)
+    assert not np.allclose(b_plain, b_ref, rtol=1e-6)  # the correction changed the right-hand side
+
+
+def test_batched_dense_solve_and_size_classes():
+    rng = np.random.default_rng(0)
+    S_groups, b_groups = [], []
+    for count, d in [(3, 9), (2, 18), (1, 27)]:
+        A = rng.standard_normal((count, d, d))
+        S = A @ np.transpose(A, (0, 2, 1)) + d * np.eye(d)
+        S_groups.append(np.tril(S) + np.triu(rng.standard_normal((count, d, d)), 1))  # the upper triangle is never read
+        b_groups.append(rng.standard_normal((count, d)))
+    for threads in (1, 2):
+        xs, ok = solve_cluster_systems(S_groups, b_groups, num_threads=threads)
+        assert ok
+        for S, b, x in zip(S_groups, b_groups, xs):
+            full = np.tril(S) + np.transpose(np.tril(S, -1), (0, 2, 1))
+            assert np.allclose(np.einsum("kij,kj->ki", full, x), b, rtol=1e-10, atol=1e-10)
+    bad = [-np.eye(9)[None]]
+    assert solve_cluster_systems(bad, [np.ones((1, 9))])[1] is False
+    assert padded_cluster_size(np.array([1, 16, 17, 33, 100, 101, 129])).tolist() == [1, 16, 17, 34, 100, 104, 136]
 
 
 def test_correction_equals_dense_eq9_with_diagonal_h():

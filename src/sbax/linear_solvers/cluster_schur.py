@@ -15,163 +15,435 @@ Steepest-descent correction (Sec. 4.3): the split problem's exact right-hand sid
 virtual copies of a point. With H ≈ diag(H_λ) = h, the constraint rows of one physical point
 only tie its own virtual points, and the projection has a closed form, per coordinate:
 g'_v = h_v Σ_u g_u / Σ_u h_u over the virtual points u of the same physical point (any basis
-of the constraints gives the same Aᵀν). Camera gradients are unchanged. It is applied when
-λ ≥ ``min_lambda_for_correction`` (0.1, as the paper); STBA* is without it.
+of the constraints gives the same Aᵀν). Since the virtual gradients and the virtual diagonals
+add up to the physical ones, Σ_u g_u = g_p and Σ_u h_u = diag(C_p) + d_p, so the kernel forms
+g'_v from the physical point's numbers directly. Camera gradients are unchanged. It is
+applied when λ ≥ ``min_lambda_for_correction`` (0.1, as the paper); STBA* is without it.
 
-The virtual problem is an ordinary bundle adjustment with re-labelled points, so the same
-compiled elimination kernel builds S' and b'; the block structure of S' is the structure of
-S restricted to pairs of cameras in one cluster. With a single cluster (Γ = ∞) the virtual
-points are the physical ones and the step is exactly LM's.
+How the clusters are solved (``cluster_solve``):
+
+* ``dense`` (default; the paper's "dense LLᵀ factorization ... due to the dense connectivity
+  inside camera clusters", Sec. 5.1): one compiled kernel writes each cluster's S'_i straight
+  into a dense matrix (:mod:`sbax.kernels.cluster`, in parallel over chunks of whole
+  clusters), the clusters are grouped by size (sizes above 16 rounded up by at most 1/16, the
+  padding rows set to the identity) and each group is factored by one batched
+  ``torch.linalg.cholesky_ex`` call (:func:`solve_cluster_systems`, a pure function of plain
+  arrays; on CUDA when the linearization is, spread over a thread pool on the CPU). Nothing of
+  the factorisation is shared between iterations, so a new clustering costs nothing extra.
+  Clusters of more than ``max_dense_cluster_size`` cameras (Γ = ∞: one cluster of all
+  cameras) go to the ``cholmod`` path instead.
+* ``cholmod``: the block-diagonal S' of those clusters as one sparse matrix, factored by
+  CHOLMOD (supernodal); its symbolic analysis is kept while the clustering of those cameras
+  does not change (Γ = ∞: once per solve).
+
+With a single cluster (Γ = ∞) the virtual points are the physical ones and the step is
+exactly LM's.
 """
 
 from __future__ import annotations
+
+from concurrent.futures import ThreadPoolExecutor
+from enum import StrEnum
 
 import numpy as np
 import scipy.sparse as sp
 import torch
 
-from sbax.linear_solvers.base import LinearSolver, LinearSolverOptions, LinearSolverSummary, LinearSolverTermination
-from sbax.linear_solvers.schur import HAVE_CHOLMOD, SchurStructure, _cholmod, symmetric_block_csc
+from sbax.linear_solvers.base import LinearSolver, LinearSolverOptions, LinearSolverSummary, LinearSolverTermination, TangentLayout
+from sbax.linear_solvers.schur import HAVE_CHOLMOD, _cholmod, symmetric_block_csc
+
+
+class ClusterSolveType(StrEnum):
+    DENSE = "dense"  # dense Cholesky per cluster, batched by size (large clusters: CHOLMOD)
+    CHOLMOD = "cholmod"  # all clusters in one sparse CHOLMOD factorisation of the block-diagonal S'
+
+
+def padded_cluster_size(size: np.ndarray) -> np.ndarray:
+    """The batch size class of clusters of ``size`` cameras: exact up to 16, above rounded up to
+    a multiple of 2^(⌊log₂ size⌋ − 4) (at most 1/16 more rows, ≤ 20 % more Cholesky work)."""
+    size = np.asarray(size, dtype=np.int64)
+    step = np.where(size > 16, 2 ** np.maximum(np.floor(np.log2(np.maximum(size, 1))).astype(np.int64) - 4, 0), 1)
+    return -(-size // step) * step
+
+
+def solve_cluster_systems(S_groups: list[np.ndarray], b_groups: list[np.ndarray], *, device: str | torch.device = "cpu",
+                          num_threads: int = 1) -> tuple[list[np.ndarray], bool]:
+    """Solves S_k x_k = b_k for every cluster k by dense Cholesky, one batched call per group.
+
+    ``S_groups[g]`` is [n_g, d_g, d_g] (float64; only the lower triangle is read), ``b_groups[g]``
+    is [n_g, d_g]. Returns the solutions [n_g, d_g] per group and False if a matrix was not
+    positive definite or a solution not finite. A pure function of plain arrays, so it can run
+    anywhere (a worker process, another machine); on the CPU the groups are spread over
+    ``num_threads`` threads (torch releases the GIL), on CUDA each group is one batched call.
+
+    >>> S = np.array([[[4.0, 0.0], [2.0, 3.0]]]); b = np.array([[2.0, 1.0]])
+    >>> x, ok = solve_cluster_systems([S], [b])
+    >>> np.round(x[0], 6).tolist(), ok
+    ([[0.5, 0.0]], True)
+    """
+    device = torch.device(device)
+
+    def one(g):
+        S = torch.from_numpy(S_groups[g]).to(device)
+        b = torch.from_numpy(b_groups[g]).to(device)
+        L, info = torch.linalg.cholesky_ex(S)
+        x = torch.cholesky_solve(b[..., None], L)[..., 0]
+        good = bool((info == 0).all()) and bool(torch.isfinite(x).all())
+        return x.cpu().numpy(), good
+
+    order = sorted(range(len(S_groups)), key=lambda g: -S_groups[g].shape[0] * S_groups[g].shape[1] ** 3)
+    if device.type == "cpu" and num_threads > 1 and len(order) > 1:
+        with ThreadPoolExecutor(max_workers=num_threads) as pool:
+            results = dict(zip(order, pool.map(one, order)))
+    else:
+        results = {g: one(g) for g in order}
+    xs = [results[g][0] for g in range(len(S_groups))]
+    return xs, all(results[g][1] for g in range(len(S_groups)))
 
 
 class ClusterSchurSolver(LinearSolver):
-    """Cluster-diagonal Schur solver; call :meth:`set_clustering` before each solve."""
+    """Cluster-diagonal Schur solver; call :meth:`set_clustering` before each solve.
 
-    def __init__(self, problem, options: LinearSolverOptions | None = None):
+    >>> # solver = ClusterSchurSolver(problem); solver.set_clustering(labels); step, summary = solver.solve(lin, damping)
+    """
+
+    def __init__(self, problem, options: LinearSolverOptions | None = None, *,
+                 cluster_solve: ClusterSolveType | str = ClusterSolveType.DENSE, max_dense_cluster_size: int = 256):
         self.options = options or LinearSolverOptions()
-        self.base = SchurStructure(problem)
-        if not self.base.compact:
+        self.cluster_solve = ClusterSolveType(cluster_solve)
+        if max_dense_cluster_size < 1:
+            raise ValueError(f"max_dense_cluster_size must be >= 1, got {max_dense_cluster_size}")
+        self.max_dense = int(max_dense_cluster_size)
+        e_name = problem.eliminate
+        if e_name is None or len(problem.residual_groups) != 1:
+            raise ValueError("STBA needs one residual group and an eliminated (point) group (BAL-style problems)")
+        rg = problem.residual_groups[0]
+        others = [n for n in problem.parameter_groups if n != e_name]
+        if len(rg.arguments) != 2 or e_name not in rg.arguments or len(others) != 1 or others[0] not in rg.arguments \
+                or problem.parameter_groups[e_name].block_size != 3:
             raise ValueError("STBA needs one camera-side argument per residual and 3-d points (BAL-style problems)")
-        st = self.base
         self.problem = problem
-        self.cam = st.blk[:, 0]
-        self.pt = st.residual_group.indices[st.e_pos].cpu().numpy()
-        rows = np.repeat(np.arange(st.num_f_blocks), np.diff(st.block_row_ptr))
-        self._rows, self._cols = rows, st.block_col
-        self.labels = np.zeros(st.num_f_blocks, dtype=np.int64)
-        self.num_clusters = 1
-        self.used = "cholmod" if HAVE_CHOLMOD else "scipy"
+        self.e_name, self.c_name = e_name, others[0]
+        self.residual_group = rg
+        self.e_pos, self.c_pos = rg.arguments.index(e_name), rg.arguments.index(self.c_name)
+        self.layout = TangentLayout(problem, [self.c_name])
+        self.num_cameras = problem.parameter_groups[self.c_name].num_blocks
+        self.num_points = problem.parameter_groups[e_name].num_blocks
+        self.D = problem.parameter_groups[self.c_name].block_size
+        self.cam = rg.indices[self.c_pos].cpu().numpy().astype(np.int64)
+        self.pt = rg.indices[self.e_pos].cpu().numpy().astype(np.int64)
+        # Physical points' observations (for the point step), sorted by camera within a point.
+        self.phys_order = np.lexsort((self.cam, self.pt)).astype(np.int64)
+        self.phys_ptr = np.concatenate([[0], np.cumsum(np.bincount(self.pt, minlength=self.num_points))]).astype(np.int64)
+        self.used = "dense" if self.cluster_solve == ClusterSolveType.DENSE else ("cholmod" if HAVE_CHOLMOD else "scipy")
         self.correct = False  # apply the steepest-descent correction in the next solve
-        self._prepare()
+        self._sparse_key = None
+        self._sparse_cache = None
+        # One cluster until told otherwise; prepared on first use (the loop sets a clustering first).
+        self.labels = np.zeros(self.num_cameras, dtype=np.int64)
+        self.num_clusters = 1
+        self._prepared = False
+
+    # ----------------------------------------------------------------------------------------
+    # Structure of one clustering
 
     def set_clustering(self, labels: np.ndarray) -> None:
         labels = np.asarray(labels, dtype=np.int64)
-        if labels.shape != (self.base.num_f_blocks,):
-            raise ValueError(f"labels must have one entry per camera block ({self.base.num_f_blocks}), got {labels.shape}")
+        if labels.shape != (self.num_cameras,):
+            raise ValueError(f"labels must have one entry per camera ({self.num_cameras}), got {labels.shape}")
+        if labels.size and labels.min() < 0:
+            raise ValueError("labels must be >= 0")
         self.labels = labels
-        self.num_clusters = int(labels.max()) + 1 if labels.size else 0
         self._prepare()
 
-    def _prepare(self) -> None:
-        """The virtual points and the block structure of S' for the current clustering."""
-        st = self.base
-        key = self.pt * max(1, self.num_clusters) + self.labels[self.cam]
-        uniq, vid = np.unique(key, return_inverse=True)
-        self.vid = vid.astype(np.int64)
-        self.vpoint = (uniq // max(1, self.num_clusters)).astype(np.int64)  # physical point of each virtual point
-        nv = uniq.shape[0]
-        self.num_virtual = nv
-        self.order = np.lexsort((self.cam, self.vid)).astype(np.int64)
-        counts = np.bincount(self.vid, minlength=nv)
-        self.ptr = np.concatenate([[0], np.cumsum(counts)]).astype(np.int64)
-        self.max_track = int(counts.max()) if counts.size else 1
-        first = np.full(nv, np.iinfo(np.int64).max, dtype=np.int64)
-        np.minimum.at(first, self.vid, self.cam)
-        self.point_order = np.argsort(first, kind="stable").astype(np.int64)
-        keep = self.labels[self._rows] == self.labels[self._cols]
-        rows, cols = self._rows[keep], self._cols[keep]
-        NB = st.num_f_blocks
-        self.row_ptr = np.concatenate([[0], np.cumsum(np.bincount(rows, minlength=NB))]).astype(np.int64)
-        self.col = cols.astype(np.int64)
-        d = int(st.block_dim[0])
-        self.flat_size = int(cols.shape[0]) * d * d
-        self.csc = symmetric_block_csc(self.row_ptr, self.col, d, NB)
-        diag_block = self.row_ptr[:-1]  # the diagonal block is the first of each row (columns sorted, col >= row)
-        within = np.tile(np.arange(d) * (d + 1), NB)
-        self.diag_pos = np.repeat(diag_block * d * d, d) + within
-        self.factor = None
+    def _ensure_prepared(self) -> None:
+        if not self._prepared:
+            self._prepare()
 
-    def reduced_camera_system(self, lin, damping):
-        """(S' as a SciPy CSC matrix, b') for the current clustering, or None if a block is not SPD."""
+    def _prepare(self) -> None:
+        """Virtual points, the dense storage of each cluster's S'_i and the sparse remainder."""
+        m, n, D, q = self.num_cameras, self.num_points, self.D, self.cam.shape[0]
+        sizes = np.bincount(self.labels, minlength=int(self.labels.max()) + 1 if m else 0)
+        present = np.flatnonzero(sizes)
+        K = present.size
+        self.num_clusters = int(K)
+        sizes = sizes[present]
+        compact = np.full(int(self.labels.max()) + 1 if m else 0, -1, dtype=np.int64)
+        compact[present] = np.arange(K)
+        lab = compact[self.labels]
+        dense = sizes <= (self.max_dense if self.cluster_solve == ClusterSolveType.DENSE else 0)
+        padded = np.where(dense, padded_cluster_size(sizes), sizes)
+        # Processing order of the clusters: the dense ones by size class, then the sparse ones.
+        corder = np.lexsort((np.arange(K), padded, ~dense))
+        rank = np.empty(K, dtype=np.int64)
+        rank[corder] = np.arange(K)
+        lab = rank[lab]  # cluster of each camera, in processing order
+        sizes, padded, dense = sizes[corder], padded[corder], dense[corder]
+        self.num_dense_clusters = Kd = int(dense.sum())
+        cam_sorted = np.argsort(lab, kind="stable")  # cameras by cluster, ascending ids inside
+        cstart = np.concatenate([[0], np.cumsum(sizes)]).astype(np.int64)
+        loc = np.empty(m, dtype=np.int64)
+        loc[cam_sorted] = np.arange(m) - cstart[lab[cam_sorted]]
+        self.cluster_of_camera, self.local_index = lab, loc
+        self.cluster_cameras = cam_sorted
+        self.cluster_start = cstart
+
+        # Dense storage: cluster k (< Kd) is block-major [P_k, P_k, D, D] at mat_off[k] (see the kernel).
+        mat_off = np.concatenate([[0], np.cumsum((D * padded[:Kd]) ** 2)]).astype(np.int64)
+        self.dense_size = int(mat_off[-1])
+        is_dense_cam = lab < Kd
+        self.cam_base = np.zeros(m, dtype=np.int64)
+        self.cam_base[is_dense_cam] = mat_off[lab[is_dense_cam]]
+        self.cam_stride = np.zeros(m, dtype=np.int64)
+        self.cam_stride[is_dense_cam] = padded[lab[is_dense_cam]]
+        self.cam_block = loc.astype(np.int64)
+        dcams = np.flatnonzero(is_dense_cam)
+        a = np.arange(D)
+        blk = self.cam_base[dcams] + (loc[dcams] * self.cam_stride[dcams] + loc[dcams]) * D * D
+        self.diag_index = (blk[:, None] + a * (D + 1)).ravel()
+        self.diag_scalar = (dcams[:, None] * D + a[None, :]).ravel()
+        # Groups of equal padded size: one batched factorisation each.
+        self.groups = []
+        pad_index = []
+        k = 0
+        while k < Kd:
+            k1 = k + int(np.searchsorted(padded[k:Kd], padded[k], side="right"))
+            P = int(padded[k])
+            cams = np.full((k1 - k, P), -1, dtype=np.int64)
+            for j, c in enumerate(range(k, k1)):  # a loop over the clusters of one size class
+                cams[j, : sizes[c]] = cam_sorted[cstart[c] : cstart[c + 1]]
+                pb = np.arange(sizes[c], P)
+                pad_index.append((mat_off[c] + (pb * P + pb) * D * D)[:, None] + a * (D + 1))
+            scal = np.where(cams[:, :, None] >= 0, cams[:, :, None] * D + a, m * D).reshape(k1 - k, P * D)
+            self.groups.append((int(mat_off[k]), k1 - k, P, scal))
+            k = k1
+        self.pad_index = np.concatenate(pad_index).ravel() if pad_index else np.zeros(0, np.int64)
+
+        # Virtual points: observations sorted by (cluster, point, camera).
+        lab_obs = lab[self.cam]
+        if K * max(n, 1) * max(m, 1) < 2**62:
+            order = np.argsort((lab_obs * n + self.pt) * m + self.cam, kind="stable")
+        else:  # pragma: no cover - astronomically large problems
+            order = np.lexsort((self.cam, self.pt, lab_obs))
+        vkey = (lab_obs * n + self.pt)[order]
+        new = np.ones(q, dtype=bool)
+        new[1:] = vkey[1:] != vkey[:-1]
+        starts = np.flatnonzero(new)
+        self.order = order.astype(np.int64)
+        self.vptr = np.concatenate([starts, [q]]).astype(np.int64)
+        nv = starts.size
+        self.num_virtual = int(nv)
+        vid_sorted = np.cumsum(new) - 1
+        self.vid = np.empty(q, dtype=np.int64)
+        self.vid[order] = vid_sorted
+        self.vpoint = self.pt[order[starts]].astype(np.int64)
+        vlab = lab_obs[order[starts]]
+        cluster_vptr = np.searchsorted(vlab, np.arange(K + 1)).astype(np.int64)
+        counts = np.diff(self.vptr)
+        self.max_track = int(counts.max()) if nv else 1
+        # Chunks of whole dense clusters with about equal work (observation pairs).
+        work = np.concatenate([[0], np.cumsum(counts * (counts + 1) // 2)])
+        cw = work[cluster_vptr[: Kd + 1]]
+        num_chunks = min(Kd, 4 * max(1, self.options.num_threads)) if Kd else 0
+        if num_chunks:
+            cuts = np.searchsorted(cw, np.linspace(0, cw[-1], num_chunks + 1)[1:-1])
+            bounds = np.unique(np.concatenate([[0], np.clip(cuts, 0, Kd), [Kd]]))
+            self.chunk_ptr = cluster_vptr[bounds].astype(np.int64)
+        else:
+            self.chunk_ptr = np.zeros(1, dtype=np.int64)
+        self.sparse_vptr0 = int(cluster_vptr[Kd]) if K else 0
+        self._prepare_sparse(lab, Kd, cam_sorted, cstart)
+        self._prepared = True
+
+    def _prepare_sparse(self, lab, Kd, cam_sorted, cstart) -> None:
+        """The block-CSR structure of the clusters solved by CHOLMOD (kept while they do not change)."""
+        m, D = self.num_cameras, self.D
+        self.sparse_cams = cam_sorted[cstart[Kd]:]
+        if self.sparse_cams.size == 0:
+            self._sparse = None
+            return
+        key = (self.sparse_cams.tobytes(), lab[self.sparse_cams].tobytes())
+        if key == self._sparse_key:
+            self._sparse = self._sparse_cache
+            return
+        ms = self.sparse_cams.size
+        sub = np.full(m, -1, dtype=np.int64)
+        sub[self.sparse_cams] = np.arange(ms)
+        v0, q0 = self.sparse_vptr0, int(self.vptr[self.sparse_vptr0])
+        order = self.order[q0:]
+        ptr = self.vptr[v0:] - q0
+        nvs = ptr.size - 1
+        vloc = np.repeat(np.arange(nvs), np.diff(ptr))
+        M = sp.csr_matrix((np.ones(order.size), (sub[self.cam[order]], vloc)), shape=(ms, nvs))
+        G = sp.triu(M @ M.T + sp.identity(ms, format="csr"), format="csr")
+        G.sort_indices()
+        row_ptr, col = G.indptr.astype(np.int64), G.indices.astype(np.int64)
+        blk = sub[self.cam][:, None].copy()
+        diag_pos = np.repeat(row_ptr[:-1] * D * D, D) + np.tile(np.arange(D) * (D + 1), ms)
+        self._sparse = dict(sub=sub, order=order, ptr=ptr, row_ptr=row_ptr, col=col, blk=blk, f_scalar=blk * D,
+                            flat_size=int(col.size) * D * D, csc=symmetric_block_csc(row_ptr, col, D, ms), diag_pos=diag_pos,
+                            scalars=(self.sparse_cams[:, None] * D + np.arange(D)).ravel(), factor=None)
+        self._sparse_key, self._sparse_cache = key, self._sparse
+
+    # ----------------------------------------------------------------------------------------
+    # One solve
+
+    def _inputs(self, lin, damping):
+        host = lambda t: t.detach().to("cpu", torch.float64).contiguous().numpy()  # noqa: E731
+        gl = lin.groups[0]
+        cn = lin.jacobian_column_norms_squared()
+        return dict(W=host(gl.jacobians[self.c_pos]), V=host(gl.jacobians[self.e_pos]), r=host(gl.residuals),
+                    damp_c=host(damping[self.c_name]), damp_p=host(damping[self.e_name]), cn_p=host(cn[self.e_name]),
+                    g_c=host(lin.gradient[self.c_name]), g_p=host(lin.gradient[self.e_name]))
+
+    def _assemble(self, x):
+        """Dense cluster matrices (flat), the sparse part (CSC or None) and b', or None if a C_v is not SPD."""
+        from sbax.kernels.cluster import cluster_schur_eliminate
+
+        self._ensure_prepared()
+        m, D = self.num_cameras, self.D
+        S = np.zeros(self.dense_size)
+        rhs = np.zeros(m * D)
+        ok = cluster_schur_eliminate(x["W"], x["V"], x["r"], self.order, self.vptr, self.vpoint, self.cam, x["damp_p"],
+                                     x["cn_p"], x["g_p"], self.correct, self.cam_base, self.cam_block, self.cam_stride,
+                                     self.chunk_ptr, self.max_track, S, rhs)
+        if not ok:
+            return None
+        S[self.diag_index] += x["damp_c"].reshape(-1)[self.diag_scalar]
+        S[self.pad_index] = 1.0
+        A = None
+        if self._sparse is not None:
+            A = self._sparse_system(x, rhs)
+            if A is None:
+                return None
+        rhs -= x["g_c"].reshape(-1)
+        return S, A, rhs
+
+    def _sparse_system(self, x, rhs):
+        """The clusters above ``max_dense_cluster_size`` through the block-CSR Schur kernel."""
         from sbax.kernels.schur import schur_eliminate_ba
 
-        st = self.base
-        gl = lin.groups[0]
-        host = lambda t: t.detach().to("cpu", torch.float64).contiguous().numpy()  # noqa: E731
-        W = host(gl.jacobians[st.f_pos[0]])
-        V = host(gl.jacobians[st.e_pos])
-        r = host(gl.residuals)
-        # D' of the split problem: each virtual point is damped by λ times its own diag(J'ᵀJ'),
-        # i.e. the physical point's damping scaled by the ratio of the column norms.
-        cn_v = np.zeros((self.num_virtual, 3))
-        np.add.at(cn_v, self.vid, np.einsum("qrd,qrd->qd", V, V))
-        cn_p = host(lin.jacobian_column_norms_squared()[st.e_name])[self.vpoint]
-        damp_p = host(damping[st.e_name])[self.vpoint]
+        sp_ = self._sparse
+        v0 = self.sparse_vptr0
+        order, ptr = sp_["order"], sp_["ptr"]
+        V = x["V"]
+        vv = np.einsum("qrd,qrd->qd", V[order], V[order])
+        cn_v = np.add.reduceat(vv, ptr[:-1], axis=0)
+        vp = self.vpoint[v0:]
+        cn_p, damp_p = x["cn_p"][vp], x["damp_p"][vp]
         with np.errstate(divide="ignore", invalid="ignore"):
             damp_v = np.where(cn_p > 0, damp_p * cn_v / np.where(cn_p > 0, cn_p, 1.0), damp_p)
-        chunks = max(1, self.options.num_threads) if self.num_virtual > 1000 else 1
-        ge_in = self.corrected_point_gradient(V, r, cn_v, damp_v) if self.correct else np.zeros((1, 3))
-        S, rhs, _, _, ok = schur_eliminate_ba(
-            W, V, r, self.ptr, self.order, self.row_ptr, self.col, st.blk, damp_v, st.f_scalar,
-            st.num_f_scalars, self.flat_size, chunks, self.max_track, self.point_order, ge_in, self.correct,
+            ge = (cn_v + damp_v) * np.where(cn_p + damp_p > 0, x["g_p"][vp] / (cn_p + damp_p), 0.0) if self.correct else np.zeros((1, 3))
+        ms = self.sparse_cams.size
+        chunks = max(1, self.options.num_threads) if ptr.size > 1000 else 1
+        Ssp, rsp, _, _, ok = schur_eliminate_ba(
+            x["W"], V, x["r"], ptr, order, sp_["row_ptr"], sp_["col"], sp_["blk"], damp_v, sp_["f_scalar"], ms * self.D,
+            sp_["flat_size"], chunks, self.max_track, np.arange(ptr.size - 1, dtype=np.int64), ge, self.correct,
         )
         if not ok:
             return None
-        S[self.diag_pos] += host(st.layout.flatten(damping))
-        rhs -= host(st.layout.flatten(lin.gradient))
-        perm, indices, indptr = self.csc
-        return sp.csc_matrix((S[perm], indices, indptr), shape=(st.num_f_scalars,) * 2), rhs
+        Ssp[sp_["diag_pos"]] += x["damp_c"].reshape(-1)[sp_["scalars"]]
+        rhs[sp_["scalars"]] += rsp
+        perm, indices, indptr = sp_["csc"]
+        return sp.csc_matrix((Ssp[perm], indices, indptr), shape=(ms * self.D,) * 2)
+
+    def _dense_matrices(self, S):
+        """The dense clusters as row-major [n_g, D P_g, D P_g] matrices per group (from block-major storage)."""
+        D = self.D
+        out = []
+        for off, count, P, _ in self.groups:
+            blocks = S[off : off + count * (P * D) ** 2].reshape(count, P, P, D, D)
+            out.append(np.ascontiguousarray(blocks.transpose(0, 1, 3, 2, 4)).reshape(count, P * D, P * D))
+        return out
+
+    def reduced_camera_system(self, lin, damping):
+        """(S' as a full symmetric SciPy CSC matrix over all cameras, b'), or None if a block is not SPD.
+
+        For inspection and tests; :meth:`solve` never forms it.
+        """
+        system = self._assemble(self._inputs(lin, damping))
+        if system is None:
+            return None
+        S, A, rhs = system
+        m, D = self.num_cameras, self.D
+        rows, cols, vals = [], [], []
+        for blocks, (_, count, _, scal) in zip(self._dense_matrices(S), self.groups):
+            full = np.tril(blocks) + np.transpose(np.tril(blocks, -1), (0, 2, 1))
+            keep = scal < m * D
+            for j in range(count):
+                idx = scal[j][keep[j]]
+                sub = full[j][np.ix_(keep[j], keep[j])]
+                rows.append(np.repeat(idx, idx.size)); cols.append(np.tile(idx, idx.size)); vals.append(sub.ravel())
+        if A is not None:
+            coo = A.tocoo()
+            s = self._sparse["scalars"]
+            rows.append(s[coo.row]); cols.append(s[coo.col]); vals.append(coo.data)
+        full = sp.csc_matrix((np.concatenate(vals), (np.concatenate(rows), np.concatenate(cols))), shape=(m * D,) * 2)
+        return full, rhs
 
     def corrected_point_gradient(self, V, r, cn_v, damp_v):
-        """Σ Vᵀr per virtual point after the steepest-descent correction (see the module docstring)."""
+        """Σ Vᵀr per virtual point after the steepest-descent correction, from the projection of the
+        module docstring (the reference for the kernel's closed form)."""
         g_v = np.zeros((self.num_virtual, 3))
         np.add.at(g_v, self.vid, np.einsum("qre,qr->qe", V, r))
         h_v = cn_v + damp_v  # diag(H_λ) of the split problem
-        n = self.problem.parameter_groups[self.base.e_name].num_blocks
-        g_sum = np.zeros((n, 3))
-        h_sum = np.zeros((n, 3))
+        g_sum = np.zeros((self.num_points, 3))
+        h_sum = np.zeros((self.num_points, 3))
         np.add.at(g_sum, self.vpoint, g_v)
         np.add.at(h_sum, self.vpoint, h_v)
         return h_v * (g_sum[self.vpoint] / h_sum[self.vpoint])
 
     def solve(self, lin, damping, eta: float = 0.1):
-        st = self.base
-        system = self.reduced_camera_system(lin, damping)
-        if system is None:
-            return None, LinearSolverSummary(LinearSolverTermination.FAILURE, 1, "a virtual point block is not positive definite")
-        A, rhs = system
-        try:
-            if self.used == "cholmod":
-                if self.factor is None:
-                    self.factor = _cholmod.analyze(A, mode="supernodal", ordering_method="amd")
-                self.factor.cholesky_inplace(A)
-                x = self.factor(rhs)
-            else:
-                from scipy.sparse.linalg import splu
+        from sbax.kernels.cluster import point_back_substitute
 
-                x = splu(A).solve(rhs)
-        except Exception as exc:  # not positive definite
-            return None, LinearSolverSummary(LinearSolverTermination.FAILURE, 1, f"factorisation failed: {exc}")
-        x = np.asarray(x).reshape(-1)
-        if not np.all(np.isfinite(x)):
-            return None, LinearSolverSummary(LinearSolverTermination.FAILURE, 1, "non-finite cluster step")
+        fail = lambda why: (None, LinearSolverSummary(LinearSolverTermination.FAILURE, 1, why))  # noqa: E731
+        x = self._inputs(lin, damping)
+        system = self._assemble(x)
+        if system is None:
+            return fail("a virtual point block is not positive definite")
+        S, A, rhs = system
+        m, D = self.num_cameras, self.D
+        dc = np.zeros(m * D)
+        if self.groups:
+            rhs_ext = np.append(rhs, 0.0)
+            S_groups = self._dense_matrices(S)
+            b_groups = [rhs_ext[scal] for _, _, _, scal in self.groups]
+            device = lin.cost.device if lin.cost.device.type == "cuda" else "cpu"
+            xs, ok = solve_cluster_systems(S_groups, b_groups, device=device, num_threads=self.options.num_threads)
+            if not ok:
+                return fail("a cluster's reduced camera system is not positive definite")
+            dc_ext = np.zeros(m * D + 1)
+            for (_, _, _, scal), xg in zip(self.groups, xs):
+                dc_ext[scal] = xg
+            dc = dc_ext[:-1]
+        if A is not None:
+            try:
+                xs = self._sparse_solve(A, rhs[self._sparse["scalars"]])
+            except Exception as exc:  # CholmodNotPositiveDefiniteError, singular LU
+                return fail(f"factorisation failed: {exc}")
+            dc[self._sparse["scalars"]] = xs
+        if not np.all(np.isfinite(dc)):
+            return fail("non-finite cluster step")
+        dp = np.empty((self.num_points, 3))
+        if not point_back_substitute(x["W"], x["V"], self.phys_order, self.phys_ptr, self.cam, x["damp_p"], x["g_p"],
+                                     dc.reshape(m, D), dp):
+            return fail("a point block C_p is not positive definite")
         dev, dtype = lin.cost.device, lin.cost.dtype
-        df = st.layout.unflatten(torch.from_numpy(x).to(dev, dtype))
-        de = self._point_step(lin, damping, df)
-        step = dict(df)
-        step[st.e_name] = de
+        step = self.layout.unflatten(torch.from_numpy(dc).to(dev, dtype))
+        step[self.e_name] = torch.from_numpy(dp).to(dev, dtype)
         return step, LinearSolverSummary(LinearSolverTermination.SUCCESS, 1, f"{self.num_clusters} clusters")
 
-    def _point_step(self, lin, damping, df):
-        """Eq. 15 = Eq. 6: Δp = C⁻¹ (−g_p − Eᵀ Δc) with the full point blocks C."""
-        from sbax.linear_solvers.schur import back_substitute
+    def _sparse_solve(self, A, b):
+        sp_ = self._sparse
+        if HAVE_CHOLMOD:
+            if sp_["factor"] is None:
+                sp_["factor"] = _cholmod.analyze(A, mode="supernodal", ordering_method="amd")
+            sp_["factor"].cholesky_inplace(A)
+            return np.asarray(sp_["factor"](b)).reshape(-1)
+        from scipy.sparse.linalg import splu
 
-        st = self.base
-        gl = lin.groups[0]
-        V = gl.jacobians[st.e_pos]
-        e_idx = st.residual_group.indices[st.e_pos]
-        group = self.problem.parameter_groups[st.e_name]
-        C = torch.zeros(group.num_blocks, 3, 3, dtype=V.dtype, device=V.device)
-        C.index_add_(0, e_idx, V.transpose(1, 2) @ V)
-        C = C + torch.diag_embed(damping[st.e_name])
-        return back_substitute(st, lin, df, torch.linalg.inv(C), lin.gradient[st.e_name])
+        return splu(A).solve(b)
+
+    @property
+    def cluster_sizes(self) -> np.ndarray:
+        return np.diff(self.cluster_start)

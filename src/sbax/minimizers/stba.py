@@ -16,18 +16,29 @@ import numpy as np
 import torch
 
 from sbax.clustering import Clusterer, ClusteringOptions, camera_graph
-from sbax.linear_solvers.cluster_schur import ClusterSchurSolver
+from sbax.linear_solvers.cluster_schur import ClusterSchurSolver, ClusterSolveType
 from sbax.rotation import rotation_matrix
 
 
 @dataclass(frozen=True, kw_only=True)
 class StbaOptions:
+    """STBA's own options (the clustering has its own, :class:`~sbax.clustering.ClusteringOptions`)."""
+
     correction: bool = True  # the steepest-descent correction (False: STBA*)
     seed: int = 0
+    cluster_solve: ClusterSolveType = ClusterSolveType.DENSE  # dense Cholesky per cluster, or one CHOLMOD factorisation
+    max_dense_cluster_size: int = 256  # larger clusters (e.g. Γ = ∞) are factored by CHOLMOD
+
+    def __post_init__(self):
+        if self.cluster_solve not in set(ClusterSolveType):
+            raise ValueError(f"cluster_solve must be one of {[str(k) for k in ClusterSolveType]}, got {self.cluster_solve!r}")
+        object.__setattr__(self, "cluster_solve", ClusterSolveType(self.cluster_solve))
 
     def validate(self) -> None:
         if int(self.seed) != self.seed or self.seed < 0:
             raise ValueError(f"seed must be a non-negative integer, got {self.seed}")
+        if self.max_dense_cluster_size < 1:
+            raise ValueError(f"max_dense_cluster_size must be >= 1, got {self.max_dense_cluster_size}")
 
 
 def camera_centres(problem, name: str) -> np.ndarray:
@@ -42,12 +53,11 @@ class StbaDriver:
 
     def __init__(self, problem, clustering: ClusteringOptions, stba: StbaOptions, linear_options, min_lambda_for_correction: float):
         stba.validate()
-        self.solver = ClusterSchurSolver(problem, linear_options)
-        st = self.solver.base
-        cam_group = st.f_args[0]
-        num = problem.parameter_groups[cam_group].num_blocks
-        rg = st.residual_group
-        graph = camera_graph(rg.indices[st.f_pos[0]].cpu().numpy(), rg.indices[st.e_pos].cpu().numpy(), num)
+        self.solver = ClusterSchurSolver(problem, linear_options, cluster_solve=stba.cluster_solve,
+                                         max_dense_cluster_size=stba.max_dense_cluster_size)
+        cam_group = self.solver.c_name
+        num = self.solver.num_cameras
+        graph = camera_graph(self.solver.cam, self.solver.pt, num)
         centres = camera_centres(problem, cam_group) if problem.parameter_groups[cam_group].block_size >= 6 else None
         # Γ = ∞ is one cluster of all cameras (STBA Appendix B), where STBA is exactly LM.
         self.single = not clustering.max_cluster_size

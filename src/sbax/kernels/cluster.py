@@ -1,0 +1,210 @@
+"""Numba kernels for STBA's cluster-diagonal reduced camera system (one camera argument, 3-d points).
+
+Virtual point v (one physical point p's observations inside one camera cluster) has the
+observations ``order[vptr[v]:vptr[v+1]]``, sorted by camera. With W_i [R, D] and V_i [R, 3]
+the camera and point Jacobian blocks of observation i:
+
+    C_v = Σ_i V_iᵀ V_i + diag(d_v),  E_i = W_iᵀ V_i,  F_i = E_i C_v⁻¹,
+    S_c += Σ_i W_iᵀ W_i − Σ_{i, j ∈ v} F_i E_jᵀ,    b_c += Σ_i F_i g_v,
+
+where c is the cluster of v. The damping d_v of a virtual point is its share of the physical
+point's: d_v = d_p · diag(C_v⁰) / diag(C_p⁰) (λ times its own diag(J'ᵀJ'), STBA Eq. 7), and with
+the steepest-descent correction (STBA Sec. 4.3, diag(H_λ) ≈ H_λ) its gradient is
+g_v = (diag(C_v⁰) + d_v) · g_p / (diag(C_p⁰) + d_p); otherwise g_v = Σ_i V_iᵀ r_i.
+
+Every cluster's S_c is stored block-major in the flat array ``S``: a cluster of P (padded)
+cameras is [P, P, D, D] at offset ``cam_base[k]`` for each of its cameras k, camera k being
+block row ``cam_block[k]`` and ``cam_stride[k]`` = P; every D × D block is contiguous, so the
+scattered updates touch few cache lines and pages. Only the lower block triangle is written
+(what LAPACK's Cholesky reads), the diagonal blocks in full. A chunk of virtual points covers
+whole clusters, so the chunks run in parallel without sharing any memory they write.
+"""
+
+from __future__ import annotations
+
+import numba as nb
+import numpy as np
+
+from sbax.kernels.schur import _spd_inverse
+
+
+@nb.njit(cache=True, parallel=True, fastmath={"contract", "reassoc"})
+def cluster_schur_eliminate(W, V, r, order, vptr, vpoint, cam, damp_p, cn_p, g_p, correct,
+                            cam_base, cam_block, cam_stride, chunk_ptr, max_track, S, rhs):
+    """Accumulates the dense per-cluster S_c into ``S`` and E C⁻¹ g into ``rhs [m·D]`` (camera
+    scalar order). Virtual points ``chunk_ptr[k]:chunk_ptr[k+1]`` form chunk k. Returns False if
+    a virtual point block C_v is not positive definite.
+
+    W [q, R, D], V [q, R, 3], r [q, R]; order [q], vptr [nv+1], vpoint [nv], cam [q];
+    damp_p, cn_p, g_p [n, 3]: the physical points' damping, diag(Σ VᵀV) and gradient.
+    """
+    R = W.shape[1]
+    D = W.shape[2]
+    num_chunks = chunk_ptr.shape[0] - 1
+    ok_parts = np.ones(max(num_chunks, 1), dtype=np.bool_)
+    for chunk in nb.prange(num_chunks):
+        v0 = chunk_ptr[chunk]
+        v1 = chunk_ptr[chunk + 1]
+        Et = np.empty((max_track, 3, D))
+        F = np.empty((max_track, D, 3))
+        C = np.empty((3, 3))
+        L = np.empty((3, 3))
+        Ci = np.empty((3, 3))
+        cn = np.empty(3)
+        g = np.empty(3)
+        for v in range(v0, v1):
+            s0 = vptr[v]
+            t = vptr[v + 1] - s0
+            p = vpoint[v]
+            c00 = 0.0
+            c01 = 0.0
+            c02 = 0.0
+            c11 = 0.0
+            c12 = 0.0
+            c22 = 0.0
+            g0 = 0.0
+            g1 = 0.0
+            g2 = 0.0
+            for k in range(t):
+                i = order[s0 + k]
+                for rr in range(R):
+                    a0 = V[i, rr, 0]
+                    a1 = V[i, rr, 1]
+                    a2 = V[i, rr, 2]
+                    rv = r[i, rr]
+                    g0 += a0 * rv
+                    g1 += a1 * rv
+                    g2 += a2 * rv
+                    c00 += a0 * a0
+                    c01 += a0 * a1
+                    c02 += a0 * a2
+                    c11 += a1 * a1
+                    c12 += a1 * a2
+                    c22 += a2 * a2
+                for b in range(3):
+                    for c in range(D):
+                        Et[k, b, c] = 0.0
+                for rr in range(R):
+                    for b in range(3):
+                        vb = V[i, rr, b]
+                        for c in range(D):
+                            Et[k, b, c] += W[i, rr, c] * vb
+            cn[0] = c00
+            cn[1] = c11
+            cn[2] = c22
+            g[0] = g0
+            g[1] = g1
+            g[2] = g2
+            for a in range(3):
+                d = damp_p[p, a] * cn[a] / cn_p[p, a] if cn_p[p, a] > 0.0 else damp_p[p, a]
+                if correct:
+                    h = cn_p[p, a] + damp_p[p, a]
+                    g[a] = (cn[a] + d) * g_p[p, a] / h if h > 0.0 else 0.0
+                C[a, a] = cn[a] + d
+            C[0, 1] = c01
+            C[1, 0] = c01
+            C[0, 2] = c02
+            C[2, 0] = c02
+            C[1, 2] = c12
+            C[2, 1] = c12
+            if not _spd_inverse(C, L, Ci):
+                ok_parts[chunk] = False
+            w0 = Ci[0, 0] * g[0] + Ci[0, 1] * g[1] + Ci[0, 2] * g[2]
+            w1 = Ci[1, 0] * g[0] + Ci[1, 1] * g[1] + Ci[1, 2] * g[2]
+            w2 = Ci[2, 0] * g[0] + Ci[2, 1] * g[1] + Ci[2, 2] * g[2]
+            for k in range(t):
+                base = cam[order[s0 + k]] * D
+                for c in range(D):
+                    e0 = Et[k, 0, c]
+                    e1 = Et[k, 1, c]
+                    e2 = Et[k, 2, c]
+                    F[k, c, 0] = e0 * Ci[0, 0] + e1 * Ci[1, 0] + e2 * Ci[2, 0]
+                    F[k, c, 1] = e0 * Ci[0, 1] + e1 * Ci[1, 1] + e2 * Ci[2, 1]
+                    F[k, c, 2] = e0 * Ci[0, 2] + e1 * Ci[1, 2] + e2 * Ci[2, 2]
+                    rhs[base + c] += e0 * w0 + e1 * w1 + e2 * w2
+            DD = D * D
+            for k1 in range(t):
+                i = order[s0 + k1]
+                ci = cam[i]
+                mat = cam_base[ci]
+                P = cam_stride[ci]
+                bi = cam_block[ci]
+                Fi = F[k1]
+                # diagonal block: W_iᵀW_i − F_i E_iᵀ, in full
+                blk = mat + (bi * P + bi) * DD
+                for x in range(D):
+                    f0 = Fi[x, 0]
+                    f1 = Fi[x, 1]
+                    f2 = Fi[x, 2]
+                    row = blk + x * D
+                    for y in range(D):
+                        acc = -(f0 * Et[k1, 0, y] + f1 * Et[k1, 1, y] + f2 * Et[k1, 2, y])
+                        for rr in range(R):
+                            acc += W[i, rr, x] * W[i, rr, y]
+                        S[row + y] += acc
+                for k2 in range(k1 + 1, t):
+                    bj = cam_block[cam[order[s0 + k2]]]
+                    if bj > bi:
+                        # lower block (block row of camera j, block column of camera i) = −E_j F_iᵀ
+                        blk = mat + (bj * P + bi) * DD
+                        for y in range(D):
+                            e0 = Et[k2, 0, y]
+                            e1 = Et[k2, 1, y]
+                            e2 = Et[k2, 2, y]
+                            row = blk + y * D
+                            for x in range(D):
+                                S[row + x] -= e0 * Fi[x, 0] + e1 * Fi[x, 1] + e2 * Fi[x, 2]
+                    else:
+                        # bj < bi (observations not sorted by camera) or a repeated observation (bj == bi)
+                        blk = mat + (bi * P + bj) * DD
+                        for x in range(D):
+                            for y in range(D):
+                                val = Fi[x, 0] * Et[k2, 0, y] + Fi[x, 1] * Et[k2, 1, y] + Fi[x, 2] * Et[k2, 2, y]
+                                S[blk + x * D + y] -= val
+                                if bj == bi:
+                                    S[blk + y * D + x] -= val
+    ok = True
+    for chunk in range(num_chunks):
+        ok = ok and ok_parts[chunk]
+    return ok
+
+
+@nb.njit(cache=True, parallel=True, fastmath={"contract", "reassoc"})
+def point_back_substitute(W, V, order, ptr, cam, damp_p, g_p, dc, out):
+    """STBA Eq. 15 (= Eq. 6): Δp = C_p⁻¹ (−g_p − Σ_i V_iᵀ W_i Δc_cam(i)) with the full, unsplit
+    C_p = Σ_i V_iᵀ V_i + diag(d_p). Point p's observations are ``order[ptr[p]:ptr[p+1]]``.
+
+    W [q, R, D], V [q, R, 3], cam [q], damp_p, g_p [n, 3], dc [m, D]; writes out [n, 3].
+    Returns False if a C_p is not positive definite.
+    """
+    n = ptr.shape[0] - 1
+    R = W.shape[1]
+    D = W.shape[2]
+    bad = np.zeros(n, dtype=np.bool_)
+    for p in nb.prange(n):
+        C = np.zeros((3, 3))
+        L = np.empty((3, 3))
+        Ci = np.empty((3, 3))
+        z = np.zeros(3)
+        for a in range(3):
+            C[a, a] = damp_p[p, a]
+        for k in range(ptr[p], ptr[p + 1]):
+            i = order[k]
+            c = cam[i]
+            for rr in range(R):
+                u = 0.0
+                for col in range(D):
+                    u += W[i, rr, col] * dc[c, col]
+                for a in range(3):
+                    va = V[i, rr, a]
+                    z[a] += va * u
+                    for b in range(3):
+                        C[a, b] += va * V[i, rr, b]
+        if not _spd_inverse(C, L, Ci):
+            bad[p] = True
+        for a in range(3):
+            acc = 0.0
+            for b in range(3):
+                acc -= Ci[a, b] * (g_p[p, b] + z[b])
+            out[p, a] = acc
+    return not bad.any()
