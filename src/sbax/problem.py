@@ -106,6 +106,56 @@ class Problem:
         self.residual_groups.append(group)
         return group
 
+    # -- the general NLLS API (DeepLM's FunctionBlock: variables, constants, indices, fn) -------
+    def add_variable(self, name, values, *, constant=None, manifold: Manifold | None = None) -> ParameterGroup:
+        """Declares a variable ``[k, d]`` (k blocks of size d); ``constant`` is a bool mask
+        ``[k, d]``, ``[k, 1]`` or ``[k]`` of entries held fixed."""
+        values = torch.as_tensor(values)
+        if values.ndim == 1:
+            values = values[:, None]
+        if constant is not None:
+            constant = torch.as_tensor(constant, dtype=torch.bool)
+            if constant.ndim == 1:
+                constant = constant[:, None]
+        return self.add_parameter_group(name, values, constant_mask=constant, manifold=manifold)
+
+    def add_residuals(self, fn, arguments, *, data=None, loss: LossFunction | None = None, name: str | None = None,
+                      residual_dim: int | None = None) -> ResidualGroup:
+        """Declares residuals ``fn(x_1[idx_1], …, x_k[idx_k], data) -> [q, r]`` written in torch.
+
+        ``arguments`` is a list of ``(variable name, index array [q])``; ``data`` (optional) is
+        ``[q, c]`` constants, passed as the last argument. Jacobians come from DeepLM's
+        backward Jacobian network (:class:`~sbax.residuals.AutodiffResidual`); a function object
+        that already has ``evaluate`` (an analytic residual) is used as it is.
+
+        >>> import torch
+        >>> p = Problem()
+        >>> _ = p.add_variable("x", torch.tensor([1.0, 2.0, 4.0], dtype=torch.float64))
+        >>> g = p.add_residuals(lambda a, b: b - a, [("x", [0, 1]), ("x", [1, 2])])
+        >>> g.function.residual_dim, g.num_residuals
+        (1, 2)
+        """
+        from sbax.residuals import AutodiffResidual
+
+        names = [a for a, _ in arguments]
+        indices = [torch.as_tensor(i, dtype=torch.int64) for _, i in arguments]
+        for a in names:
+            if a not in self.parameter_groups:
+                raise ValueError(f"unknown variable {a!r}; declare it with add_variable first")
+        function = fn
+        if not hasattr(fn, "evaluate"):
+            if residual_dim is None:
+                probe = [self.parameter_groups[a].values[i[:1]] for a, i in zip(names, indices)]
+                with torch.no_grad():
+                    out = fn(*probe, data[:1]) if data is not None else fn(*probe)
+                if out.ndim != 2 or out.shape[0] != 1:
+                    raise ValueError(f"residual function must return [q, r], got shape {tuple(out.shape)} for q = 1")
+                residual_dim = int(out.shape[1])
+            dims = [self.parameter_groups[a].block_size for a in names]
+            function = AutodiffResidual(fn, residual_dim=residual_dim, argument_dims=dims)
+        name = name or f"residuals_{len(self.residual_groups)}"
+        return self.add_residual_group(name, function, names, indices, data=data, loss=loss)
+
     def set_eliminated_group(self, name: str) -> None:
         if name not in self.parameter_groups:
             raise ValueError(f"unknown parameter group {name!r}")

@@ -14,10 +14,13 @@ from enum import StrEnum
 import torch
 
 from sbax.clustering import ClusteringOptions
+from sbax.decomposition import DecompositionOptions, DomainDecompositionMinimizer
 from sbax.evaluator import Evaluator, EvaluatorOptions
+from sbax.execution import ExecutorType, make_executor
 from sbax.linear_solvers import LinearSolverOptions, LinearSolverType, make_linear_solver
 from sbax.minimizers import TrustRegionMinimizer, TrustRegionOptions, TrustRegionStrategyType
 from sbax.minimizers.state import TrustRegionState
+from sbax.minimizers.first_order import FirstOrderMinimizer, FirstOrderOptions
 from sbax.minimizers.stba import StbaDriver, StbaOptions
 from sbax.problem import Problem
 from sbax.summary import SolverSummary
@@ -29,15 +32,28 @@ class Method(StrEnum):
     LM = "lm"
     DOGLEG = "dogleg"
     STBA = "stba"
+    DDLM = "ddlm"  # DeepLM's stochastic domain decomposition
+    SGD = "sgd"  # first-order baselines (torch.optim), DeepLM Fig. 8
+    RMSPROP = "rmsprop"
+    ADAM = "adam"
+
+
+FIRST_ORDER_METHODS = (Method.SGD, Method.RMSPROP, Method.ADAM)
 
 
 @dataclass(frozen=True, kw_only=True)
 class ExecutionOptions:
     num_threads: int = 2
+    executor: ExecutorType = ExecutorType.LOCAL  # where independent sub-problems run (ddlm)
+    num_workers: int = 1  # threads of the local executor, or Ray workers
+    address: str | None = None  # Ray: HOST:PORT of a running cluster (None: start a local one)
 
     def validate(self) -> None:
         if self.num_threads < 1:
             raise ValueError(f"num_threads must be >= 1, got {self.num_threads}")
+        ExecutorType(self.executor)
+        if self.num_workers < 1:
+            raise ValueError(f"num_workers must be >= 1, got {self.num_workers}")
 
 
 @dataclass(frozen=True, kw_only=True)
@@ -51,11 +67,15 @@ class SolverOptions:
     execution: ExecutionOptions = field(default_factory=ExecutionOptions)
     clustering: ClusteringOptions = field(default_factory=ClusteringOptions)  # STBA
     stba: StbaOptions = field(default_factory=StbaOptions)  # STBA
+    decomposition: DecompositionOptions = field(default_factory=DecompositionOptions)  # ddlm
+    first_order: FirstOrderOptions = field(default_factory=FirstOrderOptions)  # sgd, rmsprop, adam
 
     def validate(self) -> None:
         Method(self.method)
         self.clustering.validate()
         self.stba.validate()
+        self.decomposition.validate()
+        self.first_order.validate()
         self.trust_region.validate()
         self.linear_solver.validate()
         self.evaluator.validate()
@@ -80,6 +100,12 @@ class SolverOptions:
             **({"clustering": str(self.clustering.clustering_type),
                 "max_cluster_size": str(self.clustering.max_cluster_size or "inf"),
                 "correction": str(self.stba.correction)} if self.method == Method.STBA else {}),
+            **({"num_clusters": str(self.decomposition.num_clusters or "-"),
+                "max_cluster_size": str(self.decomposition.max_cluster_size or "-"),
+                "clustering": str(self.decomposition.clustering),
+                "global_reinit": str(self.decomposition.global_reinit),
+                "max_num_epochs": self.decomposition.max_num_epochs,
+                "executor": str(self.execution.executor)} if self.method == Method.DDLM else {}),
         }
 
 
@@ -97,6 +123,11 @@ def solve(problem: Problem, options: SolverOptions | None = None, callbacks=None
     if options.method == Method.DOGLEG and options.trust_region.strategy != TrustRegionStrategyType.DOGLEG:
         options = replace(options, trust_region=replace(options.trust_region, strategy=TrustRegionStrategyType.DOGLEG))
     options.validate()
+    given = options.given()
+    ls = options.linear_solver
+    if problem.eliminate is None and ls.type in (LinearSolverType.SPARSE_SCHUR, LinearSolverType.ITERATIVE_SCHUR):
+        # Nothing to eliminate: full-system PCG (DeepLM's global solver), reported as the option used.
+        options = replace(options, linear_solver=replace(ls, type=LinearSolverType.CG))
     torch.set_num_threads(options.execution.num_threads)
     try:
         import numba
@@ -104,7 +135,17 @@ def solve(problem: Problem, options: SolverOptions | None = None, callbacks=None
         numba.set_num_threads(min(options.execution.num_threads, numba.config.NUMBA_NUM_THREADS))
     except ImportError:  # pragma: no cover
         pass
+    if options.method == Method.DDLM:
+        return _solve_decomposed(problem, options, callbacks, given)
     evaluator = Evaluator(problem, options.evaluator)
+    if options.method in FIRST_ORDER_METHODS:
+        tr = options.trust_region
+        minimizer = FirstOrderMinimizer(problem, evaluator, str(options.method), options.first_order, tr.max_num_iterations,
+                                        tr.max_solver_time_in_seconds, callbacks)
+        values, summary = minimizer.minimize(problem.values())
+        summary.options_given = given
+        summary.options_used = {**given, "linear_solver": "-", "learning_rate": f"{options.first_order.learning_rate:g}"}
+        return values, summary
     driver = None
     if options.method == Method.STBA:
         driver = StbaDriver(problem, options.clustering, options.stba, options.linear_solver,
@@ -124,13 +165,30 @@ def solve(problem: Problem, options: SolverOptions | None = None, callbacks=None
         first = next(iter(problem.parameter_groups.values())).values
         resume = resume.to(first.device, first.dtype)
     values, summary = minimizer.minimize(problem.values(), state=resume)
-    summary.options_given = options.given()
-    used = dict(summary.options_given)
+    summary.options_given = given
+    used = dict(given)
+    used["linear_solver"] = str(options.linear_solver.type)
     if getattr(solver, "used", ""):
         if options.linear_solver.type == LinearSolverType.SPARSE_SCHUR or options.method == Method.STBA:
             used["sparse_library"] = solver.used
     if options.method == Method.STBA:
         used["linear_solver"] = "cluster-schur"
+    summary.options_used = used
+    return values, summary
+
+
+def _solve_decomposed(problem, options: SolverOptions, callbacks, given):
+    """DeepLM's domain decomposition: sub-problems through the executor, each by this module's loop."""
+    ex = options.execution
+    executor = make_executor(ex.executor, num_workers=ex.num_workers, address=ex.address)
+    try:
+        minimizer = DomainDecompositionMinimizer(problem, options, executor, callbacks)
+        values, summary = minimizer.minimize(problem.values())
+    finally:
+        executor.close()
+    summary.options_given = given
+    used = dict(summary.options_given)
+    used["linear_solver"] = str(options.linear_solver.type)
     summary.options_used = used
     return values, summary
 

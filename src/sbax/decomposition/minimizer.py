@@ -1,0 +1,305 @@
+"""Stochastic domain decomposition (Huang et al., "DeepLM", CVPR 2021, Sec. 3.3–3.4).
+
+Each epoch e:
+
+1. draw a clustering of the variable graph (a new one every epoch, or one fixed draw for
+   Ours-B-Fixed) and derive blocks and separators (:mod:`sbax.decomposition.partition`);
+2. separators: one LM step on the separators with the blocks fixed (Eq. 4 with c = 1), or,
+   with global reinitialisation, one LM step on the separators jointly with one rigid
+   descriptor per block (Eq. 5), after which every block is moved by its descriptor;
+3. blocks: one LM step on every block with the separators fixed, all blocks in parallel
+   through an :class:`~sbax.execution.Executor` — no residual touches two blocks, so the
+   block problems are independent and together decrease the cost exactly as their sum says.
+
+Epochs stop at ``max_num_epochs`` or when the epoch's relative cost change is below
+``function_tolerance``. Every step is an ordinary trust-region step on an ordinary
+sub-problem (:mod:`sbax.decomposition.subproblem`), so each step is monotone and the
+epoch's cost never increases. An inner step that is rejected leaves its variables where they
+were and shrinks its radius; the radius of the next epoch's separator (and block) steps
+starts from where this epoch's ended (the geometric mean over the blocks), so the inner LM
+keeps its damping across epochs as a global LM would.
+
+Separator problems without a descriptor split further: separator variables that share no
+residual (in BA: the points, once the cameras are fixed) are independent, so they are
+solved as independent chunks of at most ``max_separator_residuals`` residuals. Peak memory
+is therefore bounded by the largest block and the largest chunk, not by the whole problem.
+"""
+
+from __future__ import annotations
+
+import logging
+import math
+import time
+from dataclasses import dataclass, replace
+from enum import StrEnum
+
+import numpy as np
+import scipy.sparse as sp
+import torch
+from scipy.sparse.csgraph import connected_components
+
+from sbax.clustering import ModularityType, StochasticClusteringOptions, stochastic_graph_clustering
+from sbax.decomposition.descriptors import DESCRIPTOR_GROUP, DescriptorType, RigidBlockTransform
+from sbax.decomposition.partition import SEPARATOR, Partition, VariableGraph
+from sbax.decomposition.subproblem import SubproblemTask, extract, solve_subproblem
+from sbax.evaluator import Evaluator
+from sbax.execution import Executor, LocalExecutor
+from sbax.summary import IterationSummary, SolverSummary, TerminationType
+from sbax.timing import PhaseTimes
+
+log = logging.getLogger(__name__)
+
+
+class DecompositionClustering(StrEnum):
+    STOCHASTIC = "stochastic"  # a new clustering every epoch (Ours-B, Ours-BG)
+    FIXED = "fixed"  # one clustering for all epochs (Ours-B-Fixed, Ours-BG-Fixed)
+
+
+@dataclass(frozen=True, kw_only=True)
+class DecompositionOptions:
+    """Controls the epochs. ``num_clusters`` counts the separators as one cluster, as the paper
+    does (17 clusters = 16 blocks + separators); ``max_cluster_size`` bounds a block instead."""
+
+    num_clusters: int | None = 17
+    max_cluster_size: int | None = None  # largest block, in variables of the cluster group
+    clustering: DecompositionClustering = DecompositionClustering.STOCHASTIC
+    beta: float = 10.0  # Eq. 16 of STBA, with DeepLM's modularity
+    max_block_imbalance: float = 1.5  # with num_clusters: a block holds at most this × the mean
+    global_reinit: bool = False  # Eq. 5 (Ours-BG)
+    descriptor: DescriptorType = DescriptorType.RIGID
+    max_num_epochs: int = 20
+    inner_iterations: int = 1  # LM iterations per sub-problem and epoch (paper: one step)
+    function_tolerance: float = 1e-6  # stop when |Δcost| / cost of an epoch is below this
+    cluster_group: str | None = None  # default: the cameras in BA
+    max_separator_residuals: int = 1 << 18
+    seed: int = 0
+
+    def __post_init__(self):
+        object.__setattr__(self, "clustering", DecompositionClustering(self.clustering))
+        object.__setattr__(self, "descriptor", DescriptorType(self.descriptor))
+
+    def validate(self) -> None:
+        if self.num_clusters is not None and (int(self.num_clusters) != self.num_clusters or self.num_clusters < 2):
+            raise ValueError(f"num_clusters must be an integer >= 2 (blocks + separators), got {self.num_clusters!r}")
+        if self.max_cluster_size is not None and (int(self.max_cluster_size) != self.max_cluster_size or self.max_cluster_size < 1):
+            raise ValueError(f"max_cluster_size must be a positive integer, got {self.max_cluster_size!r}")
+        if self.num_clusters is None and self.max_cluster_size is None:
+            raise ValueError("give num_clusters or max_cluster_size")
+        if not self.max_block_imbalance >= 1.0:
+            raise ValueError(f"max_block_imbalance must be >= 1, got {self.max_block_imbalance}")
+        if not (self.beta >= 0 and math.isfinite(self.beta)):
+            raise ValueError(f"beta must be finite and >= 0, got {self.beta}")
+        if self.max_num_epochs < 1:
+            raise ValueError(f"max_num_epochs must be >= 1, got {self.max_num_epochs}")
+        if self.inner_iterations < 1:
+            raise ValueError(f"inner_iterations must be >= 1, got {self.inner_iterations}")
+        if self.function_tolerance < 0:
+            raise ValueError(f"function_tolerance must be >= 0, got {self.function_tolerance}")
+        if self.max_separator_residuals < 1:
+            raise ValueError(f"max_separator_residuals must be >= 1, got {self.max_separator_residuals}")
+        if int(self.seed) != self.seed or self.seed < 0:
+            raise ValueError(f"seed must be a non-negative integer, got {self.seed}")
+
+    def clustering_options(self, num_nodes: int) -> StochasticClusteringOptions:
+        if self.num_clusters is not None:
+            blocks = self.num_clusters - 1
+            gamma = self.max_cluster_size or max(1, math.ceil(self.max_block_imbalance * num_nodes / blocks))
+        else:
+            blocks, gamma = None, self.max_cluster_size
+        return StochasticClusteringOptions(max_cluster_size=gamma, num_clusters=blocks, beta=self.beta,
+                                           modularity=ModularityType.DEEPLM)
+
+
+def _geometric_mean(xs) -> float:
+    xs = [x for x in xs if x > 0 and math.isfinite(x)]
+    return math.exp(sum(math.log(x) for x in xs) / len(xs)) if xs else float("nan")
+
+
+class DomainDecompositionMinimizer:
+    """Runs the epochs on a problem; ``options`` is a :class:`~sbax.solver.SolverOptions`.
+
+    >>> # see sbax.solver.solve(problem, SolverOptions(method="ddlm")) for the usual entry point
+    """
+
+    def __init__(self, problem, options, executor: Executor | None = None, callbacks=None):
+        self.problem = problem
+        self.options = options
+        self.dd: DecompositionOptions = options.decomposition
+        self.dd.validate()
+        self.executor = executor or LocalExecutor(1)
+        self.callbacks = list(callbacks or [])
+        self.graph = VariableGraph(problem, self.dd.cluster_group)
+        self.cluster_options = self.dd.clustering_options(self.graph.graph.num_nodes)
+        self.evaluator = Evaluator(problem, options.evaluator)
+        self.inner = replace(options, trust_region=replace(options.trust_region, max_num_iterations=self.dd.inner_iterations))
+        self.descriptor = None
+        if self.dd.global_reinit:
+            if not RigidBlockTransform.supports(problem):
+                raise ValueError("--global-reinit needs a bundle-adjustment problem (one reprojection residual group with "
+                                 "an eliminated point group); this problem has no block descriptor")
+            self.descriptor = RigidBlockTransform(self.graph.cluster_group, problem.eliminate,
+                                                  similarity=self.dd.descriptor == DescriptorType.SIMILARITY)
+        self.times = PhaseTimes()
+        self._fixed_labels: np.ndarray | None = None
+
+    # -- partition ----------------------------------------------------------------------
+    def cluster_labels(self, epoch: int) -> np.ndarray:
+        """Labels of the cluster group for this epoch (seeded by ``[seed, epoch]``)."""
+        if self.dd.clustering == DecompositionClustering.FIXED:
+            if self._fixed_labels is None:
+                self._fixed_labels = stochastic_graph_clustering(self.graph.graph, self.cluster_options,
+                                                                 np.random.default_rng([self.dd.seed]))
+            return self._fixed_labels
+        return stochastic_graph_clustering(self.graph.graph, self.cluster_options, np.random.default_rng([self.dd.seed, epoch]))
+
+    def partition(self, epoch: int) -> Partition:
+        labels = self.cluster_labels(epoch)
+        return self.graph.partition(labels, np.random.default_rng([self.dd.seed, epoch, 1]))
+
+    # -- steps --------------------------------------------------------------------------
+    def _task(self, problem, values, free, rows, radius):
+        sub = extract(problem, values, free, rows)
+        if sub is None:
+            return None
+        sub_problem, free_local, free_global = sub
+        return SubproblemTask(sub_problem, self.inner, radius, free_local, free_global)
+
+    def _run(self, tasks, values):
+        results = self.executor.map(solve_subproblem, tasks)
+        out = dict(values)
+        changed = set()
+        for res in results:
+            for name, ids in res.global_ids.items():
+                if name not in changed:
+                    out[name] = out[name].clone()
+                    changed.add(name)
+                out[name][torch.as_tensor(ids, device=out[name].device)] = res.values[name]
+        return out, results
+
+    def _separator_chunks(self, partition: Partition) -> list[list[np.ndarray]]:
+        """Per chunk, per residual group, the residual rows of independent separator pieces."""
+        g = self.graph
+        flat = np.concatenate([partition.labels[name] for name in g.offsets])
+        is_sep = flat == SEPARATOR
+        n = g.num_variables
+        us, vs, rows_of = [], [], []
+        for k, rv in enumerate(g.residual_vars):
+            sep = is_sep[rv]
+            touching = np.flatnonzero(sep.any(1))
+            rows_of.append(touching)
+            if rv.shape[1] >= 2 and touching.size:
+                sub = rv[touching]
+                ssub = sep[touching]
+                first = np.where(ssub, sub, -1).max(1)  # one separator of each row
+                for j in range(rv.shape[1]):
+                    both = ssub[:, j] & (sub[:, j] != first)
+                    us.append(first[both])
+                    vs.append(sub[both, j])
+        u = np.concatenate(us) if us else np.zeros(0, np.int64)
+        v = np.concatenate(vs) if vs else np.zeros(0, np.int64)
+        adj = sp.coo_matrix((np.ones(u.size), (u, v)), shape=(n, n))
+        _, comp = connected_components(adj, directed=False)
+        # Rows per component (by one of their separator variables), packed into chunks.
+        row_comp = []
+        for rv, rows in zip(g.residual_vars, rows_of):
+            sep = is_sep[rv[rows]]
+            first = np.where(sep, rv[rows], -1).max(1)
+            row_comp.append(comp[first])
+        counts = np.bincount(np.concatenate(row_comp), minlength=n) if row_comp else np.zeros(n, np.int64)
+        comps = np.flatnonzero(counts)
+        chunk_of_comp = np.zeros(n, np.int64)
+        cum = np.cumsum(counts[comps])
+        chunk_of_comp[comps] = (cum - 1) // self.dd.max_separator_residuals
+        num_chunks = int(chunk_of_comp[comps].max()) + 1 if comps.size else 0
+        chunks = []
+        for c in range(num_chunks):
+            chunks.append([rows[chunk_of_comp[rc] == c] for rows, rc in zip(rows_of, row_comp)])
+        return chunks
+
+    def separator_step(self, values, partition: Partition, radius: float):
+        free = {name: lab == SEPARATOR for name, lab in partition.labels.items()}
+        if self.descriptor is not None:
+            aug, aug_values, afree, rows = self.descriptor.augmented_problem(self.problem, values, partition)
+            task = self._task(aug, aug_values, afree, rows, radius)
+            if task is None:
+                return values, []
+            new, results = self._run([task], aug_values)
+            descriptors = new.pop(DESCRIPTOR_GROUP)
+            return self.descriptor.apply(new, partition, descriptors), results
+        tasks = [t for rows in self._separator_chunks(partition)
+                 if (t := self._task(self.problem, values, free, rows, radius)) is not None]
+        return self._run(tasks, values)
+
+    def block_step(self, values, partition: Partition, radius: float):
+        blocks = self.graph.residual_blocks(partition)
+        tasks = []
+        for b in range(partition.num_blocks):
+            free = {name: lab == b for name, lab in partition.labels.items()}
+            rows = [np.flatnonzero(rb == b) for rb in blocks]
+            task = self._task(self.problem, values, free, rows, radius)
+            if task is not None:
+                tasks.append(task)
+        return self._run(tasks, values)
+
+    # -- the loop -----------------------------------------------------------------------
+    def _cost(self, values) -> float:
+        with self.times.phase("residual_evaluation"):
+            return float(self.evaluator.cost(values))
+
+    def minimize(self, values: dict[str, torch.Tensor]) -> tuple[dict[str, torch.Tensor], SolverSummary]:
+        dd, tr = self.dd, self.options.trust_region
+        start = time.perf_counter()
+        x = dict(values)
+        cost = self._cost(x)
+        initial_cost = cost
+        records = [IterationSummary(0, cost, cumulative_time_s=time.perf_counter() - start,
+                                    iteration_time_s=time.perf_counter() - start)]
+
+        def finish(termination, message):
+            return x, SolverSummary(
+                termination_type=termination, message=message, initial_cost=initial_cost, final_cost=cost,
+                iterations=records, phase_times=self.times.to_dict(), total_time_s=time.perf_counter() - start,
+                num_residuals=self.problem.num_residuals, num_parameters=self.problem.num_parameters,
+                usable=math.isfinite(cost) and all(bool(torch.isfinite(v).all()) for v in x.values()),
+            )
+
+        if not math.isfinite(cost):
+            return finish(TerminationType.FAILURE, f"Initial cost is not finite: {cost}")
+        for cb in self.callbacks:
+            cb(records[0])
+        sep_radius = block_radius = tr.initial_trust_region_radius
+        for epoch in range(1, dd.max_num_epochs + 1):
+            elapsed = time.perf_counter() - start
+            if elapsed >= tr.max_solver_time_in_seconds:
+                return finish(TerminationType.NO_CONVERGENCE, f"Maximum solver time reached. Total solver time: {elapsed:.3f} >= {tr.max_solver_time_in_seconds:.3f}.")
+            t0 = time.perf_counter()
+            with self.times.phase("clustering"):
+                partition = self.partition(epoch)
+            with self.times.phase("separators"):
+                x, sep_results = self.separator_step(x, partition, sep_radius)
+            with self.times.phase("blocks"):
+                x, block_results = self.block_step(x, partition, block_radius)
+            sep_radius = _geometric_mean(r.radius for r in sep_results) if sep_results else sep_radius
+            block_radius = _geometric_mean(r.radius for r in block_results) if block_results else block_radius
+            sep_radius, block_radius = (min(r, tr.max_trust_region_radius) if math.isfinite(r) else tr.initial_trust_region_radius
+                                        for r in (sep_radius, block_radius))
+            new_cost = self._cost(x)
+            change = cost - new_cost
+            cost = new_cost
+            record = IterationSummary(
+                epoch, cost, cost_change=change, trust_region_radius=block_radius,
+                linear_solver_iterations=len(sep_results) + len(block_results),
+                iteration_time_s=time.perf_counter() - t0, cumulative_time_s=time.perf_counter() - start,
+                step_is_successful=change > 0, num_clusters=partition.num_blocks + 1,
+            )
+            records.append(record)
+            log.debug("epoch %d: %d blocks, %d separators, cost %.6e", epoch, partition.num_blocks,
+                      partition.num_separators(), cost)
+            keep_going = all(cb(record) is not False for cb in self.callbacks)
+            if not keep_going:
+                return finish(TerminationType.USER_SUCCESS, "Stopped by a callback.")
+            # Only an epoch that moved says anything about convergence: one whose inner steps were all
+            # rejected has shrunk their radii and tries again (as a rejected LM step does).
+            if change > 0 and change <= dd.function_tolerance * cost:
+                return finish(TerminationType.CONVERGENCE, f"Function tolerance reached. |cost_change|/cost: {abs(change) / max(cost, 1e-300):.6e} <= {dd.function_tolerance:.6e}")
+        return finish(TerminationType.NO_CONVERGENCE, f"Maximum number of epochs reached. Number of epochs: {dd.max_num_epochs}.")

@@ -1,0 +1,129 @@
+"""Sub-problems of a problem: some variables free, the ones they touch held constant.
+
+A sub-problem is built on demand from the whole problem and a set of free variables: the
+residuals that touch a free variable, and the variables those residuals use, renumbered
+densely; the ones that are not free get a constant mask. It is an ordinary
+:class:`~sbax.problem.Problem`, solved by the ordinary trust-region loop, so DeepLM's
+"one LM step on a block" is the baseline LM with ``max_num_iterations`` = 1. Memory is
+that of the sub-problem only: nothing of the size of the whole Jacobian is ever built.
+
+:func:`solve_subproblem` is a pure function of a :class:`SubproblemTask` (plain tensors,
+the residual function objects and frozen options), so an executor may run it in a thread,
+another process or another machine (the Ray executor).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+import torch
+
+from sbax.problem import Problem
+
+
+@dataclass
+class SubproblemTask:
+    problem: Problem
+    options: object  # SolverOptions for the inner solve
+    initial_radius: float
+    free_ids: dict[str, np.ndarray]  # per group, the sub-problem's local rows that are free
+    global_ids: dict[str, np.ndarray]  # per group, the whole problem's rows of those free rows
+
+
+@dataclass
+class SubproblemResult:
+    values: dict[str, torch.Tensor]  # per group, the new values of the free rows [f, d]
+    global_ids: dict[str, np.ndarray]
+    initial_cost: float
+    final_cost: float
+    radius: float
+    num_iterations: int
+    successful: bool
+
+
+def extract(problem: Problem, values: dict[str, torch.Tensor], free: dict[str, np.ndarray],
+            rows: list[np.ndarray] | None = None) -> tuple[Problem, dict[str, np.ndarray], dict[str, np.ndarray]] | None:
+    """The sub-problem in which the variables marked in ``free`` (bool [k] per group) move.
+
+    ``rows``: per residual group, the residuals to keep (default: those touching a free
+    variable). Returns ``(sub_problem, free_local, free_global)`` or ``None`` when nothing is
+    free or no residual is kept.
+    """
+    groups = problem.parameter_groups
+    free_t = {n: torch.as_tensor(f) for n, f in free.items()}
+    kept = []
+    for k, rg in enumerate(problem.residual_groups):
+        if rows is not None:
+            r = torch.as_tensor(rows[k], dtype=torch.int64)
+        else:
+            touched = torch.zeros(rg.num_residuals, dtype=torch.bool)
+            for arg, idx in zip(rg.arguments, rg.indices):
+                if arg in free_t:
+                    touched |= free_t[arg][idx.cpu()]
+            r = torch.nonzero(touched).reshape(-1)
+        kept.append(r)
+    if sum(int(r.numel()) for r in kept) == 0:
+        return None
+    # Variables used by the kept residuals, per group, and their local numbering.
+    used: dict[str, list[torch.Tensor]] = {n: [] for n in groups}
+    where: dict[tuple[int, int], tuple[str, int]] = {}  # (residual group, argument) -> (group, start)
+    for k, (rg, r) in enumerate(zip(problem.residual_groups, kept)):
+        for j, (arg, idx) in enumerate(zip(rg.arguments, rg.indices)):
+            where[k, j] = (arg, sum(int(x.numel()) for x in used[arg]))
+            used[arg].append(idx.cpu()[r])
+    sub = Problem()
+    inverse_of: dict[str, torch.Tensor] = {}
+    free_local, free_global = {}, {}
+    for name, g in groups.items():
+        if not used[name] or sum(int(x.numel()) for x in used[name]) == 0:
+            continue
+        ids, inverse = torch.unique(torch.cat(used[name]), return_inverse=True)
+        inverse_of[name] = inverse
+        is_free = free_t[name][ids] if name in free_t else torch.zeros(ids.numel(), dtype=torch.bool)
+        dev = g.values.device
+        mask = (~is_free).to(dev)[:, None].expand(-1, g.block_size)
+        if g.constant_mask is not None:
+            mask = mask | g.constant_mask[ids.to(dev)]
+        sub.add_parameter_group(name, values[name][ids.to(dev)].clone(),
+                                constant_mask=mask.clone() if bool(mask.any()) else None, manifold=g.manifold)
+        fl = torch.nonzero(is_free).reshape(-1)
+        if fl.numel():
+            free_local[name] = fl.numpy()
+            free_global[name] = ids[fl].numpy()
+    if not free_local:
+        return None
+    for k, (rg, r) in enumerate(zip(problem.residual_groups, kept)):
+        if r.numel() == 0:
+            continue
+        local = []
+        for j, arg in enumerate(rg.arguments):
+            _, start = where[k, j]
+            local.append(inverse_of[arg][start:start + r.numel()])
+        dev = rg.indices[0].device
+        sub.add_residual_group(rg.name, rg.function, rg.arguments, [i.to(dev) for i in local],
+                               data=None if rg.data is None else rg.data[r.to(rg.data.device)], loss=rg.loss)
+    if problem.eliminate in sub.parameter_groups:
+        sub.set_eliminated_group(problem.eliminate)
+    return sub, free_local, free_global
+
+
+def solve_subproblem(task: SubproblemTask) -> SubproblemResult:
+    """One inner trust-region solve of a sub-problem (pure: reads the task, returns new values)."""
+    from dataclasses import replace
+
+    from sbax.evaluator import Evaluator
+    from sbax.linear_solvers import make_linear_solver
+    from sbax.minimizers import TrustRegionMinimizer
+
+    o = task.options
+    tr = replace(o.trust_region, initial_trust_region_radius=task.initial_radius)
+    solver = make_linear_solver(task.problem, o.linear_solver)
+    minimizer = TrustRegionMinimizer(task.problem, Evaluator(task.problem, o.evaluator), solver, tr)
+    values, summary = minimizer.minimize(task.problem.values())
+    out = {name: values[name][torch.as_tensor(ids, device=values[name].device)] for name, ids in task.free_ids.items()}
+    return SubproblemResult(
+        values=out, global_ids=task.global_ids, initial_cost=summary.initial_cost, final_cost=summary.final_cost,
+        radius=minimizer.strategy.radius, num_iterations=summary.num_iterations,
+        successful=summary.final_cost < summary.initial_cost,
+    )

@@ -1,0 +1,73 @@
+"""Executors: where independent sub-problems run.
+
+The decomposition minimiser (and, in the distributed issue, STBA's cluster solves) hands an
+executor a pure function and a list of tasks made of plain arrays; the executor returns the
+results in the order of the tasks. :class:`LocalExecutor` runs them in threads of this
+process (torch, numba and CHOLMOD release the GIL in their kernels). The Ray executor lives
+in :mod:`sbax.distributed`; the core never imports ray, and asking for it without ray
+installed is a clear error.
+
+>>> with LocalExecutor(num_workers=2) as ex:
+...     ex.map(abs, [-1, 2, -3])
+[1, 2, 3]
+"""
+
+from __future__ import annotations
+
+from concurrent.futures import ThreadPoolExecutor
+from enum import StrEnum
+from typing import Callable, Protocol, Sequence, TypeVar
+
+T = TypeVar("T")
+R = TypeVar("R")
+
+
+class ExecutorType(StrEnum):
+    LOCAL = "local"
+    RAY = "ray"
+
+
+class Executor(Protocol):
+    num_workers: int
+
+    def map(self, fn: Callable[[T], R], tasks: Sequence[T]) -> list[R]: ...
+
+    def close(self) -> None: ...
+
+
+class LocalExecutor:
+    """Threads in this process; ``num_workers = 1`` runs the tasks in order in the caller."""
+
+    def __init__(self, num_workers: int = 1):
+        if num_workers < 1:
+            raise ValueError(f"num_workers must be >= 1, got {num_workers}")
+        self.num_workers = int(num_workers)
+        self._pool = ThreadPoolExecutor(self.num_workers) if self.num_workers > 1 else None
+
+    def map(self, fn, tasks):
+        if self._pool is None or len(tasks) <= 1:
+            return [fn(t) for t in tasks]
+        return list(self._pool.map(fn, tasks))
+
+    def close(self) -> None:
+        if self._pool is not None:
+            self._pool.shutdown(wait=True)
+            self._pool = None
+
+    def __enter__(self):
+        return self
+
+    def __exit__(self, *exc):
+        self.close()
+
+
+def make_executor(kind: ExecutorType | str = ExecutorType.LOCAL, *, num_workers: int = 1, address: str | None = None) -> Executor:
+    """The executor of that kind; ``ray`` needs the ``ray`` package (imported only here)."""
+    kind = ExecutorType(kind)
+    if kind == ExecutorType.LOCAL:
+        return LocalExecutor(num_workers)
+    try:
+        from sbax.distributed import RayExecutor
+    except ImportError as exc:  # ray missing, or the distributed module not importable
+        raise RuntimeError(f"--executor ray needs the 'ray' package (pip install 'ray[default]'): {exc}") from exc
+    return RayExecutor(num_workers=num_workers, address=address)
