@@ -208,12 +208,28 @@ def test_extremes():
 
 @pytest.mark.parametrize("local", [False, True])
 def test_unbounded_sgc_merges_until_no_positive_gain(local):
-    opts = StochasticClusteringOptions(max_cluster_size=None, local_softmax=local)
+    opts = StochasticClusteringOptions(max_cluster_size=None, local_softmax=local, positive_gain_only=True)
     labels = stochastic_graph_clustering(GRAPH, opts, np.random.default_rng(1))
     assert_partition(labels, GRAPH.num_nodes)
     assert labels.max() + 1 < GRAPH.num_nodes
     gains = brute_gains(GRAPH, labels)
     assert np.all(gains <= 1e-12), f"a merge with ΔQ = {gains.max():.3g} > 0 was left"
+
+
+def test_sgc_merges_until_no_neighbouring_pair_fits_in_gamma():
+    """The paper's only stopping rule is the size (Sec. 4.4; Eq. 16 gives negative gains a positive
+    probability): every pair of neighbouring clusters left would exceed Γ together."""
+    for gamma in (5, 30, 200):
+        labels = stochastic_graph_clustering(GRAPH, StochasticClusteringOptions(max_cluster_size=gamma), np.random.default_rng(2))
+        assert_partition(labels, GRAPH.num_nodes, gamma)
+        sizes = np.bincount(labels)
+        u, v = labels[GRAPH.edges[:, 0]], labels[GRAPH.edges[:, 1]]
+        cut = u != v
+        assert np.all(sizes[u[cut]] + sizes[v[cut]] > gamma)
+    assert np.all(stochastic_graph_clustering(GRAPH, StochasticClusteringOptions(max_cluster_size=None), np.random.default_rng(0)) == 0)
+    local = stochastic_graph_clustering(GRAPH, StochasticClusteringOptions(max_cluster_size=None, positive_gain_only=True),
+                                        np.random.default_rng(0))
+    assert local.max() + 1 >= 4  # Louvain's stop keeps the planted communities apart
 
 
 def test_unbounded_deeplm_merges_a_connected_graph_into_one_cluster():
@@ -235,7 +251,7 @@ def test_num_clusters_stops_merging():
 @pytest.mark.parametrize("beta", [10.0, 100.0])
 @pytest.mark.parametrize("local", [False, True])
 def test_sgc_recovers_planted_communities(local, beta):
-    opts = StochasticClusteringOptions(max_cluster_size=None, beta=beta, local_softmax=local)
+    opts = StochasticClusteringOptions(max_cluster_size=None, beta=beta, local_softmax=local, positive_gain_only=True)
     for seed in range(3):
         labels = stochastic_graph_clustering(GRAPH, opts, np.random.default_rng(seed))
         assert adjusted_rand(labels, TRUTH) >= 0.9

@@ -24,6 +24,14 @@ def _add_solve_options(p: argparse.ArgumentParser) -> None:
     p.add_argument("--max-cluster-size", type=int, default=100, help="STBA: Γ, the largest camera cluster (0: one cluster)")
     p.add_argument("--clustering", default="stochastic", choices=["stochastic", "fixed", "louvain", "kmeans", "ncut"], help="STBA")
     p.add_argument("--no-correction", action="store_true", help="STBA: no steepest-descent correction (STBA*)")
+    p.add_argument("--cluster-solve", default="dense", choices=["dense", "cholmod"], help="STBA: dense batched Cholesky per cluster, or CHOLMOD")
+    p.add_argument("--edge-weighting", default="covisible", choices=["covisible", "jaccard"], help="STBA camera graph (jaccard: public code)")
+    p.add_argument("--local-softmax", action="store_true", help="STBA SGC: per-cluster softmax (public code)")
+    p.add_argument("--complementary", action="store_true", help="STBA SGC: first merge the pairs the last clustering cut (public code)")
+    p.add_argument("--positive-gain-only", action="store_true", help="STBA SGC: merge only while the modularity rises (Louvain's stop)")
+    p.add_argument("--recluster", default="every-iteration", choices=["every-iteration", "after-rejection"], help="STBA: when to draw a new clustering")
+    p.add_argument("--stba-model", default="full", choices=["full", "split"], help="STBA: the model the step quality is measured against")
+    p.add_argument("--min-lambda", type=float, default=0.0, help="lower bound on the LM damping λ (max trust-region radius 1/λ; STBA Fig. 8 uses 0.1)")
     p.add_argument("--dogleg", default="traditional", choices=["traditional", "subspace"], help="Dog-leg variant")
     p.add_argument("--linear-solver", default="sparse-schur", choices=["dense", "sparse-schur", "iterative-schur", "cg"])
     p.add_argument("--preconditioner", default="schur-jacobi", choices=["identity", "jacobi", "schur-jacobi", "cluster-jacobi"])
@@ -76,10 +84,16 @@ def _solver_options(args):
     from sbax.clustering import ClusteringOptions, StochasticClusteringOptions
     from sbax.minimizers.stba import StbaOptions
 
-    clustering = ClusteringOptions(clustering_type=args.clustering,
-                                   stochastic=StochasticClusteringOptions(max_cluster_size=args.max_cluster_size or None))
+    clustering = ClusteringOptions(
+        clustering_type=args.clustering, complementary=args.complementary, edge_weighting=args.edge_weighting,
+        stochastic=StochasticClusteringOptions(max_cluster_size=args.max_cluster_size or None, local_softmax=args.local_softmax,
+                                               positive_gain_only=args.positive_gain_only))
+    stba = StbaOptions(correction=not args.no_correction, seed=args.seed, cluster_solve=args.cluster_solve,
+                       recluster=args.recluster, model=args.stba_model)
+    if args.min_lambda > 0:
+        tr = replace(tr, max_trust_region_radius=1.0 / args.min_lambda, initial_trust_region_radius=min(tr.initial_trust_region_radius, 1.0 / args.min_lambda))
     return SolverOptions(method=args.method, trust_region=tr, linear_solver=ls, execution=ExecutionOptions(num_threads=args.threads),
-                         clustering=clustering, stba=StbaOptions(correction=not args.no_correction, seed=args.seed))
+                         clustering=clustering, stba=stba)
 
 
 def _ba_options(args):

@@ -93,10 +93,14 @@ class ClusteringOptions:
     clustering_type: ClusteringType = ClusteringType.STOCHASTIC
     stochastic: StochasticClusteringOptions = StochasticClusteringOptions()
     complementary: bool = False  # public STBA code: first merge the pairs the last clustering cut
+    edge_weighting: EdgeWeighting = EdgeWeighting.COVISIBLE  # jaccard: the public STBA code's weights
     kmeans_max_num_iterations: int = 50
 
     def __post_init__(self):
         object.__setattr__(self, "clustering_type", ClusteringType(self.clustering_type))
+        if self.edge_weighting not in set(EdgeWeighting):
+            raise ValueError(f"edge_weighting must be one of {[str(w) for w in EdgeWeighting]}, got {self.edge_weighting!r}")
+        object.__setattr__(self, "edge_weighting", EdgeWeighting(self.edge_weighting))
 
     @property
     def max_cluster_size(self) -> int | None:

@@ -15,8 +15,15 @@ on merging the two clusters:
     ΔQ_stba(x, y)   = (1/s) (w_xy − K_x K_y / 2s)      (Q = Σ_c W_c/s − (K_c/2s)²)
     ΔQ_deeplm(x, y) = w_xy / s                          (Q = Σ_c W_c/s, DeepLM Sec. 3.4)
 
-A pair is a candidate only if ``ΔQ > 0`` and ``|x| + |y| ≤ Γ`` (the maximum cluster size);
-merging stops when no candidate is left, or when ``num_clusters`` clusters remain.
+A pair is a candidate if ``|x| + |y| ≤ Γ`` (the maximum cluster size): (16) gives every
+neighbouring pair a positive probability, however negative its ΔQ, and the paper's only
+stopping rule is the size ("we stop joining clusters if their sizes exceed Γ"), so merging goes
+on until no two neighbouring clusters fit together within Γ, or ``num_clusters`` clusters
+remain. This is what the paper's Table 1 shows: about one cluster per 50–100 cameras at
+Γ = 100 on every data set, large or small (e.g. 6 clusters for 472 images, 20 for 1400).
+``positive_gain_only`` keeps only the pairs with ``ΔQ > 0`` (Louvain's rule: merging ends at a
+local maximum of the modularity, with cluster sizes set by the graph, not by Γ; e.g. 3–4
+clusters of 12–16 cameras on Ladybug-49 whatever Γ).
 
 The temperature. Read literally, ΔQ is of order ``w_xy / s ≈ 1/|E|``, so on any real camera
 graph β ΔQ ≪ 1 for β = 10 (the paper's value, Sec. 5.1) and (16) draws the candidates almost
@@ -107,6 +114,7 @@ class StochasticClusteringOptions:
     local_softmax: bool = False  # public code: per-cluster softmax instead of the global draw (16)
     num_clusters: int | None = None  # stop merging when this many clusters remain (DeepLM's blocks)
     gain_scale: GainScale = GainScale.MEAN_EDGE
+    positive_gain_only: bool = False  # True: only merges with ΔQ > 0 (stop at a local modularity maximum)
 
     def __post_init__(self):
         for name, kind in (("modularity", ModularityType), ("gain_scale", GainScale)):
@@ -266,7 +274,8 @@ def stochastic_graph_clustering(graph: CameraGraph, options: StochasticClusterin
         if max_pairs <= 0 or cg.w.size == 0:
             break
         dq = _gain(cg, s, options.modularity)
-        candidates = np.flatnonzero((dq > 0) & (cg.size[cg.u] + cg.size[cg.v] <= gamma))
+        fits = cg.size[cg.u] + cg.size[cg.v] <= gamma
+        candidates = np.flatnonzero((dq > 0) & fits if options.positive_gain_only else fits)
         if candidates.size == 0:
             break
         rounds += 1

@@ -208,3 +208,61 @@ def point_back_substitute(W, V, order, ptr, cam, damp_p, g_p, dc, out):
                 acc -= Ci[a, b] * (g_p[p, b] + z[b])
             out[p, a] = acc
     return not bad.any()
+
+
+@nb.njit(cache=True, parallel=True, fastmath={"contract", "reassoc"})
+def split_model_terms(W, V, r, order, vptr, vpoint, cam, damp_p, cn_p, g_p, correct, dc, num_chunks):
+    """The virtual points' part of the split model's decrease at the camera step ``dc [m, D]``.
+
+    Per virtual point (numbered as for :func:`cluster_schur_eliminate`) the step of the split
+    system is Δp'_v = C_v⁻¹ (−g_v − Σ_i V_iᵀ W_i Δc_cam(i)); returns (Σ_v g_vᵀ Δp'_v,
+    Σ_v Δp'_vᵀ diag(d_v) Δp'_v), with g_v and d_v exactly as in the elimination.
+    """
+    nv = vptr.shape[0] - 1
+    R = W.shape[1]
+    D = W.shape[2]
+    gdp = np.zeros(num_chunks)
+    ddp = np.zeros(num_chunks)
+    for chunk in nb.prange(num_chunks):
+        C = np.empty((3, 3))
+        L = np.empty((3, 3))
+        Ci = np.empty((3, 3))
+        g = np.empty(3)
+        z = np.empty(3)
+        d = np.empty(3)
+        for v in range((nv * chunk) // num_chunks, (nv * (chunk + 1)) // num_chunks):
+            p = vpoint[v]
+            for a in range(3):
+                g[a] = 0.0
+                z[a] = 0.0
+                for b in range(3):
+                    C[a, b] = 0.0
+            for k in range(vptr[v], vptr[v + 1]):
+                i = order[k]
+                c = cam[i]
+                for rr in range(R):
+                    u = 0.0
+                    for col in range(D):
+                        u += W[i, rr, col] * dc[c, col]
+                    for a in range(3):
+                        va = V[i, rr, a]
+                        z[a] += va * u
+                        g[a] += va * r[i, rr]
+                        for b in range(3):
+                            C[a, b] += va * V[i, rr, b]
+            for a in range(3):
+                cn = C[a, a]
+                d[a] = damp_p[p, a] * cn / cn_p[p, a] if cn_p[p, a] > 0.0 else damp_p[p, a]
+                if correct:
+                    h = cn_p[p, a] + damp_p[p, a]
+                    g[a] = (cn + d[a]) * g_p[p, a] / h if h > 0.0 else 0.0
+                C[a, a] = cn + d[a]
+            if not _spd_inverse(C, L, Ci):
+                continue
+            for a in range(3):
+                dpa = 0.0
+                for b in range(3):
+                    dpa -= Ci[a, b] * (g[b] + z[b])
+                gdp[chunk] += g[a] * dpa
+                ddp[chunk] += d[a] * dpa * dpa
+    return gdp.sum(), ddp.sum()

@@ -77,6 +77,9 @@ class LinearSolverSummary:
     termination: LinearSolverTermination
     num_iterations: int = 1
     message: str = ""
+    # The decrease of the quadratic model the step minimises, when that is not the Gauss–Newton
+    # model of J (STBA's split model); the trust-region loop then judges the step against it.
+    model_cost_change: float | None = None
 
 
 class LinearSolver:

@@ -53,6 +53,11 @@ from sbax.linear_solvers.base import LinearSolver, LinearSolverOptions, LinearSo
 from sbax.linear_solvers.schur import HAVE_CHOLMOD, _cholmod, symmetric_block_csc
 
 
+class StepModel(StrEnum):
+    SPLIT = "split"  # the split system the step minimises (Eq. 7 without the constraints)
+    FULL = "full"  # the unsplit Gauss–Newton model of J, as for LM
+
+
 class ClusterSolveType(StrEnum):
     DENSE = "dense"  # dense Cholesky per cluster, batched by size (large clusters: CHOLMOD)
     CHOLMOD = "cholmod"  # all clusters in one sparse CHOLMOD factorisation of the block-diagonal S'
@@ -108,8 +113,10 @@ class ClusterSchurSolver(LinearSolver):
     """
 
     def __init__(self, problem, options: LinearSolverOptions | None = None, *,
-                 cluster_solve: ClusterSolveType | str = ClusterSolveType.DENSE, max_dense_cluster_size: int = 256):
+                 cluster_solve: ClusterSolveType | str = ClusterSolveType.DENSE, max_dense_cluster_size: int = 256,
+                 model: StepModel | str = StepModel.FULL):
         self.options = options or LinearSolverOptions()
+        self.model = StepModel(model)
         self.cluster_solve = ClusterSolveType(cluster_solve)
         if max_dense_cluster_size < 1:
             raise ValueError(f"max_dense_cluster_size must be >= 1, got {max_dense_cluster_size}")
@@ -431,7 +438,21 @@ class ClusterSchurSolver(LinearSolver):
         dev, dtype = lin.cost.device, lin.cost.dtype
         step = self.layout.unflatten(torch.from_numpy(dc).to(dev, dtype))
         step[self.e_name] = torch.from_numpy(dp).to(dev, dtype)
-        return step, LinearSolverSummary(LinearSolverTermination.SUCCESS, 1, f"{self.num_clusters} clusters")
+        model = self.split_model_cost_change(x, dc) if self.model == StepModel.SPLIT else None
+        return step, LinearSolverSummary(LinearSolverTermination.SUCCESS, 1, f"{self.num_clusters} clusters", model_cost_change=model)
+
+    def split_model_cost_change(self, x, dc) -> float:
+        """The decrease −(g'ᵀΔ' + ½ ‖J'Δ'‖²) of the split model (Eq. 7, undamped, as Ceres's model cost
+        change) at its minimiser Δ' = (Δc, Δp'), which is ½ (−g'ᵀΔ' + Δ'ᵀ D'_λ Δ') since H'_λ Δ' = −g'."""
+        from sbax.kernels.cluster import split_model_terms
+
+        m, D = self.num_cameras, self.D
+        chunks = max(1, self.options.num_threads) * 4 if self.num_virtual > 1000 else 1
+        gdp, ddp = split_model_terms(x["W"], x["V"], x["r"], self.order, self.vptr, self.vpoint, self.cam, x["damp_p"],
+                                     x["cn_p"], x["g_p"], self.correct, dc.reshape(m, D), chunks)
+        gdc = float(x["g_c"].reshape(-1) @ dc)
+        ddc = float((x["damp_c"].reshape(-1) * dc * dc).sum())
+        return 0.5 * (-(gdc + gdp) + ddc + ddp)
 
     def _sparse_solve(self, A, b):
         sp_ = self._sparse

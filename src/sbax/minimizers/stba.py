@@ -11,13 +11,19 @@ cluster (Γ = ∞) STBA is LM exactly.
 from __future__ import annotations
 
 from dataclasses import dataclass
+from enum import StrEnum
 
 import numpy as np
 import torch
 
 from sbax.clustering import Clusterer, ClusteringOptions, camera_graph
-from sbax.linear_solvers.cluster_schur import ClusterSchurSolver, ClusterSolveType
+from sbax.linear_solvers.cluster_schur import ClusterSchurSolver, ClusterSolveType, StepModel
 from sbax.rotation import rotation_matrix
+
+
+class ReclusterRule(StrEnum):
+    EVERY_ITERATION = "every-iteration"  # Algorithm 1: a new clustering at the top of every iteration
+    AFTER_REJECTION = "after-rejection"  # public code: keep the clustering while steps succeed, redraw after a rejection
 
 
 @dataclass(frozen=True, kw_only=True)
@@ -28,11 +34,19 @@ class StbaOptions:
     seed: int = 0
     cluster_solve: ClusterSolveType = ClusterSolveType.DENSE  # dense Cholesky per cluster, or one CHOLMOD factorisation
     max_dense_cluster_size: int = 256  # larger clusters (e.g. Γ = ∞) are factored by CHOLMOD
+    model: StepModel = StepModel.FULL  # which quadratic model the step quality ρ is measured against
+    recluster: ReclusterRule = ReclusterRule.EVERY_ITERATION
 
     def __post_init__(self):
         if self.cluster_solve not in set(ClusterSolveType):
             raise ValueError(f"cluster_solve must be one of {[str(k) for k in ClusterSolveType]}, got {self.cluster_solve!r}")
         object.__setattr__(self, "cluster_solve", ClusterSolveType(self.cluster_solve))
+        if self.recluster not in set(ReclusterRule):
+            raise ValueError(f"recluster must be one of {[str(k) for k in ReclusterRule]}, got {self.recluster!r}")
+        object.__setattr__(self, "recluster", ReclusterRule(self.recluster))
+        if self.model not in set(StepModel):
+            raise ValueError(f"model must be one of {[str(k) for k in StepModel]}, got {self.model!r}")
+        object.__setattr__(self, "model", StepModel(self.model))
 
     def validate(self) -> None:
         if int(self.seed) != self.seed or self.seed < 0:
@@ -54,10 +68,10 @@ class StbaDriver:
     def __init__(self, problem, clustering: ClusteringOptions, stba: StbaOptions, linear_options, min_lambda_for_correction: float):
         stba.validate()
         self.solver = ClusterSchurSolver(problem, linear_options, cluster_solve=stba.cluster_solve,
-                                         max_dense_cluster_size=stba.max_dense_cluster_size)
+                                         max_dense_cluster_size=stba.max_dense_cluster_size, model=stba.model)
         cam_group = self.solver.c_name
         num = self.solver.num_cameras
-        graph = camera_graph(self.solver.cam, self.solver.pt, num)
+        graph = camera_graph(self.solver.cam, self.solver.pt, num, weighting=clustering.edge_weighting)
         centres = camera_centres(problem, cam_group) if problem.parameter_groups[cam_group].block_size >= 6 else None
         # Γ = ∞ is one cluster of all cameras (STBA Appendix B), where STBA is exactly LM.
         self.single = not clustering.max_cluster_size
@@ -80,6 +94,11 @@ class StbaDriver:
             if self.solver.num_clusters != 1:
                 self.solver.set_clustering(np.zeros(self.num_cameras, dtype=np.int64))
         else:
-            self.solver.set_clustering(self.clusterer.next(iteration))
+            state = self.minimizer.state if self.minimizer is not None else None
+            last = state.records[-1] if state is not None and len(state.records) > 1 else None
+            keep = (self.stba.recluster == ReclusterRule.AFTER_REJECTION and last is not None and last.step_is_successful
+                    and self.clusterer.labels is not None)
+            if not keep:
+                self.solver.set_clustering(self.clusterer.next(iteration))
         lam = 1.0 / self.minimizer.strategy.radius
         self.solver.correct = self.stba.correction and lam >= self.min_lambda

@@ -1,7 +1,9 @@
 """The trust-region loop, written once (Ceres ``trust_region_minimizer.cc`` semantics).
 
 At x with residuals r and Jacobian J the strategy proposes Δ; the model decrease is
-m = −(r + ½ JΔ)ᵀ(JΔ) and the step quality ρ = (F(x) − F(x ⊞ Δ)) / m. A step is invalid
+m = −(r + ½ JΔ)ᵀ(JΔ) (or the decrease of the model the linear solver says its step minimises,
+``LinearSolverSummary.model_cost_change``: STBA's split model) and the step quality
+ρ = (F(x) − F(x ⊞ Δ)) / m. A step is invalid
 when the linear solver fails, Δ is not finite or m ≤ 0 (the radius shrinks; more than
 ``max_num_consecutive_invalid_steps`` in a row ends the solve with FAILURE). Otherwise, in
 Ceres's order: the parameter tolerance ‖Δx‖ ≤ (‖x‖ + ε_p) ε_p and the function tolerance
@@ -211,9 +213,13 @@ class TrustRegionMinimizer:
                                           linear_solver_iterations=result.linear_summary.num_iterations if result.linear_summary else 0,
                                           num_clusters=getattr(self.linear_solver, "num_clusters", None))
                 model_change = float("nan")
+                own_model = result.linear_summary.model_cost_change if result.linear_summary else None
                 if step is not None and _all_finite(step):
-                    Js = lin.j(step)
-                    model_change = -float(sum(((gl.residuals + 0.5 * y) * y).sum() for gl, y in zip(lin.groups, Js)))
+                    if own_model is not None:  # the step minimises another model (STBA's split system)
+                        model_change = float(own_model)
+                    else:
+                        Js = lin.j(step)
+                        model_change = -float(sum(((gl.residuals + 0.5 * y) * y).sum() for gl, y in zip(lin.groups, Js)))
                 by_cost = StepAcceptance(o.step_acceptance) == StepAcceptance.COST_DECREASE
                 valid = step is not None and math.isfinite(model_change) and (model_change > 0.0 or by_cost)
                 if not valid:
