@@ -51,6 +51,7 @@ def test_singletons_and_correction_run(ladybug_subset):
 
 def test_cli_stba(ladybug_subset, tmp_path):
     out = subprocess.run([sys.executable, "-m", "sbax.cli", "solve", str(ladybug_subset), "--method", "stba", "--max-cluster-size", "10",
+                          "--cluster-solve", "cholmod", "--edge-weighting", "jaccard", "--complementary", "--min-lambda", "0.1",
                           "--max-iterations", "5", "--report-json", str(tmp_path / "r.json")], capture_output=True, text=True)
     assert out.returncode == 0, out.stderr
     report = json.loads((tmp_path / "r.json").read_text())
@@ -68,3 +69,41 @@ def test_stba_paper_rule_accepts_by_cost_decrease(ladybug_subset):
     assert all(b <= a for a, b in zip(costs, costs[1:]))
     assert all(it.step_is_valid for it in s.iterations[1:])  # nothing is discarded on the model alone
     assert s.final_cost < 0.05 * s.initial_cost
+
+
+def test_split_model_with_one_cluster_is_the_gauss_newton_model(ladybug_subset):
+    """With one cluster the split model is the full one: its decrease equals −(r + ½JΔ)ᵀJΔ at the step."""
+    import torch
+
+    from sbax.evaluator import Evaluator
+    from sbax.linear_solvers.cluster_schur import ClusterSchurSolver
+
+    problem = problem_from_scene(read_bal(ladybug_subset))
+    lin = Evaluator(problem).linearize(problem.values())
+    damping = {k: torch.clamp(v, 1e-6, 1e32) * 1e-2 for k, v in lin.jacobian_column_norms_squared().items()}
+    step, summary = ClusterSchurSolver(problem, model="split").solve(lin, damping)
+    Js = lin.j(step)
+    full = -float(sum(((gl.residuals + 0.5 * y) * y).sum() for gl, y in zip(lin.groups, Js)))
+    assert summary.model_cost_change == pytest.approx(full, rel=1e-8)
+
+
+def test_public_code_options_are_wired(ladybug_subset, monkeypatch):
+    from sbax.clustering import EdgeWeighting
+    from sbax.linear_solvers.cluster_schur import ClusterSchurSolver
+    from sbax.minimizers.stba import StbaDriver
+
+    calls = []
+    original = ClusterSchurSolver.set_clustering
+    monkeypatch.setattr(ClusterSchurSolver, "set_clustering", lambda self, labels: (calls.append(1), original(self, labels)))
+    opts = SolverOptions(
+        method="stba", trust_region=TrustRegionOptions(max_num_iterations=12),
+        clustering=ClusteringOptions(edge_weighting="jaccard", complementary=True,
+                                     stochastic=StochasticClusteringOptions(max_cluster_size=10, local_softmax=True)),
+        stba=StbaOptions(seed=2, recluster="after-rejection", cluster_solve="cholmod"),
+    )
+    _, s = solve(problem_from_scene(read_bal(ladybug_subset)), opts)
+    rejected = sum(1 for it in s.iterations[1:-1] if not it.step_is_successful)  # each followed by another iteration
+    assert len(calls) == 1 + rejected < len(s.iterations) - 1  # a new clustering only after a rejected step
+    assert s.final_cost < 0.1 * s.initial_cost
+    driver = StbaDriver(problem_from_scene(read_bal(ladybug_subset)), opts.clustering, opts.stba, opts.linear_solver, 0.1)
+    assert driver.clusterer.graph.weights.max() <= 1.0 and opts.clustering.edge_weighting == EdgeWeighting.JACCARD

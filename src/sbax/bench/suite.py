@@ -57,6 +57,8 @@ import time
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
 
+from sbax.bench import ablation as _ablation
+
 __all__ = [
     "ProblemSpec", "SolverSpec", "SuiteSpec", "PROBLEMS", "SOLVERS", "SUITES", "RATIO_PAIRS",
     "register_solver", "register_problem", "prepare_problem", "run_one", "run_suite",
@@ -160,6 +162,9 @@ for _p in (
                 synth_args=("--spec", "community-2000"), point_sigma=_SIGMA, camera_sigma=_SIGMA),
     ProblemSpec("community-5000", "synthetic community-5000 (named spec), perturbed",
                 synth_args=("--spec", "community-5000"), point_sigma=_SIGMA, camera_sigma=_SIGMA),
+    ProblemSpec("community-2000-s1", "synthetic community-2000 (named spec) drawn with seed 1, perturbed",
+                synth_args=("--spec", "community-2000", "--seed", "1"), point_sigma=_SIGMA, camera_sigma=_SIGMA,
+                perturb_seed=2),
 ):  # fmt: skip
     register_problem(_p)
 
@@ -195,6 +200,8 @@ for _s in (
     SolverSpec("sbax-stba", "sbax", "sbax STBA (stochastic graph clustering, Γ = 100, correction)", ("--method", "stba")),
     SolverSpec("sbax-stba-fixed", "sbax", "sbax STBA, one clustering drawn once (STBA-fixed)",
                ("--method", "stba", "--clustering", "fixed")),
+    # The STBA ablations (sbax.bench.ablation): Γ sweep per clustering, λ ≥ 0.1, STBA-fixed.
+    *(SolverSpec(name, "sbax", desc, args) for name, desc, args in _ablation.solver_specs()),
     # Methods still to come: ``sbax solve --method`` does not accept them yet, so they are
     # reported "unavailable" until it does. Adjust the arguments when they land.
     SolverSpec("sbax-ddlm", "sbax", "sbax DeepLM-style domain decomposition LM", ("--method", "ddlm")),
@@ -231,8 +238,15 @@ SUITES: dict[str, SuiteSpec] = {
         max_iterations=10, max_solver_time_s=600.0, timeout_s=900.0,
     ),
     "stba": SuiteSpec(
-        "stba", "STBA against LM and Ceres on a community-photo scene of 2000+ cameras (the STBA paper's setting)",
-        problems=("community-2000",), solvers=_STBA_SOLVERS, max_iterations=60, max_solver_time_s=300.0, timeout_s=600.0,
+        "stba", "STBA against LM and Ceres on two community-photo scenes of 2000+ cameras (the STBA paper's setting)",
+        problems=("community-2000", "community-2000-s1"), solvers=_STBA_SOLVERS, max_iterations=100,
+        max_solver_time_s=400.0, timeout_s=700.0,
+    ),
+    "stba-ablation": SuiteSpec(
+        "stba-ablation", "the STBA paper's ablations on a 158-camera community scene: final loss vs Γ per clustering "
+        "(Fig. 9a), correction on/off with λ ≥ 0.1 (Fig. 8), STBA vs STBA-fixed",
+        problems=("community-160",), solvers=_ablation.solver_names(), max_iterations=50,
+        max_solver_time_s=60.0, timeout_s=180.0,
     ),
     "full": SuiteSpec(
         "full", "the quick problems plus sequential-1000 (~1M observations), community-2000 and community-5000",
@@ -918,6 +932,13 @@ def _write_reports(spec: SuiteSpec, out: Path, meta: dict, benchmarks_md: bool, 
             linked.append(dest)
         section = report.render_report(records, meta, [str(p.relative_to(REPO_ROOT)) for p in linked], RATIO_PAIRS,
                                        heading_level=2, for_benchmarks_md=True)  # fmt: skip
+        if spec.name == "stba-ablation":
+            figs = []
+            for p in _ablation.plot(records, out):
+                dest = docs / f"{spec.name}-{Path(p).name}"
+                shutil.copyfile(p, dest)
+                figs.append(str(dest.relative_to(REPO_ROOT)))
+            section += "\n" + _ablation.render(records, figs)
         report.update_benchmarks_md(REPO_ROOT / "BENCHMARKS.md", spec.name, section)
         log(f"updated {REPO_ROOT / 'BENCHMARKS.md'} (section {spec.name}) and {docs}")
     return 0
