@@ -100,10 +100,11 @@ def read_checkpoint(directory: str | os.PathLike, fingerprint: dict[str, str] | 
     except Exception as exc:  # a foreign or damaged file: torch, pickle and zip errors vary
         raise SbaxInputError(str(path), f"not a readable sbax checkpoint ({type(exc).__name__}: {str(exc).splitlines()[0] if str(exc) else ''})") from None
     if fingerprint is not None:
-        for key in sorted(set(saved) | set(fingerprint)):
-            if saved.get(key) != fingerprint.get(key):
-                raise SbaxInputError(str(path), f"the checkpoint belongs to another solve: {key} was "
-                                                f"{_short(saved.get(key))}, now {_short(fingerprint.get(key))}")
+        differ = [key for key in sorted(set(saved) | set(fingerprint)) if saved.get(key) != fingerprint.get(key)]
+        if differ:
+            what = "; ".join(f"{key} was {_short(saved.get(key))}, now {_short(fingerprint.get(key))}" for key in differ[:4])
+            more = f" (and {len(differ) - 4} more)" if len(differ) > 4 else ""
+            raise SbaxInputError(str(path), f"the checkpoint belongs to another solve: {what}{more}")
     return state
 
 
