@@ -195,6 +195,8 @@ def run_solve(scene, args, *, input_path: str | None, progress=None):
         callbacks.append(progress.iteration_callback())
     checkpoint_dir = getattr(args, "checkpoint", None) or getattr(args, "resume", None)
     checkpointer, resume = None, None
+    if checkpoint_dir and str(args.method) not in ("lm", "dogleg", "stba"):
+        raise ValueError(f"--checkpoint/--resume: the trust-region methods (lm, dogleg, stba) checkpoint, --method {args.method} does not")
     if checkpoint_dir:
         from sbax.checkpoint import Checkpointer, read_checkpoint
 

@@ -254,7 +254,7 @@ def mutated_files(seed_name: str, ops: list[tuple[int, tuple]]) -> list[tuple[st
         if op[0] == "count":
             try:
                 fields = count_fields(seed_name, entry[0], entry[1])
-            except (struct.error, ValueError):  # an earlier op broke the layout
+            except (struct.error, ValueError, OverflowError):  # an earlier op broke the layout
                 fields = [0]
         entry[1] = mutate(entry[1], op, fields)
     return [(name, data) for name, data in files]

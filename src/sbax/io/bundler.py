@@ -149,12 +149,13 @@ def _points_by_walk(path, body, starts, values, m: int, n: int, fail) -> tuple[n
         count = values[off + 6]
         if not (np.isfinite(count) and count >= 0 and count == int(count)):
             fail(off + 6, f"the number of observations of point {i} must be a non-negative integer")
-        offs[i] = off
-        lens[i] = int(count)
-        off += 7 + 4 * int(count)
-        if off > size:
-            raise SbaxInputError(path, f"truncated: point {i} says {int(count)} observations, the file ends inside them",
+        count = int(count)
+        if off + 7 + 4 * count > size:  # before the count is stored: it may not even fit in int64
+            raise SbaxInputError(path, f"truncated: point {i} says {count} observations, the file ends inside them",
                                  line=locate_token(body, starts, size - 1)[0])
+        offs[i] = off
+        lens[i] = count
+        off += 7 + 4 * count
     if off < size:
         fail(off, f"unexpected data after the last point: the header says {m} cameras and {n} points")
     return offs, lens
