@@ -9,7 +9,8 @@ short list of edits: bit flips, byte inserts and deletes, truncation, line dupli
 and swaps, token replacement (NaN, Inf, 1e999, huge and negative integers, garbage), header
 inflation (a count such as 10¹² in the header or in a binary count field), and binary words
 (u32/u64/f64 values written over a field). Each input is loaded with a 10 s alarm against hangs
-and ``tracemalloc`` against memory blow-up (NumPy reports its buffers to it). A scene that loads
+and ``tracemalloc`` against memory blow-up (NumPy reports its buffers to it); a warning (NumPy's overflow and invalid-cast ones, printed
+before the one-line error) counts as a failure too. A scene that loads
 must be consistent (indices in range, finite numbers) and must write back and read again to
 the same arrays.
 
@@ -26,6 +27,7 @@ import signal
 import struct
 import tempfile
 import tracemalloc
+import warnings
 from functools import lru_cache
 from pathlib import Path
 
@@ -301,10 +303,11 @@ def check_scene(scene: Scene) -> None:
 
 def load_checked(path: Path) -> Scene | None:
     """Loads ``path``; returns the scene, or None when it was rejected with SbaxInputError.
-    Any other exception, a hang or a large allocation fails the test."""
+    Any other exception, a warning, a hang or a large allocation fails the test."""
     tracemalloc.reset_peak()
     try:
-        with alarm(TIME_LIMIT_S):
+        with alarm(TIME_LIMIT_S), warnings.catch_warnings():
+            warnings.simplefilter("error")  # a warning printed before the one-line error is a bug too
             scene = load_scene(path)
     except SbaxInputError as exc:
         message = str(exc)

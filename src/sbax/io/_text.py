@@ -4,6 +4,7 @@ mapping a token back to its line when something is wrong."""
 from __future__ import annotations
 
 import bz2
+import functools
 import gzip
 import io
 import os
@@ -94,6 +95,19 @@ def line_of_token(data: bytes, token: int) -> tuple[int, str]:
             line = data.count(b"\n", 0, match.start()) + 1
             return line, match.group().decode("latin-1")
     return data.count(b"\n") + (0 if data.endswith(b"\n") else 1), ""
+
+
+def quiet_floating(reader):
+    """Runs a reader with NumPy's floating-point warnings off: a corrupt file makes casts and
+    products overflow or go invalid, and the reader reports what is wrong itself (one line,
+    SbaxInputError) after checking the values, so the warnings would only be noise before it."""
+
+    @functools.wraps(reader)
+    def wrapper(*args, **kwargs):
+        with np.errstate(all="ignore"):
+            return reader(*args, **kwargs)
+
+    return wrapper
 
 
 def atomic_write_bytes(path: str | os.PathLike, payload_writer) -> None:

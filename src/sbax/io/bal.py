@@ -15,10 +15,11 @@ import os
 import numpy as np
 
 from sbax.errors import SbaxInputError
-from sbax.io._text import atomic_write_bytes, format_rows, line_of_token, parse_numbers, read_bytes
+from sbax.io._text import atomic_write_bytes, format_rows, line_of_token, parse_numbers, quiet_floating, read_bytes
 from sbax.io.scene import CameraModel, Scene
 
 
+@quiet_floating
 def read_bal(path: str | os.PathLike) -> Scene:
     """Reads a BAL problem. Raises :class:`SbaxInputError` naming the line on bad input."""
     path = str(path)
@@ -68,13 +69,13 @@ def read_bal(path: str | os.PathLike) -> Scene:
     if bad_int.any():
         row, col = np.argwhere(bad_int)[0]
         fail(3 + 4 * int(row) + int(col), "camera and point indices must be integers")
-    cam_idx = idx[:, 0].astype(np.int64)
-    pt_idx = idx[:, 1].astype(np.int64)
-    for k, (arr, limit, what) in enumerate(((cam_idx, m, "camera"), (pt_idx, n, "point"))):
-        out = (arr < 0) | (arr >= limit)
+    for k, (limit, what) in enumerate(((m, "camera"), (n, "point"))):
+        out = (idx[:, k] < 0) | (idx[:, k] >= limit)  # in float64, before any cast
         if out.any():
             row = int(np.argmax(out))
-            fail(3 + 4 * row + k, f"{what} index {arr[row]} out of range [0, {limit})")
+            fail(3 + 4 * row + k, f"{what} index {idx[row, k]:.17g} out of range [0, {limit})")
+    cam_idx = idx[:, 0].astype(np.int64)
+    pt_idx = idx[:, 1].astype(np.int64)
 
     return Scene(
         camera_model=CameraModel.SNAVELY,

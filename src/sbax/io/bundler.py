@@ -27,7 +27,7 @@ import os
 import numpy as np
 
 from sbax.errors import SbaxInputError
-from sbax.io._text import atomic_write_bytes, format_rows, read_bytes
+from sbax.io._text import atomic_write_bytes, format_rows, quiet_floating, read_bytes
 from sbax.io.colmap import (
     _ragged_index,
     angle_axis_to_rotation_matrix,
@@ -45,6 +45,7 @@ _CAMERA = 15  # f k1 k2, R[9], t[3]
 _ROTATION_TOLERANCE = 1e-3  # |R Rᵀ − I|; the files print about 10 significant digits
 
 
+@quiet_floating
 def read_bundler(path: str | os.PathLike) -> Scene:
     """Reads a Bundler ``.out`` file (plain, ``.gz`` or ``.bz2``). Raises
     :class:`SbaxInputError` naming the line on bad input."""

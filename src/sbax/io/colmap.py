@@ -35,7 +35,7 @@ from pathlib import Path
 import numpy as np
 
 from sbax.errors import SbaxInputError
-from sbax.io._text import atomic_write_bytes, parse_numbers, read_bytes
+from sbax.io._text import atomic_write_bytes, parse_numbers, quiet_floating, read_bytes
 from sbax.io.scene import NUM_INTRINSICS, CameraModel, Scene
 
 # --------------------------------------------------------------------------------------------
@@ -115,10 +115,13 @@ def angle_axis_to_rotation_matrix(aa: np.ndarray) -> np.ndarray:
 
 
 def rotation_matrix_error(R: np.ndarray) -> np.ndarray:
-    """``max |R Rᵀ − I|`` per matrix, and ``inf`` where ``det R < 0``: a cheap layout check."""
+    """``max |R Rᵀ − I|`` per matrix, and ``inf`` where ``det R < 0`` or the products overflow
+    (huge entries give inf − inf = NaN, which must not pass a ``<= tolerance`` test): a cheap layout check."""
     R = np.asarray(R, dtype=np.float64)
-    err = np.abs(R @ np.swapaxes(R, -1, -2) - np.eye(3)).max(axis=(-1, -2))
-    return np.where(np.linalg.det(R) > 0, err, np.inf)
+    with np.errstate(over="ignore", invalid="ignore"):
+        err = np.abs(R @ np.swapaxes(R, -1, -2) - np.eye(3)).max(axis=(-1, -2))
+        det = np.linalg.det(R) if R.size else np.ones(R.shape[:-2])
+    return np.where(np.isfinite(err) & (det > 0), err, np.inf)
 
 
 # --------------------------------------------------------------------------------------------
@@ -753,6 +756,7 @@ def _assemble(cams: _Cameras, imgs: _Images, pts: _Points, source: str) -> Scene
     )
 
 
+@quiet_floating
 def read_colmap(folder: str | os.PathLike) -> Scene:
     """Reads a COLMAP sparse model folder: text if ``cameras.txt`` exists, else binary.
     Raises :class:`SbaxInputError` naming the file and line (text) or byte offset (binary)."""

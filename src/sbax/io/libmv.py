@@ -26,7 +26,7 @@ import os
 import numpy as np
 
 from sbax.errors import SbaxInputError
-from sbax.io._text import read_bytes
+from sbax.io._text import quiet_floating, read_bytes
 from sbax.io.colmap import rotation_matrix_error, rotation_matrix_to_angle_axis
 from sbax.io.scene import CameraModel, Scene
 
@@ -40,6 +40,7 @@ def _dtypes(e: str) -> tuple[np.dtype, np.dtype, np.dtype]:
     return camera, point, marker
 
 
+@quiet_floating
 def read_libmv(path: str | os.PathLike) -> Scene:
     """Reads a libmv BA problem. Raises :class:`SbaxInputError` naming the byte offset."""
     path = str(path)
