@@ -190,9 +190,21 @@ def test_ray_executor_needs_ray_or_says_so():
 
 # -- ddlm on real data against LM --------------------------------------------------------
 @pytest.mark.slow
-@pytest.mark.parametrize("global_reinit, within", [(False, 0.03), (True, 0.01)])
-def test_ddlm_close_to_lm_on_ladybug(ladybug_problem, global_reinit, within):
+@pytest.mark.parametrize("global_reinit, epochs, within", [(False, 20, 0.03), (True, 60, 0.01)])
+def test_ddlm_close_to_lm_on_ladybug(ladybug_problem, global_reinit, epochs, within):
+    """Two blocks + separators (49 cameras: DeepLM's 16 blocks would leave 3 cameras a block, the
+    regime where the paper's Fig. 10b shows the loss rising). Measured: 1.7 % above LM after the
+    paper's 20 epochs without reinitialisation; with it 1.4 % after 20 and 0.94 % after 53 epochs."""
     _, lm = solve(ladybug_problem)
-    o = SolverOptions(method="ddlm", decomposition=DecompositionOptions(num_clusters=3, global_reinit=global_reinit))
+    o = SolverOptions(method="ddlm", decomposition=DecompositionOptions(
+        num_clusters=3, global_reinit=global_reinit, max_num_epochs=epochs))
     _, dd = solve(ladybug_problem, o)
     assert dd.final_cost <= (1 + within) * lm.final_cost, (dd.final_cost, lm.final_cost)
+
+
+@pytest.mark.slow
+def test_ddlm_close_to_lm_on_the_ladybug_subset(ladybug_subset):
+    problem = problem_from_scene(load_scene(ladybug_subset))
+    _, lm = solve(problem)
+    _, dd = solve(problem, SolverOptions(method="ddlm", decomposition=DecompositionOptions(num_clusters=3)))
+    assert dd.final_cost <= 1.03 * lm.final_cost, (dd.final_cost, lm.final_cost)

@@ -20,8 +20,19 @@ log = logging.getLogger("sbax")
 
 
 def _add_solve_options(p: argparse.ArgumentParser) -> None:
-    p.add_argument("--method", default="lm", choices=["lm", "dogleg", "stba"])
-    p.add_argument("--max-cluster-size", type=int, default=100, help="STBA: Γ, the largest camera cluster (0: one cluster)")
+    p.add_argument("--method", default="lm", choices=["lm", "dogleg", "stba", "ddlm", "sgd", "rmsprop", "adam"],
+                   help="ddlm: DeepLM's stochastic domain decomposition; sgd/rmsprop/adam: torch.optim baselines")
+    p.add_argument("--max-cluster-size", type=int, default=None,
+                   help="STBA: Γ, the largest camera cluster (default 100; 0: one cluster); ddlm: the largest block")
+    p.add_argument("--num-clusters", type=int, default=None,
+                   help="ddlm: clusters including the separators (default 17 = 16 blocks + separators, as DeepLM)")
+    p.add_argument("--global-reinit", action="store_true", help="ddlm: rigid block descriptors with the separators (Eq. 5)")
+    p.add_argument("--descriptor", default="rigid", choices=["rigid", "similarity"], help="ddlm: the block descriptor")
+    p.add_argument("--max-epochs", type=int, default=20, help="ddlm: epochs at most")
+    p.add_argument("--executor", default="local", choices=["local", "ray"], help="ddlm: where sub-problems run")
+    p.add_argument("--address", default=None, help="--executor ray: HOST:PORT of a running Ray cluster")
+    p.add_argument("--workers", type=int, default=1, help="ddlm: sub-problems solved at once")
+    p.add_argument("--learning-rate", type=float, default=1e-3, help="sgd/rmsprop/adam")
     p.add_argument("--clustering", default="stochastic", choices=["stochastic", "fixed", "louvain", "kmeans", "ncut"], help="STBA")
     p.add_argument("--no-correction", action="store_true", help="STBA: no steepest-descent correction (STBA*)")
     p.add_argument("--cluster-solve", default="dense", choices=["dense", "cholmod"], help="STBA: dense batched Cholesky per cluster, or CHOLMOD")
@@ -86,14 +97,27 @@ def _solver_options(args):
 
     clustering = ClusteringOptions(
         clustering_type=args.clustering, complementary=args.complementary, edge_weighting=args.edge_weighting,
-        stochastic=StochasticClusteringOptions(max_cluster_size=args.max_cluster_size or None, local_softmax=args.local_softmax,
+        stochastic=StochasticClusteringOptions(max_cluster_size=(100 if args.max_cluster_size is None else args.max_cluster_size) or None, local_softmax=args.local_softmax,
                                                positive_gain_only=args.positive_gain_only))
     stba = StbaOptions(correction=not args.no_correction, seed=args.seed, cluster_solve=args.cluster_solve,
                        recluster=args.recluster, model=args.stba_model)
     if args.min_lambda > 0:
         tr = replace(tr, max_trust_region_radius=1.0 / args.min_lambda, initial_trust_region_radius=min(tr.initial_trust_region_radius, 1.0 / args.min_lambda))
-    return SolverOptions(method=args.method, trust_region=tr, linear_solver=ls, execution=ExecutionOptions(num_threads=args.threads),
-                         clustering=clustering, stba=stba)
+    from sbax.decomposition import DecompositionOptions
+    from sbax.minimizers.first_order import FirstOrderOptions
+
+    clustering_dd = "fixed" if args.clustering == "fixed" else "stochastic"
+    if args.method == "ddlm" and args.clustering not in ("stochastic", "fixed"):
+        raise ValueError(f"--method ddlm: --clustering must be stochastic or fixed, got {args.clustering}")
+    num_clusters = args.num_clusters if args.num_clusters is not None else (None if args.max_cluster_size else 17)
+    decomposition = DecompositionOptions(
+        num_clusters=num_clusters, max_cluster_size=args.max_cluster_size or None, clustering=clustering_dd,
+        global_reinit=args.global_reinit, descriptor=args.descriptor, max_num_epochs=args.max_epochs,
+        function_tolerance=args.function_tolerance, seed=args.seed)
+    execution = ExecutionOptions(num_threads=args.threads, executor=args.executor, num_workers=args.workers, address=args.address)
+    return SolverOptions(method=args.method, trust_region=tr, linear_solver=ls, execution=execution,
+                         clustering=clustering, stba=stba, decomposition=decomposition,
+                         first_order=FirstOrderOptions(learning_rate=args.learning_rate))
 
 
 def _ba_options(args):

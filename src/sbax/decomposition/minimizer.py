@@ -71,7 +71,7 @@ class DecompositionOptions:
     inner_iterations: int = 1  # LM iterations per sub-problem and epoch (paper: one step)
     function_tolerance: float = 1e-6  # stop when |Δcost| / cost of an epoch is below this
     cluster_group: str | None = None  # default: the cameras in BA
-    max_separator_residuals: int = 1 << 18
+    max_separator_residuals: int = 1 << 16  # a chunk costs about what LM costs per residual (~1 KB)
     seed: int = 0
 
     def __post_init__(self):
@@ -131,7 +131,10 @@ class DomainDecompositionMinimizer:
         self.graph = VariableGraph(problem, self.dd.cluster_group)
         self.cluster_options = self.dd.clustering_options(self.graph.graph.num_nodes)
         self.evaluator = Evaluator(problem, options.evaluator)
-        self.inner = replace(options, trust_region=replace(options.trust_region, max_num_iterations=self.dd.inner_iterations))
+        # Inner steps are judged by the epochs: a sub-problem's own function and parameter
+        # tolerances would discard a small but real step (Ceres checks them before accepting).
+        self.inner = replace(options, trust_region=replace(options.trust_region, max_num_iterations=self.dd.inner_iterations,
+                                                           function_tolerance=0.0, parameter_tolerance=0.0))
         self.descriptor = None
         if self.dd.global_reinit:
             if not RigidBlockTransform.supports(problem):
@@ -298,8 +301,9 @@ class DomainDecompositionMinimizer:
             keep_going = all(cb(record) is not False for cb in self.callbacks)
             if not keep_going:
                 return finish(TerminationType.USER_SUCCESS, "Stopped by a callback.")
-            # Only an epoch that moved says anything about convergence: one whose inner steps were all
-            # rejected has shrunk their radii and tries again (as a rejected LM step does).
-            if change > 0 and change <= dd.function_tolerance * cost:
+            # Only an epoch whose inner steps were all accepted says anything about convergence: a
+            # rejected step has shrunk its radius and tries again next epoch (as a rejected LM step does).
+            all_accepted = all(r.successful for r in sep_results + block_results)
+            if all_accepted and change <= dd.function_tolerance * cost:
                 return finish(TerminationType.CONVERGENCE, f"Function tolerance reached. |cost_change|/cost: {abs(change) / max(cost, 1e-300):.6e} <= {dd.function_tolerance:.6e}")
         return finish(TerminationType.NO_CONVERGENCE, f"Maximum number of epochs reached. Number of epochs: {dd.max_num_epochs}.")
