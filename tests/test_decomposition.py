@@ -11,7 +11,6 @@ import numpy as np
 import pytest
 import torch
 
-import sbax
 from sbax.ba import problem_from_scene
 from sbax.decomposition import (
     DecompositionOptions,
@@ -32,7 +31,6 @@ from tests.conftest import LADYBUG, require
 EXAMPLES = Path(__file__).resolve().parents[1] / "examples"
 sys.path.insert(0, str(EXAMPLES))
 import ball_chain  # noqa: E402
-import pose_graph  # noqa: E402
 
 
 @pytest.fixture(scope="module")
@@ -180,7 +178,9 @@ def test_epochs_are_monotone_and_executor_threads_do_not_change_the_result(ladyb
 
 def test_ray_executor_needs_ray_or_says_so():
     try:
-        import ray  # noqa: F401
+        import ray
+
+        del ray
     except ImportError:
         with pytest.raises(RuntimeError, match="ray"):
             make_executor("ray")
