@@ -194,6 +194,8 @@ NAMED_SPECS: dict[str, SynthSpec] = {
     "sequential-50": SynthSpec(kind=SceneKind.SEQUENTIAL, num_cameras=50, num_points=10_000),
     # ~1000 cameras, ~1M observations.
     "sequential-1000": SynthSpec(kind=SceneKind.SEQUENTIAL, num_cameras=1000, num_points=225_000),
+    # ~3000 cameras, ~3M observations: where memory, not time, is the question (ddlm vs LM).
+    "sequential-3000": SynthSpec(kind=SceneKind.SEQUENTIAL, num_cameras=3000, num_points=675_000),
     # >=2000 cameras, ~300k observations: solves on 2 cores.
     "community-2000": SynthSpec(kind=SceneKind.COMMUNITY, num_cameras=2100, num_points=80_000,
                                 num_landmarks=16, mean_track_length=3.5),

@@ -158,6 +158,8 @@ for _p in (
                 point_sigma=_SIGMA, camera_sigma=_SIGMA),
     ProblemSpec("sequential-1000", "synthetic sequential-1000 (named spec, ~1M observations), perturbed",
                 synth_args=("--spec", "sequential-1000"), point_sigma=_SIGMA, camera_sigma=_SIGMA),
+    ProblemSpec("sequential-3000", "synthetic sequential-3000 (named spec, ~3M observations), perturbed",
+                synth_args=("--spec", "sequential-3000"), point_sigma=_SIGMA, camera_sigma=_SIGMA),
     ProblemSpec("community-2000", "synthetic community-2000 (named spec), perturbed",
                 synth_args=("--spec", "community-2000"), point_sigma=_SIGMA, camera_sigma=_SIGMA),
     ProblemSpec("community-5000", "synthetic community-5000 (named spec), perturbed",
@@ -202,10 +204,16 @@ for _s in (
                ("--method", "stba", "--clustering", "fixed")),
     # The STBA ablations (sbax.bench.ablation): Γ sweep per clustering, λ ≥ 0.1, STBA-fixed.
     *(SolverSpec(name, "sbax", desc, args) for name, desc, args in _ablation.solver_specs()),
-    # Methods still to come: ``sbax solve --method`` does not accept them yet, so they are
-    # reported "unavailable" until it does. Adjust the arguments when they land.
-    SolverSpec("sbax-ddlm", "sbax", "sbax DeepLM-style domain decomposition LM", ("--method", "ddlm")),
-    SolverSpec("sbax-ddlm-global", "sbax", "sbax domain decomposition LM with a global step", ("--method", "ddlm-global")),
+    # DeepLM's stochastic domain decomposition (17 clusters = 16 blocks + separators, 20 epochs).
+    SolverSpec("sbax-ddlm", "sbax", "sbax ddlm: stochastic domain decomposition, 16 blocks (Ours-B)", ("--method", "ddlm")),
+    SolverSpec("sbax-ddlm-global", "sbax", "sbax ddlm with global reinitialisation, 16 blocks (Ours-BG)",
+               ("--method", "ddlm", "--global-reinit")),
+    SolverSpec("sbax-ddlm-fixed", "sbax", "sbax ddlm, one decomposition for all epochs (Ours-B-Fixed)",
+               ("--method", "ddlm", "--clustering", "fixed")),
+    SolverSpec("sbax-ddlm-b2", "sbax", "sbax ddlm, 2 blocks + separators (small scenes)", ("--method", "ddlm", "--num-clusters", "3")),
+    SolverSpec("sbax-ddlm-global-b2", "sbax", "sbax ddlm with global reinitialisation, 2 blocks + separators",
+               ("--method", "ddlm", "--num-clusters", "3", "--global-reinit")),
+    SolverSpec("sbax-adam", "sbax", "torch.optim Adam on the same objective (lr 1e-3)", ("--method", "adam", "--learning-rate", "1e-3")),
 ):  # fmt: skip
     register_solver(_s)
 
@@ -216,7 +224,7 @@ RATIO_PAIRS: tuple[tuple[str, str], ...] = (
 )
 
 _BASE_SOLVERS = ("sbax-lm-sparse-schur", "sbax-lm-iterative-schur", "sbax-dogleg", "ceres-sparse-schur", "ceres-iterative-schur")
-_FUTURE_SOLVERS = ("sbax-stba", "sbax-stba-fixed", "sbax-ddlm", "sbax-ddlm-global")
+_FUTURE_SOLVERS = ("sbax-stba", "sbax-stba-fixed", "sbax-ddlm", "sbax-ddlm-global")  # the methods of the two papers
 _STBA_SOLVERS = ("sbax-lm-sparse-schur", "sbax-stba", "sbax-stba-fixed", "ceres-sparse-schur", "ceres-iterative-schur")
 
 SUITES: dict[str, SuiteSpec] = {
@@ -247,6 +255,14 @@ SUITES: dict[str, SuiteSpec] = {
         "(Fig. 9a), correction on/off with λ ≥ 0.1 (Fig. 8), STBA vs STBA-fixed",
         problems=("community-160",), solvers=_ablation.solver_names(), max_iterations=50,
         max_solver_time_s=60.0, timeout_s=180.0,
+    ),
+    "ddlm": SuiteSpec(
+        "ddlm", "DeepLM's domain decomposition against LM, STBA and Ceres: quality on Ladybug-49 and its subset, "
+        "time and peak memory on a 3000-camera / 3M-observation sequential scene",
+        problems=("ladybug-49", "ladybug-subset-1800", "sequential-3000"),
+        solvers=("sbax-lm-sparse-schur", "sbax-stba", "sbax-ddlm", "sbax-ddlm-global", "sbax-ddlm-fixed", "sbax-ddlm-b2",
+                 "sbax-ddlm-global-b2", "ceres-sparse-schur", "ceres-iterative-schur"),
+        max_iterations=100, max_solver_time_s=900.0, timeout_s=1200.0,
     ),
     "full": SuiteSpec(
         "full", "the quick problems plus sequential-1000 (~1M observations), community-2000 and community-5000",
