@@ -27,6 +27,6 @@ fi
 stamp=.venv/.sbax-installed
 if [ ! -f "$stamp" ] || [ pyproject.toml -nt "$stamp" ]; then
   .venv/bin/pip install -q --upgrade pip
-  .venv/bin/pip install -q -e ".[test,cholmod]"
+  .venv/bin/pip install -q -e ".[test,cholmod,ray]"
   touch "$stamp"
 fi
