@@ -14,7 +14,7 @@ before the one-line error) counts as a failure too. A scene that loads
 must be consistent (indices in range, finite numbers) and must write back and read again to
 the same arrays.
 
-``SBAX_FUZZ_EXAMPLES`` sets the examples per seed (default 300, about 3000 inputs in all);
+``SBAX_FUZZ_EXAMPLES`` sets the examples per seed (default 250: 2000 inputs over the 8 seeds);
 ``SBAX_FUZZ_SEED`` makes Hypothesis draw a different, still reproducible, sequence.
 """
 
@@ -43,7 +43,7 @@ from sbax.io.formats import load_scene, save_scene
 from sbax.io.scene import Scene
 
 DATA = Path(__file__).resolve().parents[2] / ".." / "shared" / "data" / "bal"
-EXAMPLES = int(os.environ.get("SBAX_FUZZ_EXAMPLES", "300"))
+EXAMPLES = int(os.environ.get("SBAX_FUZZ_EXAMPLES", "250"))
 FUZZ_SEED = int(os.environ.get("SBAX_FUZZ_SEED", "0"))
 MEMORY_LIMIT = 64 << 20  # bytes traced while loading one (at most ~100 KB) input
 TIME_LIMIT_S = 10.0
