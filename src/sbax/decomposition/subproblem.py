@@ -78,7 +78,7 @@ def extract(problem: Problem, values: dict[str, torch.Tensor], free: dict[str, n
     for name, g in groups.items():
         if not used[name] or sum(int(x.numel()) for x in used[name]) == 0:
             continue
-        ids, inverse = torch.unique(torch.cat(used[name]), return_inverse=True)
+        ids, inverse = _relabel(torch.cat(used[name]), g.num_blocks)
         inverse_of[name] = inverse
         is_free = free_t[name][ids] if name in free_t else torch.zeros(ids.numel(), dtype=torch.bool)
         dev = g.values.device
@@ -103,9 +103,23 @@ def extract(problem: Problem, values: dict[str, torch.Tensor], free: dict[str, n
         dev = rg.indices[0].device
         sub.add_residual_group(rg.name, rg.function, rg.arguments, [i.to(dev) for i in local],
                                data=None if rg.data is None else rg.data[r.to(rg.data.device)], loss=rg.loss)
-    if problem.eliminate in sub.parameter_groups:
+    # Eliminate as the whole problem does, unless only the eliminated group moves: then the
+    # normal equations are block-diagonal and PCG with its block-Jacobi preconditioner solves
+    # them in one iteration, without forming a reduced system of constant variables.
+    if problem.eliminate in sub.parameter_groups and any(n != problem.eliminate for n in free_local):
         sub.set_eliminated_group(problem.eliminate)
     return sub, free_local, free_global
+
+
+def _relabel(idx: torch.Tensor, num_blocks: int) -> tuple[torch.Tensor, torch.Tensor]:
+    """``(ids, inverse)`` with ``ids`` the sorted distinct values of ``idx`` and ``ids[inverse] = idx``
+    (``torch.unique``'s answer, by a mark array: O(k + q) instead of a sort)."""
+    idx_np = idx.numpy()
+    mark = np.zeros(num_blocks, dtype=bool)
+    mark[idx_np] = True
+    ids = np.flatnonzero(mark)
+    local = np.cumsum(mark, dtype=np.int64) - 1
+    return torch.from_numpy(ids), torch.from_numpy(local[idx_np])
 
 
 def solve_subproblem(task: SubproblemTask) -> SubproblemResult:
@@ -116,9 +130,14 @@ def solve_subproblem(task: SubproblemTask) -> SubproblemResult:
     from sbax.linear_solvers import make_linear_solver
     from sbax.minimizers import TrustRegionMinimizer
 
+    from sbax.linear_solvers import LinearSolverType
+
     o = task.options
     tr = replace(o.trust_region, initial_trust_region_radius=task.initial_radius)
-    solver = make_linear_solver(task.problem, o.linear_solver)
+    ls = o.linear_solver
+    if task.problem.eliminate is None and ls.type in (LinearSolverType.SPARSE_SCHUR, LinearSolverType.ITERATIVE_SCHUR):
+        ls = replace(ls, type=LinearSolverType.CG)
+    solver = make_linear_solver(task.problem, ls)
     minimizer = TrustRegionMinimizer(task.problem, Evaluator(task.problem, o.evaluator), solver, tr)
     values, summary = minimizer.minimize(task.problem.values())
     out = {name: values[name][torch.as_tensor(ids, device=values[name].device)] for name, ids in task.free_ids.items()}
