@@ -235,7 +235,7 @@ SUITES: dict[str, SuiteSpec] = {
     ),
     "quick": SuiteSpec(
         "quick", "Ladybug-49 and two small synthetic scenes; under 10 minutes on 2 cores",
-        problems=("ladybug-49", "sequential-50", "community-160"), solvers=_BASE_SOLVERS + _FUTURE_SOLVERS,
+        problems=("ladybug-49", "sequential-50", "community-160"), solvers=_BASE_SOLVERS + ("sbax-stba", "sbax-ddlm"),
         max_iterations=100, max_solver_time_s=60.0, timeout_s=180.0,
     ),
     "iteration-time": SuiteSpec(
