@@ -400,14 +400,13 @@ class ClusterSchurSolver(LinearSolver):
         np.add.at(h_sum, self.vpoint, h_v)
         return h_v * (g_sum[self.vpoint] / h_sum[self.vpoint])
 
-    def solve(self, lin, damping, eta: float = 0.1):
-        from sbax.kernels.cluster import point_back_substitute
-
-        fail = lambda why: (None, LinearSolverSummary(LinearSolverTermination.FAILURE, 1, why))  # noqa: E731
-        x = self._inputs(lin, damping)
+    def camera_step(self, x, device: str | torch.device = "cpu") -> tuple[np.ndarray | None, str]:
+        """The camera step Δc [m·D] of the cluster systems S'_i Δc_i = b_i from the inputs ``x``
+        (plain arrays, as :meth:`_inputs` makes them), or ``(None, why)``. The distributed solver
+        runs it on each shard of clusters."""
         system = self._assemble(x)
         if system is None:
-            return fail("a virtual point block is not positive definite")
+            return None, "a virtual point block is not positive definite"
         S, A, rhs = system
         m, D = self.num_cameras, self.D
         dc = np.zeros(m * D)
@@ -415,10 +414,9 @@ class ClusterSchurSolver(LinearSolver):
             rhs_ext = np.append(rhs, 0.0)
             S_groups = self._dense_matrices(S)
             b_groups = [rhs_ext[scal] for _, _, _, scal in self.groups]
-            device = lin.cost.device if lin.cost.device.type == "cuda" else "cpu"
             xs, ok = solve_cluster_systems(S_groups, b_groups, device=device, num_threads=self.options.num_threads)
             if not ok:
-                return fail("a cluster's reduced camera system is not positive definite")
+                return None, "a cluster's reduced camera system is not positive definite"
             dc_ext = np.zeros(m * D + 1)
             for (_, _, _, scal), xg in zip(self.groups, xs):
                 dc_ext[scal] = xg
@@ -427,10 +425,21 @@ class ClusterSchurSolver(LinearSolver):
             try:
                 xs = self._sparse_solve(A, rhs[self._sparse["scalars"]])
             except Exception as exc:  # CholmodNotPositiveDefiniteError, singular LU
-                return fail(f"factorisation failed: {exc}")
+                return None, f"factorisation failed: {exc}"
             dc[self._sparse["scalars"]] = xs
         if not np.all(np.isfinite(dc)):
-            return fail("non-finite cluster step")
+            return None, "non-finite cluster step"
+        return dc, ""
+
+    def solve(self, lin, damping, eta: float = 0.1):
+        from sbax.kernels.cluster import point_back_substitute
+
+        fail = lambda why: (None, LinearSolverSummary(LinearSolverTermination.FAILURE, 1, why))  # noqa: E731
+        x = self._inputs(lin, damping)
+        dc, why = self.camera_step(x, lin.cost.device if lin.cost.device.type == "cuda" else "cpu")
+        if dc is None:
+            return fail(why)
+        m, D = self.num_cameras, self.D
         dp = np.empty((self.num_points, 3))
         if not point_back_substitute(x["W"], x["V"], self.phys_order, self.phys_ptr, self.cam, x["damp_p"], x["g_p"],
                                      dc.reshape(m, D), dp):

@@ -65,10 +65,14 @@ def camera_centres(problem, name: str) -> np.ndarray:
 class StbaDriver:
     """Owns the clusterer and the cluster-diagonal solver; ``before_iteration`` is the loop's hook."""
 
-    def __init__(self, problem, clustering: ClusteringOptions, stba: StbaOptions, linear_options, min_lambda_for_correction: float):
+    def __init__(self, problem, clustering: ClusteringOptions, stba: StbaOptions, linear_options, min_lambda_for_correction: float,
+                 solver=None):
+        """``solver``: a cluster-diagonal solver with ClusterSchurSolver's interface (the distributed
+        one); by default a :class:`ClusterSchurSolver` of ``problem``."""
         stba.validate()
-        self.solver = ClusterSchurSolver(problem, linear_options, cluster_solve=stba.cluster_solve,
-                                         max_dense_cluster_size=stba.max_dense_cluster_size, model=stba.model)
+        self.solver = solver if solver is not None else ClusterSchurSolver(
+            problem, linear_options, cluster_solve=stba.cluster_solve, max_dense_cluster_size=stba.max_dense_cluster_size,
+            model=stba.model)
         cam_group = self.solver.c_name
         num = self.solver.num_cameras
         graph = camera_graph(self.solver.cam, self.solver.pt, num, weighting=clustering.edge_weighting)
