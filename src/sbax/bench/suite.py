@@ -213,7 +213,13 @@ for _s in (
     SolverSpec("sbax-ddlm-b2", "sbax", "sbax ddlm, 2 blocks + separators (small scenes)", ("--method", "ddlm", "--num-clusters", "3")),
     SolverSpec("sbax-ddlm-global-b2", "sbax", "sbax ddlm with global reinitialisation, 2 blocks + separators",
                ("--method", "ddlm", "--num-clusters", "3", "--global-reinit")),
-    SolverSpec("sbax-adam", "sbax", "torch.optim Adam on the same objective (lr 1e-3)", ("--method", "adam", "--learning-rate", "1e-3")),
+    # torch.optim's first-order optimisers on the same objective (DeepLM Fig. 8), learning rates
+    # chosen on the Ladybug subset (SGD's must be tiny: BA gradients are ~1e6).
+    SolverSpec("sbax-adam", "sbax", "torch.optim Adam on the same objective (lr 1e-2)", ("--method", "adam", "--learning-rate", "1e-2")),
+    SolverSpec("sbax-rmsprop", "sbax", "torch.optim RMSProp on the same objective (lr 1e-4)",
+               ("--method", "rmsprop", "--learning-rate", "1e-4")),
+    SolverSpec("sbax-sgd", "sbax", "torch.optim SGD with momentum 0.9 on the same objective (lr 1e-9)",
+               ("--method", "sgd", "--learning-rate", "1e-9")),
 ):  # fmt: skip
     register_solver(_s)
 
@@ -261,7 +267,7 @@ SUITES: dict[str, SuiteSpec] = {
         "time and peak memory on a 3000-camera / 3M-observation sequential scene",
         problems=("ladybug-49", "ladybug-subset-1800", "sequential-3000"),
         solvers=("sbax-lm-sparse-schur", "sbax-stba", "sbax-ddlm", "sbax-ddlm-global", "sbax-ddlm-fixed", "sbax-ddlm-b2",
-                 "sbax-ddlm-global-b2", "ceres-sparse-schur", "ceres-iterative-schur"),
+                 "sbax-ddlm-global-b2", "sbax-adam", "sbax-rmsprop", "sbax-sgd", "ceres-sparse-schur", "ceres-iterative-schur"),
         max_iterations=100, max_solver_time_s=900.0, timeout_s=1200.0,
     ),
     "full": SuiteSpec(
