@@ -135,8 +135,21 @@ def solve(problem: Problem, options: SolverOptions | None = None, callbacks=None
         numba.set_num_threads(min(options.execution.num_threads, numba.config.NUMBA_NUM_THREADS))
     except ImportError:  # pragma: no cover
         pass
+    if options.method == Method.DDLM or options.method in FIRST_ORDER_METHODS:
+        if state_callbacks or resume is not None:
+            raise ValueError(f"--checkpoint / --resume work with the trust-region methods (lm, dogleg, stba), not with --method {options.method}")
     if options.method == Method.DDLM:
         return _solve_decomposed(problem, options, callbacks, given)
+    if options.method == Method.STBA and options.execution.executor == ExecutorType.RAY:
+        # Observations sharded over Ray actors: the same trust-region loop with a sharded evaluator and solver.
+        from sbax.distributed.stba import solve_distributed_stba
+
+        if resume is not None:
+            check_state_fits(problem, resume)
+        values, summary = solve_distributed_stba(problem, options, callbacks, state_callbacks=state_callbacks, resume=resume)
+        summary.options_given = given
+        summary.options_used = {**given, **summary.options_used}
+        return values, summary
     evaluator = Evaluator(problem, options.evaluator)
     if options.method in FIRST_ORDER_METHODS:
         tr = options.trust_region
