@@ -1,0 +1,71 @@
+"""The Ray executor: independent tasks (DeepLM's sub-problems) as Ray tasks.
+
+``map(fn, tasks)`` puts every task into the object store (``ray.put``; its tensors travel as
+NumPy buffers, see :mod:`sbax.distributed.runtime`), submits one Ray task per entry that runs
+``fn`` on it, and fetches the results in the order of the tasks. ``fn`` must be importable
+(a module-level function such as :func:`sbax.decomposition.solve_subproblem`), so it travels
+as a reference, not as pickled code. A worker that dies (killed, out of memory, its node lost)
+is replaced by Ray and its task run again, up to ``max_retries`` times: the tasks are pure, so
+the solve ends with the result it would have had.
+
+>>> from sbax.distributed import RayExecutor           # doctest: +SKIP
+>>> with RayExecutor(num_workers=2) as ex:              # doctest: +SKIP
+...     ex.map(abs, [-1, 2, -3])
+[1, 2, 3]
+"""
+
+from __future__ import annotations
+
+from sbax.distributed.runtime import cluster_cpus, connect, import_ray, register_torch, set_worker_threads
+
+
+def _run_task(fn, task, num_threads: int):
+    """The body of every Ray task (its process title reads ``ray::_run_task`` while it runs)."""
+    register_torch()  # the result's tensors go back as NumPy buffers too
+    set_worker_threads(num_threads)
+    return fn(task)
+
+
+class RayExecutor:
+    """Runs tasks on a Ray cluster: the one at ``address``, or a local Ray with ``num_workers`` CPUs.
+
+    ``num_workers`` is the number of tasks that run at once: with ``address`` it is the
+    cluster's CPUs. ``close()`` disconnects (and stops the local Ray) only when this executor
+    connected; a process already connected to Ray keeps its connection.
+    """
+
+    def __init__(self, num_workers: int = 1, address: str | None = None, *, cpus_per_task: int = 1,
+                 max_retries: int = 3, object_store_memory: int | None = None):
+        if num_workers < 1:
+            raise ValueError(f"num_workers must be >= 1, got {num_workers}")
+        if cpus_per_task < 1:
+            raise ValueError(f"cpus_per_task must be >= 1, got {cpus_per_task}")
+        if max_retries < 0:
+            raise ValueError(f"max_retries must be >= 0, got {max_retries}")
+        self.ray = import_ray()
+        self.address = address
+        self._owns_connection = connect(address, num_cpus=num_workers * cpus_per_task,
+                                        object_store_memory=object_store_memory)
+        register_torch()
+        self.cpus_per_task = int(cpus_per_task)
+        self.num_workers = max(1, cluster_cpus() // self.cpus_per_task)
+        self.max_retries = int(max_retries)
+        self._remote = self.ray.remote(num_cpus=self.cpus_per_task, max_retries=self.max_retries)(_run_task)
+
+    def map(self, fn, tasks):
+        if self.ray is None:
+            raise RuntimeError("the executor is closed")
+        refs = [self._remote.remote(fn, self.ray.put(task), self.cpus_per_task) for task in tasks]
+        return self.ray.get(refs)
+
+    def close(self) -> None:
+        if self.ray is not None and self._owns_connection and self.ray.is_initialized():
+            self.ray.shutdown()
+        self._owns_connection = False
+        self.ray = None
+
+    def __enter__(self):
+        return self
+
+    def __exit__(self, *exc):
+        self.close()
