@@ -46,7 +46,7 @@ def cluster_schur_eliminate(W, V, r, order, vptr, vpoint, cam, damp_p, cn_p, g_p
         v0 = chunk_ptr[chunk]
         v1 = chunk_ptr[chunk + 1]
         Et = np.empty((max_track, 3, D))
-        F = np.empty((max_track, D, 3))
+        Ft = np.empty((max_track, 3, D))
         C = np.empty((3, 3))
         L = np.empty((3, 3))
         Ci = np.empty((3, 3))
@@ -118,9 +118,9 @@ def cluster_schur_eliminate(W, V, r, order, vptr, vpoint, cam, damp_p, cn_p, g_p
                     e0 = Et[k, 0, c]
                     e1 = Et[k, 1, c]
                     e2 = Et[k, 2, c]
-                    F[k, c, 0] = e0 * Ci[0, 0] + e1 * Ci[1, 0] + e2 * Ci[2, 0]
-                    F[k, c, 1] = e0 * Ci[0, 1] + e1 * Ci[1, 1] + e2 * Ci[2, 1]
-                    F[k, c, 2] = e0 * Ci[0, 2] + e1 * Ci[1, 2] + e2 * Ci[2, 2]
+                    Ft[k, 0, c] = e0 * Ci[0, 0] + e1 * Ci[1, 0] + e2 * Ci[2, 0]
+                    Ft[k, 1, c] = e0 * Ci[0, 1] + e1 * Ci[1, 1] + e2 * Ci[2, 1]
+                    Ft[k, 2, c] = e0 * Ci[0, 2] + e1 * Ci[1, 2] + e2 * Ci[2, 2]
                     rhs[base + c] += e0 * w0 + e1 * w1 + e2 * w2
             DD = D * D
             for k1 in range(t):
@@ -129,19 +129,26 @@ def cluster_schur_eliminate(W, V, r, order, vptr, vpoint, cam, damp_p, cn_p, g_p
                 mat = cam_base[ci]
                 P = cam_stride[ci]
                 bi = cam_block[ci]
-                Fi = F[k1]
+                f0v = Ft[k1, 0]
+                f1v = Ft[k1, 1]
+                f2v = Ft[k1, 2]
                 # diagonal block: W_iᵀW_i − F_i E_iᵀ, in full
                 blk = mat + (bi * P + bi) * DD
+                e0v = Et[k1, 0]
+                e1v = Et[k1, 1]
+                e2v = Et[k1, 2]
                 for x in range(D):
-                    f0 = Fi[x, 0]
-                    f1 = Fi[x, 1]
-                    f2 = Fi[x, 2]
-                    row = blk + x * D
+                    f0 = f0v[x]
+                    f1 = f1v[x]
+                    f2 = f2v[x]
+                    row = S[blk + x * D : blk + x * D + D]
                     for y in range(D):
-                        acc = -(f0 * Et[k1, 0, y] + f1 * Et[k1, 1, y] + f2 * Et[k1, 2, y])
-                        for rr in range(R):
-                            acc += W[i, rr, x] * W[i, rr, y]
-                        S[row + y] += acc
+                        row[y] -= f0 * e0v[y] + f1 * e1v[y] + f2 * e2v[y]
+                    for rr in range(R):
+                        wx = W[i, rr, x]
+                        wr = W[i, rr]
+                        for y in range(D):
+                            row[y] += wx * wr[y]
                 for k2 in range(k1 + 1, t):
                     bj = cam_block[cam[order[s0 + k2]]]
                     if bj > bi:
@@ -151,15 +158,15 @@ def cluster_schur_eliminate(W, V, r, order, vptr, vpoint, cam, damp_p, cn_p, g_p
                             e0 = Et[k2, 0, y]
                             e1 = Et[k2, 1, y]
                             e2 = Et[k2, 2, y]
-                            row = blk + y * D
+                            row = S[blk + y * D : blk + y * D + D]
                             for x in range(D):
-                                S[row + x] -= e0 * Fi[x, 0] + e1 * Fi[x, 1] + e2 * Fi[x, 2]
+                                row[x] -= e0 * f0v[x] + e1 * f1v[x] + e2 * f2v[x]
                     else:
                         # bj < bi (observations not sorted by camera) or a repeated observation (bj == bi)
                         blk = mat + (bi * P + bj) * DD
                         for x in range(D):
                             for y in range(D):
-                                val = Fi[x, 0] * Et[k2, 0, y] + Fi[x, 1] * Et[k2, 1, y] + Fi[x, 2] * Et[k2, 2, y]
+                                val = f0v[x] * Et[k2, 0, y] + f1v[x] * Et[k2, 1, y] + f2v[x] * Et[k2, 2, y]
                                 S[blk + x * D + y] -= val
                                 if bj == bi:
                                     S[blk + y * D + x] -= val
