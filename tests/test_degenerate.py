@@ -210,7 +210,8 @@ def test_nan_and_inf_in_a_file_are_an_error_naming_the_line(start, tmp_path):
 def test_nan_in_parameters_through_the_api_fails_cleanly(start):
     problem = problem_from_scene(start)
     pts = problem.parameter_groups["points"].values
-    pts[3, 1] = float("nan")
+    pts[3, 1] = float("nan")  # in place: the problem holds a copy, the scene is not touched
+    assert np.isfinite(start.points).all()
     values, summary = solve(problem, _opts())
     assert summary.termination_type == TerminationType.FAILURE and not summary.usable
     assert math.isnan(summary.final_cost) and "not finite" in summary.message

@@ -45,8 +45,8 @@ def problem_from_scene(scene: Scene, options: BundleAdjustmentOptions | None = N
     options = options or BundleAdjustmentOptions()
     dt, dev = options.dtype, options.device
 
-    def tensor(a):
-        return torch.as_tensor(np.ascontiguousarray(a), dtype=dt, device=dev)
+    def tensor(a):  # a copy: the problem's values never share memory with the scene's arrays
+        return torch.tensor(np.ascontiguousarray(a), dtype=dt, device=dev)
 
     problem = Problem()
     manifold = AngleAxisManifold(0) if options.rotation_update == RotationUpdate.MANIFOLD else Euclidean()
