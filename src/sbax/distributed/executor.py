@@ -6,7 +6,8 @@ NumPy buffers, see :mod:`sbax.distributed.runtime`), submits one Ray task per en
 (a module-level function such as :func:`sbax.decomposition.solve_subproblem`), so it travels
 as a reference, not as pickled code. A worker that dies (killed, out of memory, its node lost)
 is replaced by Ray and its task run again, up to ``max_retries`` times: the tasks are pure, so
-the solve ends with the result it would have had.
+the solve ends with the result it would have had. Results come back with writable arrays
+(the object store's zero-copy views are copied).
 
 >>> from sbax.distributed import RayExecutor           # doctest: +SKIP
 >>> with RayExecutor(num_workers=2) as ex:              # doctest: +SKIP
@@ -16,7 +17,29 @@ the solve ends with the result it would have had.
 
 from __future__ import annotations
 
+import dataclasses
+
+import numpy as np
+
 from sbax.distributed.runtime import cluster_cpus, connect, import_ray, register_torch, set_worker_threads
+
+
+def _writable(obj):
+    """``obj`` with its read-only NumPy arrays (zero-copy views of the object store) copied;
+    walks dataclasses, dicts, lists and tuples, the shapes results have."""
+    if isinstance(obj, np.ndarray):
+        return obj if obj.flags.writeable else obj.copy()
+    if isinstance(obj, dict):
+        return {k: _writable(v) for k, v in obj.items()}
+    if isinstance(obj, (list, tuple)):
+        return type(obj)(_writable(v) for v in obj)
+    if dataclasses.is_dataclass(obj) and not isinstance(obj, type):
+        for f in dataclasses.fields(obj):
+            value = getattr(obj, f.name)
+            new = _writable(value)
+            if new is not value:
+                object.__setattr__(obj, f.name, new)
+    return obj
 
 
 def _run_task(fn, task, num_threads: int):
@@ -56,7 +79,7 @@ class RayExecutor:
         if self.ray is None:
             raise RuntimeError("the executor is closed")
         refs = [self._remote.remote(fn, self.ray.put(task), self.cpus_per_task) for task in tasks]
-        return self.ray.get(refs)
+        return [_writable(r) for r in self.ray.get(refs)]
 
     def close(self) -> None:
         if self.ray is not None and self._owns_connection and self.ray.is_initialized():

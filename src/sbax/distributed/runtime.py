@@ -28,7 +28,11 @@ RAY_ENVIRONMENT = {"RAY_ENABLE_WINDOWS_OR_OSX_CLUSTER": "0", "RAY_USAGE_STATS_EN
 
 
 def import_ray():
-    """``ray``, or a RuntimeError that says how to install it."""
+    """``ray``, or a RuntimeError that says how to install it. Sets :data:`RAY_ENVIRONMENT` first
+    (where not set): Ray reads it when imported, and with it a "127.0.0.1" address stays the
+    loopback address instead of becoming the machine's public one."""
+    for key, value in RAY_ENVIRONMENT.items():
+        os.environ.setdefault(key, value)
     try:
         import ray
     except ImportError as exc:
@@ -59,8 +63,6 @@ def connect(address: str | None = None, *, num_cpus: int | None = None, object_s
     connection here (the caller then calls ``ray.shutdown()`` when done), False when this process
     was already connected."""
     ray = import_ray()
-    for key, value in RAY_ENVIRONMENT.items():
-        os.environ.setdefault(key, value)
     if ray.is_initialized():
         return False
     if address:

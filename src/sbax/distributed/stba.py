@@ -231,6 +231,13 @@ class ShardWorker:
     def get_pid(self) -> int:
         return self.pid
 
+    def get_node(self) -> str:
+        """The Ray node id this worker runs on ("" outside Ray)."""
+        import sys
+
+        ray = sys.modules.get("ray")
+        return ray.get_runtime_context().get_node_id() if ray is not None and ray.is_initialized() else ""
+
     def _values(self, values: dict) -> dict[str, torch.Tensor]:
         return {name: _copy_tensor(v) for name, v in values.items()}
 
@@ -329,7 +336,9 @@ class RayShards:
         self.ray = ray = import_ray()
         register_torch()
         actor = ray.remote(num_cpus=cpus_per_shard, max_restarts=max_restarts, max_task_retries=max_restarts)(ShardWorker)
-        self.actors = [actor.options(scheduling_strategy="SPREAD").remote(ray.put(d), options) for d in datas]
+        # The references are kept: a restarted actor is built again from the same objects.
+        self._data = [ray.put(d) for d in datas]
+        self.actors = [actor.options(scheduling_strategy="SPREAD").remote(ref, options) for ref in self._data]
 
     def put(self, obj):
         return [self.ray.put(obj)]  # boxed: fetched by the actor only when it needs it
@@ -340,10 +349,14 @@ class RayShards:
     def pids(self) -> list[int]:
         return self.ray.get([a.get_pid.remote() for a in self.actors])
 
+    def nodes(self) -> list[str]:
+        """The Ray node of every shard's actor."""
+        return self.ray.get([a.get_node.remote() for a in self.actors])
+
     def close(self) -> None:
         for a in self.actors:
             self.ray.kill(a, no_restart=True)
-        self.actors = []
+        self.actors, self._data = [], []
 
 
 # ------------------------------------------------------------------------------------------------

@@ -1,0 +1,319 @@
+"""Distributed solving: the executors, the shard arithmetic (in-process, no Ray needed) and, on a
+2-node Ray cluster bound to 127.0.0.1, ddlm and STBA iteration by iteration against the local
+solves, and solves that lose a worker (SIGKILL) mid-solve.
+
+Tolerance 1e-9 relative on the cost of every iteration: the distributed runs add the same
+terms in another order (per shard, then across shards), which moves the costs by ~1e-12 over
+these few iterations; a wrong reduction or a lost piece of the normal equations moves them by
+far more than 1e-9 (a step changes the cost by 1e-2 relative or more here).
+"""
+
+from __future__ import annotations
+
+import os
+import signal
+import subprocess
+import sys
+import threading
+import time
+import numpy as np
+import pytest
+import torch
+
+from sbax.ba import problem_from_scene
+from sbax.clustering import ClusteringOptions, StochasticClusteringOptions
+from sbax.decomposition import DecompositionOptions
+from sbax.distributed.stba import (
+    PartitionedStbaDriver,
+    build_distributed_stba,
+    camera_partition,
+    make_shards,
+    refine_labels,
+)
+from sbax.evaluator import Evaluator
+from sbax.io.formats import load_scene
+from sbax.minimizers import TrustRegionMinimizer, TrustRegionOptions
+from sbax.minimizers.stba import StbaOptions
+from sbax.solver import ExecutionOptions, SolverOptions, solve
+from tests.conftest import LADYBUG_SUBSET, REPO, require
+
+RTOL = 1e-9
+
+
+@pytest.fixture(scope="module")
+def problem():
+    return problem_from_scene(load_scene(require(LADYBUG_SUBSET)))
+
+
+def stba_options(max_iterations=6, model="full", **execution):
+    return SolverOptions(method="stba", trust_region=TrustRegionOptions(max_num_iterations=max_iterations),
+                         clustering=ClusteringOptions(stochastic=StochasticClusteringOptions(max_cluster_size=10)),
+                         stba=StbaOptions(model=model), execution=ExecutionOptions(**execution))
+
+
+def ddlm_options(**execution):
+    return SolverOptions(method="ddlm", decomposition=DecompositionOptions(num_clusters=5, max_num_epochs=3),
+                         execution=ExecutionOptions(**execution))
+
+
+def run_loop(problem, options, evaluator, solver, driver, callbacks=()):
+    costs = []
+    minimizer = TrustRegionMinimizer(problem, evaluator, solver, options.trust_region, [lambda r: costs.append(r.cost), *callbacks],
+                                     driver.before_iteration, components={"clustering": driver})
+    driver.minimizer = minimizer
+    _, summary = minimizer.minimize(problem.values())
+    return costs, summary
+
+
+def partitioned_local_stba(problem, options, shard_of_camera):
+    """The reference: local STBA (one process, the whole Jacobian) on clusterings cut at the shards."""
+    driver = PartitionedStbaDriver(problem, options.clustering, options.stba, options.linear_solver,
+                                   options.trust_region.min_lambda_for_correction, shard_of_camera)
+    return run_loop(problem, options, Evaluator(problem, options.evaluator), driver.solver, driver)
+
+
+def assert_same_costs(got, want):
+    assert len(got) == len(want), (got, want)
+    got, want = np.array(got), np.array(want)
+    assert np.all(np.abs(got - want) <= RTOL * want), np.abs(got - want) / want
+
+
+# -- without Ray -----------------------------------------------------------------------------
+def test_core_never_imports_ray():
+    code = ("import sys, sbax.solver, sbax.cli, sbax.execution, sbax.decomposition, sbax.minimizers.stba; "
+            "assert 'ray' not in sys.modules, 'the core imported ray'")
+    subprocess.run([sys.executable, "-c", code], check=True, cwd=REPO)
+
+
+def test_missing_ray_is_a_clear_error_only_when_asked(monkeypatch):
+    from sbax.execution import make_executor
+
+    monkeypatch.setitem(sys.modules, "ray", None)  # import ray -> ImportError
+    make_executor("local", num_workers=2).close()  # no ray needed
+    with pytest.raises(RuntimeError, match="needs the 'ray' package"):
+        make_executor("ray", num_workers=2)
+
+
+def test_camera_partition_is_balanced_and_refined_clusters_stay_inside_shards(problem):
+    rg = problem.residual_groups[0]
+    cam, pt = rg.indices[0].numpy(), rg.indices[1].numpy()
+    m = problem.parameter_groups["cameras"].num_blocks
+    shard = camera_partition(cam, pt, m, 3, seed=0)
+    assert sorted(np.unique(shard).tolist()) == [0, 1, 2]
+    load = np.bincount(shard[cam], minlength=3)
+    assert load.max() <= 1.25 * load.mean(), load
+    labels = np.random.default_rng(1).integers(0, 7, m)
+    refined = refine_labels(labels, shard)
+    assert refined.min() == 0 and np.unique(refined).size == refined.max() + 1
+    for k in np.unique(refined):
+        members = refined == k
+        assert np.unique(shard[members]).size == 1  # inside one shard
+        assert np.unique(labels[members]).size == 1  # inside one original cluster
+    # Shards: every observation once, every camera in one shard, point ids as the observations say.
+    shards, datas = make_shards(problem, shard)
+    assert sum(s.num_observations for s in shards) == cam.size
+    assert np.array_equal(np.sort(np.concatenate([s.cameras for s in shards])), np.arange(m))
+    for s, d in zip(shards, datas):
+        assert set(np.unique(s.points[d.point_index]).tolist()) == set(np.unique(pt[np.isin(cam, s.cameras)]).tolist())
+
+
+@pytest.mark.parametrize("model", ["full", "split"])
+def test_sharded_stba_in_process_equals_partitioned_local_stba(problem, model):
+    """The shard arithmetic (no Ray): 3 in-process shards against the local solve on the same clusterings."""
+    options = stba_options(max_iterations=6, model=model)
+    parts = build_distributed_stba(problem, options, 3, backend="local")
+    got, summary = run_loop(problem, options, parts.evaluator, parts.solver, parts.driver)
+    want, _ = partitioned_local_stba(problem, options, parts.shard_of_camera)
+    assert summary.num_iterations == 6
+    assert got[-1] < 0.05 * got[0]
+    assert_same_costs(got, want)
+
+
+def test_one_shard_is_local_stba(problem):
+    options = stba_options(max_iterations=5)
+    parts = build_distributed_stba(problem, options, 1, backend="local")
+    got, _ = run_loop(problem, options, parts.evaluator, parts.solver, parts.driver)
+    want = []
+    solve(problem, options, callbacks=[lambda r: want.append(r.cost)])
+    assert_same_costs(got, want)
+
+
+def test_sharded_stba_refuses_dogleg(problem):
+    options = stba_options()
+    from dataclasses import replace
+
+    options = replace(options, trust_region=replace(options.trust_region, strategy="dogleg"))
+    with pytest.raises(ValueError, match="Levenberg"):
+        build_distributed_stba(problem, options, 2, backend="local")
+
+
+# -- on a 2-node Ray cluster -----------------------------------------------------------------
+@pytest.fixture(scope="module")
+def cluster():
+    """Two Ray nodes of one CPU each on 127.0.0.1, shut down after the module's tests."""
+    from sbax.distributed.runtime import RAY_ENVIRONMENT
+
+    for key, value in RAY_ENVIRONMENT.items():  # before ray is imported: it reads them then
+        os.environ.setdefault(key, value)
+    ray = pytest.importorskip("ray")
+    from ray.cluster_utils import Cluster
+
+    node = dict(num_cpus=1, node_ip_address="127.0.0.1", object_store_memory=200 * 2**20)
+    c = Cluster(initialize_head=True, head_node_args=dict(node, include_dashboard=False))
+    try:
+        c.add_node(**node)
+        c.wait_for_nodes()
+        assert c.address.startswith("127.0.0.1:"), c.address
+        yield c
+    finally:
+        if ray.is_initialized():
+            ray.shutdown()
+        c.shutdown()
+
+
+@pytest.fixture(scope="module")
+def connected(cluster):
+    """This process connected to the cluster once for the tests below, so that they share its
+    worker processes (a new connection is a new job with new workers)."""
+    import ray
+
+    from sbax.distributed.runtime import connect
+
+    assert connect(cluster.address)
+    try:
+        yield cluster
+    finally:
+        ray.shutdown()
+
+
+def raylet_pids(cluster) -> set[int]:
+    nodes = [cluster.head_node, *cluster.worker_nodes]
+    return {info.process.pid for n in nodes for info in n.all_processes["raylet"]}
+
+
+def _parent(pid: int) -> int:
+    with open(f"/proc/{pid}/stat") as f:
+        return int(f.read().rsplit(")", 1)[1].split()[1])
+
+
+def workers_running(title: str, raylets: set[int]) -> list[int]:
+    """Pids of this cluster's worker processes whose title (cmdline) starts with ``title``."""
+    out = []
+    for entry in os.listdir("/proc"):
+        if not entry.isdigit():
+            continue
+        try:
+            with open(f"/proc/{entry}/cmdline", "rb") as f:
+                if not f.read().startswith(title.encode()):
+                    continue
+            pid, hops = int(entry), 0
+            while pid > 1 and hops < 4 and pid not in raylets:
+                pid, hops = _parent(pid), hops + 1
+            if pid in raylets:
+                out.append(int(entry))
+        except (OSError, ValueError):
+            continue
+    return out
+
+
+@pytest.mark.ray
+def test_ray_executor_maps_in_order_and_stops_only_what_it_started(cluster):
+    import ray
+
+    from sbax.distributed import RayExecutor
+
+    tasks = [torch.arange(k, dtype=torch.float64) for k in range(1, 7)]
+    with RayExecutor(address=cluster.address) as ex:
+        assert ex.num_workers == 2  # the cluster's CPUs
+        out = ex.map(torch.sum, tasks)
+        assert [float(o) for o in out] == [k * (k - 1) / 2 for k in range(1, 7)]
+        assert all(isinstance(o, torch.Tensor) for o in out)
+    assert not ray.is_initialized()  # it connected, so it disconnected
+
+
+@pytest.mark.ray
+def test_ddlm_on_ray_equals_local(connected, problem):
+    want = []
+    solve(problem, ddlm_options(), callbacks=[lambda r: want.append(r.cost)])
+    got = []
+    _, summary = solve(problem, ddlm_options(executor="ray", address=connected.address), callbacks=[lambda r: got.append(r.cost)])
+    assert summary.num_iterations == 3
+    assert got[-1] < 0.05 * got[0]
+    assert_same_costs(got, want)
+    import ray
+
+    assert ray.is_initialized()  # the executor did not connect, so it left the connection alone
+
+
+@pytest.mark.ray
+def test_stba_on_ray_equals_partitioned_local_stba(connected, problem):
+    """solve(method="stba", executor="ray"): the observations on one shard actor per node."""
+    options = stba_options(max_iterations=6, executor="ray", address=connected.address)
+    got = []
+    _, summary = solve(problem, options, callbacks=[lambda r: got.append(r.cost)])
+    assert summary.options_used["num_shards"] == 2 and summary.options_used["executor"] == "ray"
+    assert summary.num_iterations == 6
+    rg = problem.residual_groups[0]
+    shard_of_camera = camera_partition(rg.indices[0].numpy(), rg.indices[1].numpy(),
+                                       problem.parameter_groups["cameras"].num_blocks, 2, seed=options.stba.seed)
+    want, _ = partitioned_local_stba(problem, options, shard_of_camera)
+    assert_same_costs(got, want)
+
+
+@pytest.mark.ray
+def test_stba_survives_a_killed_shard_actor(connected, problem):
+    """SIGKILL one shard actor after iteration 2: Ray restarts it, it re-linearises from the
+    values the call carries, and every later iteration has the cost of the undisturbed solve."""
+    from sbax.distributed import RayExecutor
+
+    options = stba_options(max_iterations=6, executor="ray", address=connected.address)
+    killed = []
+    with RayExecutor(address=connected.address) as ex:
+        parts = build_distributed_stba(problem, options, ex.num_workers)
+        try:
+            assert len(set(parts.backend.nodes())) == 2  # one shard actor on each node
+            before = parts.backend.pids()
+
+            def kill(record):
+                if record.iteration == 2:
+                    os.kill(before[1], signal.SIGKILL)
+                    killed.append(before[1])
+
+            got, summary = run_loop(problem, options, parts.evaluator, parts.solver, parts.driver, [kill])
+            after = parts.backend.pids()
+        finally:
+            parts.close()
+    assert killed and after[1] != before[1] and after[0] == before[0]  # replaced; the other untouched
+    assert summary.num_iterations == 6
+    want, _ = partitioned_local_stba(problem, options, parts.shard_of_camera)
+    assert_same_costs(got, want)
+
+
+@pytest.mark.ray
+def test_ddlm_survives_a_worker_killed_mid_task(connected, problem):
+    """A watcher SIGKILLs the first worker it finds running a sub-problem (``ray::_run_task``):
+    Ray runs that task again on a new worker and the solve ends as the undisturbed one."""
+    want = []
+    solve(problem, ddlm_options(), callbacks=[lambda r: want.append(r.cost)])
+    raylets = raylet_pids(connected)
+    killed, stop = [], threading.Event()
+
+    def watch():
+        while not stop.is_set() and not killed:
+            for pid in workers_running("ray::_run_task", raylets):
+                os.kill(pid, signal.SIGKILL)
+                killed.append(pid)
+                break
+            time.sleep(0.001)
+
+    watcher = threading.Thread(target=watch, daemon=True)
+    watcher.start()
+    got = []
+    try:
+        _, summary = solve(problem, ddlm_options(executor="ray", address=connected.address), callbacks=[lambda r: got.append(r.cost)])
+    finally:
+        stop.set()
+        watcher.join()
+    assert killed, "the watcher found no running sub-problem to kill"
+    assert summary.num_iterations == 3
+    assert_same_costs(got, want)
