@@ -29,9 +29,10 @@ def _add_solve_options(p: argparse.ArgumentParser) -> None:
     p.add_argument("--global-reinit", action="store_true", help="ddlm: rigid block descriptors with the separators (Eq. 5)")
     p.add_argument("--descriptor", default="rigid", choices=["rigid", "similarity"], help="ddlm: the block descriptor")
     p.add_argument("--max-epochs", type=int, default=20, help="ddlm: epochs at most")
-    p.add_argument("--executor", default="local", choices=["local", "ray"], help="ddlm: where sub-problems run")
-    p.add_argument("--address", default=None, help="--executor ray: HOST:PORT of a running Ray cluster")
-    p.add_argument("--workers", type=int, default=1, help="ddlm: sub-problems solved at once")
+    p.add_argument("--executor", default="local", choices=["local", "ray"], help="ddlm: where sub-problems run; stba with ray: the observations sharded over Ray actors")
+    p.add_argument("--address", default=None, help="--executor ray: HOST:PORT of a running Ray cluster (default: start a local one)")
+    p.add_argument("--workers", type=int, default=1,
+                   help="ddlm: sub-problems solved at once; --executor ray without --address: CPUs of the local Ray (stba: its shards)")
     p.add_argument("--learning-rate", type=float, default=1e-3, help="sgd/rmsprop/adam")
     p.add_argument("--clustering", default="stochastic", choices=["stochastic", "fixed", "louvain", "kmeans", "ncut"], help="STBA")
     p.add_argument("--no-correction", action="store_true", help="STBA: no steepest-descent correction (STBA*)")
