@@ -147,15 +147,35 @@ def test_sharded_stba_refuses_dogleg(problem):
         build_distributed_stba(problem, options, 2, backend="local")
 
 
+# -- Ray --------------------------------------------------------------------------------------
+def import_ray_or_skip():
+    """``ray`` with sbax's Ray environment set first (Ray reads it on import: 127.0.0.1 stays loopback)."""
+    from sbax.distributed.runtime import RAY_ENVIRONMENT
+
+    for key, value in RAY_ENVIRONMENT.items():
+        os.environ.setdefault(key, value)
+    return pytest.importorskip("ray")
+
+
+@pytest.mark.ray
+def test_executor_without_address_starts_and_stops_its_own_local_ray():
+    """--executor ray without --address: a Ray of num_workers CPUs on 127.0.0.1, gone after close()."""
+    from sbax.distributed import RayExecutor
+
+    ray = import_ray_or_skip()
+    assert not ray.is_initialized()
+    with RayExecutor(num_workers=2) as ex:
+        assert ex.num_workers == 2
+        assert [n["NodeManagerAddress"] for n in ray.nodes()] == ["127.0.0.1"]
+        assert ex.map(abs, [-3, 2, -1]) == [3, 2, 1]
+    assert not ray.is_initialized()
+
+
 # -- on a 2-node Ray cluster -----------------------------------------------------------------
 @pytest.fixture(scope="module")
 def cluster():
     """Two Ray nodes of one CPU each on 127.0.0.1, shut down after the module's tests."""
-    from sbax.distributed.runtime import RAY_ENVIRONMENT
-
-    for key, value in RAY_ENVIRONMENT.items():  # before ray is imported: it reads them then
-        os.environ.setdefault(key, value)
-    ray = pytest.importorskip("ray")
+    ray = import_ray_or_skip()
     from ray.cluster_utils import Cluster
 
     node = dict(num_cpus=1, node_ip_address="127.0.0.1", object_store_memory=200 * 2**20)

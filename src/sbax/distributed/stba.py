@@ -258,8 +258,9 @@ class ShardWorker:
         lin = self.lin
         V = lin.groups[0].jacobians[self.e_pos]
         C = torch.zeros(self.problem.parameter_groups[self.e_name].num_blocks, 3, 3, dtype=V.dtype)
-        for a, b in lin._ranges(V.shape[0]):
-            C.index_add_(0, self.point_index[a:b], V[a:b].transpose(1, 2) @ V[a:b])
+        step = lin.CHUNK
+        for a in range(0, V.shape[0], step):  # chunks of residuals, as the linearisation's own products
+            C.index_add_(0, self.point_index[a:a + step], V[a:a + step].transpose(1, 2) @ V[a:a + step])
         g, cn = lin.gradient, lin.jacobian_column_norms_squared()
         return {"cost": float(lin.cost), "g_c": g[self.c_name].numpy(), "g_p": g[self.e_name].numpy(),
                 "cn_c": cn[self.c_name].numpy(), "cn_p": cn[self.e_name].numpy(), "C_p": C.numpy()}
@@ -339,6 +340,7 @@ class RayShards:
         # The references are kept: a restarted actor is built again from the same objects.
         self._data = [ray.put(d) for d in datas]
         self.actors = [actor.options(scheduling_strategy="SPREAD").remote(ref, options) for ref in self._data]
+        self.pids()  # wait until every actor is up, so that its start is not timed as an evaluation
 
     def put(self, obj):
         return [self.ray.put(obj)]  # boxed: fetched by the actor only when it needs it
