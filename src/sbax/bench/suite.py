@@ -268,7 +268,7 @@ SUITES: dict[str, SuiteSpec] = {
         problems=("ladybug-49", "ladybug-subset-1800", "sequential-3000"),
         solvers=("sbax-lm-sparse-schur", "sbax-stba", "sbax-ddlm", "sbax-ddlm-global", "sbax-ddlm-fixed", "sbax-ddlm-b2",
                  "sbax-ddlm-global-b2", "sbax-adam", "sbax-rmsprop", "sbax-sgd", "ceres-sparse-schur", "ceres-iterative-schur"),
-        max_iterations=100, max_solver_time_s=900.0, timeout_s=1200.0,
+        max_iterations=100, max_solver_time_s=600.0, timeout_s=900.0,
     ),
     "full": SuiteSpec(
         "full", "the quick problems plus sequential-1000 (~1M observations), community-2000 and community-5000",

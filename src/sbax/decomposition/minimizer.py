@@ -130,7 +130,9 @@ class DomainDecompositionMinimizer:
         self.callbacks = list(callbacks or [])
         self.graph = VariableGraph(problem, self.dd.cluster_group)
         self.cluster_options = self.dd.clustering_options(self.graph.graph.num_nodes)
-        self.evaluator = Evaluator(problem, options.evaluator)
+        # The epoch's cost in chunks of at most 2^18 residuals, so that it never needs more memory
+        # than a block does.
+        self.evaluator = Evaluator(problem, replace(options.evaluator, chunk_size=min(options.evaluator.chunk_size, 1 << 18)))
         # Inner steps are judged by the epochs: a sub-problem's own function and parameter
         # tolerances would discard a small but real step (Ceres checks them before accepting).
         self.inner = replace(options, trust_region=replace(options.trust_region, max_num_iterations=self.dd.inner_iterations,

@@ -61,9 +61,9 @@ def _cut_pairs(labels, u, v, order, coin):  # pragma: no cover - compiled
 
 
 @nb.njit(cache=True)
-def _attach(labels, cluster_var, other_var, num_other):  # pragma: no cover - compiled
-    """Label of each attached variable: the one block of its clustered neighbours, else −1."""
-    out = np.full(num_other, -2, np.int64)  # −2: no clustered neighbour in a block yet
+def _attach(labels, cluster_var, other_var, out):  # pragma: no cover - compiled
+    """Accumulates into ``out`` (−2: no clustered neighbour in a block yet) the label of each
+    attached variable: the one block of its clustered neighbours, or −1 for two blocks."""
     for k in range(cluster_var.shape[0]):
         lab = labels[cluster_var[k]]
         if lab < 0:
@@ -73,10 +73,6 @@ def _attach(labels, cluster_var, other_var, num_other):  # pragma: no cover - co
             out[o] = lab
         elif out[o] != lab:
             out[o] = -1
-    for o in range(num_other):
-        if out[o] == -2:
-            out[o] = -1
-    return out
 
 
 @dataclass(frozen=True)
@@ -132,7 +128,6 @@ class VariableGraph:
         m = self.group_sizes[cluster_group]
         us, vs, ws = [], [], []
         direct_u, direct_v = [], []
-        incidence_c, incidence_o = [], []
         for rg in problem.residual_groups:
             cpos = [j for j, a in enumerate(rg.arguments) if a == cluster_group]
             opos = [j for j, a in enumerate(rg.arguments) if a != cluster_group]
@@ -147,8 +142,6 @@ class VariableGraph:
             for c in cpos:
                 for o in opos:
                     arg = rg.arguments[o]
-                    incidence_c.append(idx[c])
-                    incidence_o.append(idx[o] + self.offsets[arg])
                     if arg == problem.eliminate and rg.num_residuals:
                         g = camera_graph(idx[c], idx[o], m)
                         us.append(g.edges[:, 0])
@@ -168,8 +161,13 @@ class VariableGraph:
             self.graph = CameraGraph(m, np.stack([u, v], 1), w)
         else:
             self.graph = CameraGraph(m, np.zeros((0, 2), np.int64), np.zeros(0))
-        self.incidence_cluster = np.concatenate(incidence_c) if incidence_c else np.zeros(0, np.int64)
-        self.incidence_other = np.concatenate(incidence_o) if incidence_o else np.zeros(0, np.int64)
+        # (clustered, other) argument positions per residual group: the incidences of pass 2, read
+        # from residual_vars when needed rather than stored twice.
+        self.incidence_positions = [
+            [(c, o) for c in range(len(rg.arguments)) if rg.arguments[c] == cluster_group
+             for o in range(len(rg.arguments)) if rg.arguments[o] != cluster_group]
+            for rg in problem.residual_groups
+        ]
 
     def partition(self, cluster_labels: np.ndarray, rng: np.random.Generator) -> Partition:
         """Blocks from the cluster group's labels (0…B−1), separators by the three passes above."""
@@ -185,11 +183,14 @@ class VariableGraph:
         if d.shape[0]:
             _cut_pairs(cl, d[:, 0], d[:, 1], rng.permutation(d.shape[0]), rng.random(d.shape[0]))
         labels[off:off + m] = cl
-        if self.incidence_cluster.size:
-            attached = _attach(cl, self.incidence_cluster, self.incidence_other, self.num_variables)
-            is_other = np.ones(self.num_variables, bool)
-            is_other[off:off + m] = False
-            labels[is_other] = attached[is_other]
+        attached = np.full(self.num_variables, -2, np.int64)
+        for rv, positions in zip(self.residual_vars, self.incidence_positions):
+            for c, o in positions:
+                _attach(cl, rv[:, c] - off, rv[:, o], attached)
+        attached[attached == -2] = SEPARATOR
+        is_other = np.ones(self.num_variables, bool)
+        is_other[off:off + m] = False
+        labels[is_other] = attached[is_other]
         for rv in self.residual_vars:
             k = rv.shape[1]
             for a in range(k):
