@@ -150,11 +150,12 @@ def test_sharded_stba_refuses_dogleg(problem):
 # -- Ray --------------------------------------------------------------------------------------
 def import_ray_or_skip():
     """``ray`` with sbax's Ray environment set first (Ray reads it on import: 127.0.0.1 stays loopback)."""
-    from sbax.distributed.runtime import RAY_ENVIRONMENT
+    from sbax.distributed.runtime import RAY_ENVIRONMENT, import_ray
 
     for key, value in RAY_ENVIRONMENT.items():
         os.environ.setdefault(key, value)
-    return pytest.importorskip("ray")
+    pytest.importorskip("ray")
+    return import_ray()  # also when another test module imported ray before the variables were set
 
 
 @pytest.mark.ray

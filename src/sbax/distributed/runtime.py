@@ -37,6 +37,11 @@ def import_ray():
         import ray
     except ImportError as exc:
         raise RuntimeError("--executor ray needs the 'ray' package: pip install 'sbax[ray]' (or pip install ray)") from exc
+    # Imported before the variable was set (by the caller): Ray's constant already holds the
+    # default, which would turn 127.0.0.1 into the machine's address. Keep the variable's meaning.
+    constants = getattr(getattr(ray, "_private", None), "ray_constants", None)
+    if os.environ.get("RAY_ENABLE_WINDOWS_OR_OSX_CLUSTER") == "0" and getattr(constants, "ENABLE_RAY_CLUSTER", False):
+        constants.ENABLE_RAY_CLUSTER = False
     return ray
 
 
