@@ -17,7 +17,7 @@ from sbax.clustering import ClusteringOptions
 from sbax.decomposition import DecompositionOptions, DomainDecompositionMinimizer
 from sbax.evaluator import Evaluator, EvaluatorOptions
 from sbax.execution import ExecutorType, make_executor
-from sbax.linear_solvers import LinearSolverOptions, LinearSolverType, make_linear_solver
+from sbax.linear_solvers import LinearSolverOptions, LinearSolverType, make_linear_solver, options_for
 from sbax.minimizers import TrustRegionMinimizer, TrustRegionOptions, TrustRegionStrategyType
 from sbax.minimizers.state import TrustRegionState
 from sbax.minimizers.first_order import FirstOrderMinimizer, FirstOrderOptions
@@ -124,10 +124,7 @@ def solve(problem: Problem, options: SolverOptions | None = None, callbacks=None
         options = replace(options, trust_region=replace(options.trust_region, strategy=TrustRegionStrategyType.DOGLEG))
     options.validate()
     given = options.given()
-    ls = options.linear_solver
-    if problem.eliminate is None and ls.type in (LinearSolverType.SPARSE_SCHUR, LinearSolverType.ITERATIVE_SCHUR):
-        # Nothing to eliminate: full-system PCG (DeepLM's global solver), reported as the option used.
-        options = replace(options, linear_solver=replace(ls, type=LinearSolverType.CG))
+    options = replace(options, linear_solver=options_for(problem, options.linear_solver))
     torch.set_num_threads(options.execution.num_threads)
     try:
         import numba

@@ -130,14 +130,11 @@ def solve_subproblem(task: SubproblemTask) -> SubproblemResult:
     from sbax.linear_solvers import make_linear_solver
     from sbax.minimizers import TrustRegionMinimizer
 
-    from sbax.linear_solvers import LinearSolverType
+    from sbax.linear_solvers import options_for
 
     o = task.options
     tr = replace(o.trust_region, initial_trust_region_radius=task.initial_radius)
-    ls = o.linear_solver
-    if task.problem.eliminate is None and ls.type in (LinearSolverType.SPARSE_SCHUR, LinearSolverType.ITERATIVE_SCHUR):
-        ls = replace(ls, type=LinearSolverType.CG)
-    solver = make_linear_solver(task.problem, ls)
+    solver = make_linear_solver(task.problem, options_for(task.problem, o.linear_solver))
     minimizer = TrustRegionMinimizer(task.problem, Evaluator(task.problem, o.evaluator), solver, tr)
     values, summary = minimizer.minimize(task.problem.values())
     out = {name: values[name][torch.as_tensor(ids, device=values[name].device)] for name, ids in task.free_ids.items()}

@@ -15,6 +15,16 @@ from sbax.linear_solvers.iterative import ConjugateGradientsSolver, IterativeSch
 from sbax.linear_solvers.schur import HAVE_CHOLMOD, SparseSchurSolver
 
 
+def options_for(problem, options: LinearSolverOptions) -> LinearSolverOptions:
+    """The options as they apply to ``problem``: a Schur solver asked for where nothing is
+    eliminated becomes full-system PCG (DeepLM's global solver), reported as the option used."""
+    from dataclasses import replace
+
+    if problem.eliminate is None and options.type in (LinearSolverType.SPARSE_SCHUR, LinearSolverType.ITERATIVE_SCHUR):
+        return replace(options, type=LinearSolverType.CG)
+    return options
+
+
 def make_linear_solver(problem, options: LinearSolverOptions) -> LinearSolver:
     """The solver named by ``options.type`` for this problem."""
     options.validate()
@@ -31,5 +41,5 @@ def make_linear_solver(problem, options: LinearSolverOptions) -> LinearSolver:
 __all__ = [
     "ConjugateGradientsSolver", "DenseSolver", "HAVE_CHOLMOD", "IterativeSchurSolver", "LinearSolver",
     "LinearSolverOptions", "LinearSolverSummary", "LinearSolverTermination", "LinearSolverType",
-    "OrderingType", "PreconditionerType", "SparseSchurSolver", "TangentLayout", "make_linear_solver",
+    "OrderingType", "PreconditionerType", "options_for", "SparseSchurSolver", "TangentLayout", "make_linear_solver",
 ]
