@@ -165,12 +165,20 @@ def test_batched_dense_solve_and_size_classes():
         S = A @ np.transpose(A, (0, 2, 1)) + d * np.eye(d)
         S_groups.append(np.tril(S) + np.triu(rng.standard_normal((count, d, d)), 1))  # the upper triangle is never read
         b_groups.append(rng.standard_normal((count, d)))
-    for threads in (1, 2):
-        xs, ok = solve_cluster_systems(S_groups, b_groups, num_threads=threads)
-        assert ok
-        for S, b, x in zip(S_groups, b_groups, xs):
-            full = np.tril(S) + np.transpose(np.tril(S, -1), (0, 2, 1))
-            assert np.allclose(np.einsum("kij,kj->ki", full, x), b, rtol=1e-10, atol=1e-10)
+    xs, ok = solve_cluster_systems(S_groups, b_groups)
+    assert ok
+    for S, b, x in zip(S_groups, b_groups, xs):
+        full = np.tril(S) + np.transpose(np.tril(S, -1), (0, 2, 1))
+        assert np.allclose(np.einsum("kij,kj->ki", full, x), b, rtol=1e-10, atol=1e-10)
+    # Each cluster's own system is the leading block of its padded matrix: the rest is never read.
+    dims = [np.array([9, 6, 3]), np.array([18, 12]), np.array([27])]
+    xs, ok = solve_cluster_systems(S_groups, b_groups, dims=dims)
+    assert ok
+    for S, b, x, dg in zip(S_groups, b_groups, xs, dims):
+        for j, d in enumerate(dg):
+            full = np.tril(S[j, :d, :d]) + np.tril(S[j, :d, :d], -1).T
+            assert np.allclose(full @ x[j, :d], b[j, :d], rtol=1e-10, atol=1e-10)
+            assert not x[j, d:].any()
     bad = [-np.eye(9)[None]]
     assert solve_cluster_systems(bad, [np.ones((1, 9))])[1] is False
     assert padded_cluster_size(np.array([1, 16, 17, 33, 100, 101, 129])).tolist() == [1, 16, 17, 34, 100, 104, 136]

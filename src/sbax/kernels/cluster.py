@@ -12,12 +12,16 @@ point's: d_v = d_p · diag(C_v⁰) / diag(C_p⁰) (λ times its own diag(J'ᵀJ'
 the steepest-descent correction (STBA Sec. 4.3, diag(H_λ) ≈ H_λ) its gradient is
 g_v = (diag(C_v⁰) + d_v) · g_p / (diag(C_p⁰) + d_p); otherwise g_v = Σ_i V_iᵀ r_i.
 
-Every cluster's S_c is stored block-major in the flat array ``S``: a cluster of P (padded)
-cameras is [P, P, D, D] at offset ``cam_base[k]`` for each of its cameras k, camera k being
-block row ``cam_block[k]`` and ``cam_stride[k]`` = P; every D × D block is contiguous, so the
-scattered updates touch few cache lines and pages. Only the lower block triangle is written
-(what LAPACK's Cholesky reads), the diagonal blocks in full. A chunk of virtual points covers
-whole clusters, so the chunks run in parallel without sharing any memory they write.
+Every cluster's S_c is a row-major [N, N] matrix (N = D · P, P its padded number of cameras)
+in the flat array ``S``, at offset ``cam_base[k]`` for each of its cameras k, camera k being
+block row ``cam_block[k]`` and ``cam_ld[k]`` = N the leading dimension. Only the upper block
+triangle is written, the diagonal blocks in full: read column-major, that is the lower
+triangle LAPACK's Cholesky reads, so the matrices go to it as views, without a copy. (Rows of
+the upper triangle keep a virtual point's updates to the block row of its first camera
+together: measured 15 % faster than writing the lower triangle.) A chunk
+of virtual points covers whole clusters, so the chunks run in parallel without sharing any
+memory they write; each first zeroes its own clusters' matrices (``S[zero_ptr[k]:zero_ptr[k+1]]``),
+so the buffer can be reused from one iteration to the next.
 """
 
 from __future__ import annotations
@@ -30,7 +34,7 @@ from sbax.kernels.schur import _spd_inverse
 
 @nb.njit(cache=True, parallel=True, fastmath={"contract", "reassoc"})
 def cluster_schur_eliminate(W, V, r, order, vptr, vpoint, cam, damp_p, cn_p, g_p, correct,
-                            cam_base, cam_block, cam_stride, chunk_ptr, max_track, S, rhs):
+                            cam_base, cam_block, cam_ld, chunk_ptr, zero_ptr, max_track, S, rhs):
     """Accumulates the dense per-cluster S_c into ``S`` and E C⁻¹ g into ``rhs [m·D]`` (camera
     scalar order). Virtual points ``chunk_ptr[k]:chunk_ptr[k+1]`` form chunk k. Returns False if
     a virtual point block C_v is not positive definite.
@@ -45,6 +49,8 @@ def cluster_schur_eliminate(W, V, r, order, vptr, vpoint, cam, damp_p, cn_p, g_p
     for chunk in nb.prange(num_chunks):
         v0 = chunk_ptr[chunk]
         v1 = chunk_ptr[chunk + 1]
+        for z in range(zero_ptr[chunk], zero_ptr[chunk + 1]):
+            S[z] = 0.0
         Et = np.empty((max_track, 3, D))
         Ft = np.empty((max_track, 3, D))
         C = np.empty((3, 3))
@@ -122,18 +128,17 @@ def cluster_schur_eliminate(W, V, r, order, vptr, vpoint, cam, damp_p, cn_p, g_p
                     Ft[k, 1, c] = e0 * Ci[0, 1] + e1 * Ci[1, 1] + e2 * Ci[2, 1]
                     Ft[k, 2, c] = e0 * Ci[0, 2] + e1 * Ci[1, 2] + e2 * Ci[2, 2]
                     rhs[base + c] += e0 * w0 + e1 * w1 + e2 * w2
-            DD = D * D
             for k1 in range(t):
                 i = order[s0 + k1]
                 ci = cam[i]
                 mat = cam_base[ci]
-                P = cam_stride[ci]
+                N = cam_ld[ci]
                 bi = cam_block[ci]
                 f0v = Ft[k1, 0]
                 f1v = Ft[k1, 1]
                 f2v = Ft[k1, 2]
                 # diagonal block: W_iᵀW_i − F_i E_iᵀ, in full
-                blk = mat + (bi * P + bi) * DD
+                blk = mat + bi * D * N + bi * D
                 e0v = Et[k1, 0]
                 e1v = Et[k1, 1]
                 e2v = Et[k1, 2]
@@ -141,7 +146,7 @@ def cluster_schur_eliminate(W, V, r, order, vptr, vpoint, cam, damp_p, cn_p, g_p
                     f0 = f0v[x]
                     f1 = f1v[x]
                     f2 = f2v[x]
-                    row = S[blk + x * D : blk + x * D + D]
+                    row = S[blk + x * N : blk + x * N + D]
                     for y in range(D):
                         row[y] -= f0 * e0v[y] + f1 * e1v[y] + f2 * e2v[y]
                     for rr in range(R):
@@ -152,24 +157,28 @@ def cluster_schur_eliminate(W, V, r, order, vptr, vpoint, cam, damp_p, cn_p, g_p
                 for k2 in range(k1 + 1, t):
                     bj = cam_block[cam[order[s0 + k2]]]
                     if bj > bi:
-                        # lower block (block row of camera j, block column of camera i) = −E_j F_iᵀ
-                        blk = mat + (bj * P + bi) * DD
-                        for y in range(D):
-                            e0 = Et[k2, 0, y]
-                            e1 = Et[k2, 1, y]
-                            e2 = Et[k2, 2, y]
-                            row = S[blk + y * D : blk + y * D + D]
-                            for x in range(D):
-                                row[x] -= e0 * f0v[x] + e1 * f1v[x] + e2 * f2v[x]
-                    else:
-                        # bj < bi (observations not sorted by camera) or a repeated observation (bj == bi)
-                        blk = mat + (bi * P + bj) * DD
+                        # upper block (block row of camera i, block column of camera j) = −F_i E_jᵀ
+                        blk = mat + bi * D * N + bj * D
+                        e0v = Et[k2, 0]
+                        e1v = Et[k2, 1]
+                        e2v = Et[k2, 2]
                         for x in range(D):
+                            f0 = f0v[x]
+                            f1 = f1v[x]
+                            f2 = f2v[x]
+                            row = S[blk + x * N : blk + x * N + D]
                             for y in range(D):
+                                row[y] -= f0 * e0v[y] + f1 * e1v[y] + f2 * e2v[y]
+                    else:
+                        # bj < bi (observations not sorted by camera) or a repeated observation (bj == bi):
+                        # the block (j, i) = −E_j F_iᵀ
+                        blk = mat + bj * D * N + bi * D
+                        for y in range(D):
+                            for x in range(D):
                                 val = f0v[x] * Et[k2, 0, y] + f1v[x] * Et[k2, 1, y] + f2v[x] * Et[k2, 2, y]
-                                S[blk + x * D + y] -= val
+                                S[blk + y * N + x] -= val
                                 if bj == bi:
-                                    S[blk + y * D + x] -= val
+                                    S[blk + x * N + y] -= val
     ok = True
     for chunk in range(num_chunks):
         ok = ok and ok_parts[chunk]

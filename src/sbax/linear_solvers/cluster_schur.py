@@ -24,12 +24,15 @@ How the clusters are solved (``cluster_solve``):
 
 * ``dense`` (default; the paper's "dense LLᵀ factorization ... due to the dense connectivity
   inside camera clusters", Sec. 5.1): one compiled kernel writes each cluster's S'_i straight
-  into a dense matrix (:mod:`sbax.kernels.cluster`, in parallel over chunks of whole
-  clusters), the clusters are grouped by size (sizes above 16 rounded up by at most 1/16, the
-  padding rows set to the identity) and each group is factored by one batched
-  ``torch.linalg.cholesky_ex`` call (:func:`solve_cluster_systems`, a pure function of plain
-  arrays; on CUDA when the linearization is, spread over a thread pool on the CPU). Nothing of
-  the factorisation is shared between iterations, so a new clustering costs nothing extra.
+  into a column-major dense matrix in one buffer kept from iteration to iteration
+  (:mod:`sbax.kernels.cluster`, in parallel over chunks of whole clusters). The clusters are
+  grouped by size (sizes above 16 rounded up by at most 1/16, the padding rows set to the
+  identity) and handed to :func:`solve_cluster_systems`, a pure function of plain arrays, as
+  zero-copy views: on CUDA (when the linearization is there) one batched
+  ``torch.linalg.cholesky_ex`` per group; on the CPU one call per cluster on its exact,
+  unpadded leading block, each using all of torch's threads (measured faster than batched
+  calls or a thread pool of single-threaded ones). Nothing of the factorisation is shared
+  between iterations, so a new clustering costs nothing extra.
   Clusters of more than ``max_dense_cluster_size`` cameras (Γ = ∞: one cluster of all
   cameras) go to the ``cholmod`` path instead.
 * ``cholmod``: the block-diagonal S' of those clusters as one sparse matrix, factored by
@@ -42,7 +45,6 @@ exactly LM's.
 
 from __future__ import annotations
 
-from concurrent.futures import ThreadPoolExecutor
 from enum import StrEnum
 
 import numpy as np
@@ -71,15 +73,17 @@ def padded_cluster_size(size: np.ndarray) -> np.ndarray:
     return -(-size // step) * step
 
 
-def solve_cluster_systems(S_groups: list[np.ndarray], b_groups: list[np.ndarray], *, device: str | torch.device = "cpu",
-                          num_threads: int = 1) -> tuple[list[np.ndarray], bool]:
-    """Solves S_k x_k = b_k for every cluster k by dense Cholesky, one batched call per group.
+def solve_cluster_systems(S_groups: list[np.ndarray], b_groups: list[np.ndarray], *, dims: list[np.ndarray] | None = None,
+                          device: str | torch.device = "cpu") -> tuple[list[np.ndarray], bool]:
+    """Solves S_k x_k = b_k for every cluster k by dense Cholesky.
 
     ``S_groups[g]`` is [n_g, d_g, d_g] (float64; only the lower triangle is read), ``b_groups[g]``
-    is [n_g, d_g]. Returns the solutions [n_g, d_g] per group and False if a matrix was not
-    positive definite or a solution not finite. A pure function of plain arrays, so it can run
-    anywhere (a worker process, another machine); on the CPU the groups are spread over
-    ``num_threads`` threads (torch releases the GIL), on CUDA each group is one batched call.
+    is [n_g, d_g]; ``dims[g][j]`` (default d_g) is the size of cluster j's own system, the
+    leading block of its padded matrix (the rest of the solution is zero). Returns the solutions
+    [n_g, d_g] per group and False if a matrix was not positive definite or a solution not
+    finite. A pure function of plain arrays, so it can run anywhere (a worker process, another
+    machine). On CUDA each group is one batched call on the padded matrices (padding rows must
+    be the identity); on the CPU each cluster is one call on its exact leading block.
 
     >>> S = np.array([[[4.0, 0.0], [2.0, 3.0]]]); b = np.array([[2.0, 1.0]])
     >>> x, ok = solve_cluster_systems([S], [b])
@@ -87,23 +91,27 @@ def solve_cluster_systems(S_groups: list[np.ndarray], b_groups: list[np.ndarray]
     ([[0.5, 0.0]], True)
     """
     device = torch.device(device)
-
-    def one(g):
-        S = torch.from_numpy(S_groups[g]).to(device)
-        b = torch.from_numpy(b_groups[g]).to(device)
-        L, info = torch.linalg.cholesky_ex(S)
-        x = torch.cholesky_solve(b[..., None], L)[..., 0]
-        good = bool((info == 0).all()) and bool(torch.isfinite(x).all())
-        return x.cpu().numpy(), good
-
-    order = sorted(range(len(S_groups)), key=lambda g: -S_groups[g].shape[0] * S_groups[g].shape[1] ** 3)
-    if device.type == "cpu" and num_threads > 1 and len(order) > 1:
-        with ThreadPoolExecutor(max_workers=num_threads) as pool:
-            results = dict(zip(order, pool.map(one, order)))
-    else:
-        results = {g: one(g) for g in order}
-    xs = [results[g][0] for g in range(len(S_groups))]
-    return xs, all(results[g][1] for g in range(len(S_groups)))
+    xs, good = [], True
+    for g, (S_np, b_np) in enumerate(zip(S_groups, b_groups)):
+        S, b = torch.from_numpy(S_np), torch.from_numpy(b_np)
+        if device.type != "cpu":
+            L, info = torch.linalg.cholesky_ex(S.to(device))
+            x = torch.cholesky_solve(b.to(device)[..., None], L)[..., 0]
+            good = good and bool((info == 0).all()) and bool(torch.isfinite(x).all())
+            xs.append(x.cpu().numpy())
+            continue
+        x = torch.zeros(b.shape, dtype=b.dtype)
+        L_buf = torch.empty(S.shape[1] ** 2, dtype=S.dtype)  # one factor buffer per group: no fresh pages per call
+        info = torch.empty((), dtype=torch.int32)
+        for j in range(S.shape[0]):
+            d = int(dims[g][j]) if dims is not None else S.shape[1]
+            L = L_buf[: d * d].view(d, d).mT  # column-major, as LAPACK writes it
+            torch.linalg.cholesky_ex(S[j, :d, :d], out=(L, info))
+            good = good and int(info) == 0
+            x[j, :d] = torch.cholesky_solve(b[j, :d, None], L)[:, 0]
+        good = good and bool(torch.isfinite(x).all())
+        xs.append(x.numpy())
+    return xs, good
 
 
 class ClusterSchurSolver(LinearSolver):
@@ -146,6 +154,7 @@ class ClusterSchurSolver(LinearSolver):
         self.correct = False  # apply the steepest-descent correction in the next solve
         self._sparse_key = None
         self._sparse_cache = None
+        self._dense_buffer = np.zeros(0)  # the dense clusters' matrices, reused across iterations
         # One cluster until told otherwise; prepared on first use (the loop sets a clustering first).
         self.labels = np.zeros(self.num_cameras, dtype=np.int64)
         self.num_clusters = 1
@@ -195,19 +204,20 @@ class ClusterSchurSolver(LinearSolver):
         self.cluster_cameras = cam_sorted
         self.cluster_start = cstart
 
-        # Dense storage: cluster k (< Kd) is block-major [P_k, P_k, D, D] at mat_off[k] (see the kernel).
+        # Dense storage: cluster k (< Kd) is row-major [D P_k, D P_k] at mat_off[k] (see the kernel).
         mat_off = np.concatenate([[0], np.cumsum((D * padded[:Kd]) ** 2)]).astype(np.int64)
+        self.mat_off = mat_off
         self.dense_size = int(mat_off[-1])
         is_dense_cam = lab < Kd
         self.cam_base = np.zeros(m, dtype=np.int64)
         self.cam_base[is_dense_cam] = mat_off[lab[is_dense_cam]]
-        self.cam_stride = np.zeros(m, dtype=np.int64)
-        self.cam_stride[is_dense_cam] = padded[lab[is_dense_cam]]
+        self.cam_ld = np.zeros(m, dtype=np.int64)
+        self.cam_ld[is_dense_cam] = D * padded[lab[is_dense_cam]]
         self.cam_block = loc.astype(np.int64)
         dcams = np.flatnonzero(is_dense_cam)
         a = np.arange(D)
-        blk = self.cam_base[dcams] + (loc[dcams] * self.cam_stride[dcams] + loc[dcams]) * D * D
-        self.diag_index = (blk[:, None] + a * (D + 1)).ravel()
+        ld = self.cam_ld[dcams][:, None]
+        self.diag_index = (self.cam_base[dcams][:, None] + (loc[dcams][:, None] * D + a) * (ld + 1)).ravel()
         self.diag_scalar = (dcams[:, None] * D + a[None, :]).ravel()
         # Groups of equal padded size: one batched factorisation each.
         self.groups = []
@@ -220,9 +230,9 @@ class ClusterSchurSolver(LinearSolver):
             for j, c in enumerate(range(k, k1)):  # a loop over the clusters of one size class
                 cams[j, : sizes[c]] = cam_sorted[cstart[c] : cstart[c + 1]]
                 pb = np.arange(sizes[c], P)
-                pad_index.append((mat_off[c] + (pb * P + pb) * D * D)[:, None] + a * (D + 1))
+                pad_index.append(mat_off[c] + ((pb[:, None] * D + a) * (P * D + 1)).ravel())
             scal = np.where(cams[:, :, None] >= 0, cams[:, :, None] * D + a, m * D).reshape(k1 - k, P * D)
-            self.groups.append((int(mat_off[k]), k1 - k, P, scal))
+            self.groups.append((int(mat_off[k]), k1 - k, P, scal, D * sizes[k:k1]))
             k = k1
         self.pad_index = np.concatenate(pad_index).ravel() if pad_index else np.zeros(0, np.int64)
 
@@ -256,8 +266,10 @@ class ClusterSchurSolver(LinearSolver):
             cuts = np.searchsorted(cw, np.linspace(0, cw[-1], num_chunks + 1)[1:-1])
             bounds = np.unique(np.concatenate([[0], np.clip(cuts, 0, Kd), [Kd]]))
             self.chunk_ptr = cluster_vptr[bounds].astype(np.int64)
+            self.zero_ptr = mat_off[bounds].astype(np.int64)  # each chunk zeroes its clusters' matrices
         else:
             self.chunk_ptr = np.zeros(1, dtype=np.int64)
+            self.zero_ptr = np.zeros(1, dtype=np.int64)
         self.sparse_vptr0 = int(cluster_vptr[Kd]) if K else 0
         self._prepare_sparse(lab, Kd, cam_sorted, cstart)
         self._prepared = True
@@ -309,11 +321,13 @@ class ClusterSchurSolver(LinearSolver):
 
         self._ensure_prepared()
         m, D = self.num_cameras, self.D
-        S = np.zeros(self.dense_size)
+        if self._dense_buffer.size < self.dense_size:  # grown with headroom: the next clusterings differ a little
+            self._dense_buffer = np.empty(self.dense_size + self.dense_size // 4)
+        S = self._dense_buffer[: self.dense_size]  # zeroed by the kernel, chunk by chunk
         rhs = np.zeros(m * D)
         ok = cluster_schur_eliminate(x["W"], x["V"], x["r"], self.order, self.vptr, self.vpoint, self.cam, x["damp_p"],
-                                     x["cn_p"], x["g_p"], self.correct, self.cam_base, self.cam_block, self.cam_stride,
-                                     self.chunk_ptr, self.max_track, S, rhs)
+                                     x["cn_p"], x["g_p"], self.correct, self.cam_base, self.cam_block, self.cam_ld,
+                                     self.chunk_ptr, self.zero_ptr, self.max_track, S, rhs)
         if not ok:
             return None
         S[self.diag_index] += x["damp_c"].reshape(-1)[self.diag_scalar]
@@ -355,13 +369,11 @@ class ClusterSchurSolver(LinearSolver):
         return sp.csc_matrix((Ssp[perm], indices, indptr), shape=(ms * self.D,) * 2)
 
     def _dense_matrices(self, S):
-        """The dense clusters as row-major [n_g, D P_g, D P_g] matrices per group (from block-major storage)."""
+        """The dense clusters as [n_g, D P_g, D P_g] matrices per group with the lower triangle
+        filled: column-major views of ``S`` (the kernel writes the upper triangle row-major)."""
         D = self.D
-        out = []
-        for off, count, P, _ in self.groups:
-            blocks = S[off : off + count * (P * D) ** 2].reshape(count, P, P, D, D)
-            out.append(np.ascontiguousarray(blocks.transpose(0, 1, 3, 2, 4)).reshape(count, P * D, P * D))
-        return out
+        return [S[off : off + count * (P * D) ** 2].reshape(count, P * D, P * D).transpose(0, 2, 1)
+                for off, count, P, _, _ in self.groups]
 
     def reduced_camera_system(self, lin, damping):
         """(S' as a full symmetric SciPy CSC matrix over all cameras, b'), or None if a block is not SPD.
@@ -374,7 +386,7 @@ class ClusterSchurSolver(LinearSolver):
         S, A, rhs = system
         m, D = self.num_cameras, self.D
         rows, cols, vals = [], [], []
-        for blocks, (_, count, _, scal) in zip(self._dense_matrices(S), self.groups):
+        for blocks, (_, count, _, scal, _) in zip(self._dense_matrices(S), self.groups):
             full = np.tril(blocks) + np.transpose(np.tril(blocks, -1), (0, 2, 1))
             keep = scal < m * D
             for j in range(count):
@@ -413,12 +425,12 @@ class ClusterSchurSolver(LinearSolver):
         if self.groups:
             rhs_ext = np.append(rhs, 0.0)
             S_groups = self._dense_matrices(S)
-            b_groups = [rhs_ext[scal] for _, _, _, scal in self.groups]
-            xs, ok = solve_cluster_systems(S_groups, b_groups, device=device, num_threads=self.options.num_threads)
+            b_groups = [rhs_ext[scal] for _, _, _, scal, _ in self.groups]
+            xs, ok = solve_cluster_systems(S_groups, b_groups, dims=[g[4] for g in self.groups], device=device)
             if not ok:
                 return None, "a cluster's reduced camera system is not positive definite"
             dc_ext = np.zeros(m * D + 1)
-            for (_, _, _, scal), xg in zip(self.groups, xs):
+            for (_, _, _, scal, _), xg in zip(self.groups, xs):
                 dc_ext[scal] = xg
             dc = dc_ext[:-1]
         if A is not None:
