@@ -29,20 +29,20 @@ from __future__ import annotations
 import numba as nb
 import numpy as np
 
-from sbax.kernels.schur import _spd_inverse
+from sbax.kernels.schur import _accumulate_point, _block_update, _eliminate_point, _spd_inverse
 
 
 @nb.njit(cache=True, parallel=True, fastmath={"contract", "reassoc"})
 def cluster_schur_eliminate(W, V, r, order, vptr, vpoint, cam, damp_p, cn_p, g_p, correct,
-                            cam_base, cam_block, cam_ld, chunk_ptr, zero_ptr, max_track, S, rhs):
+                            cam_base, cam_block, cam_ld, rhs_base, chunk_ptr, zero_ptr, max_track, S, rhs):
     """Accumulates the dense per-cluster S_c into ``S`` and E C⁻¹ g into ``rhs [m·D]`` (camera
     scalar order). Virtual points ``chunk_ptr[k]:chunk_ptr[k+1]`` form chunk k. Returns False if
     a virtual point block C_v is not positive definite.
 
     W [q, R, D], V [q, R, 3], r [q, R]; order [q], vptr [nv+1], vpoint [nv], cam [q];
-    damp_p, cn_p, g_p [n, 3]: the physical points' damping, diag(Σ VᵀV) and gradient.
+    damp_p, cn_p, g_p [n, 3]: the physical points' damping, diag(Σ VᵀV) and gradient;
+    rhs_base [q]: where observation i's camera starts in ``rhs`` (cam[i]·D).
     """
-    R = W.shape[1]
     D = W.shape[2]
     num_chunks = chunk_ptr.shape[0] - 1
     ok_parts = np.ones(max(num_chunks, 1), dtype=np.bool_)
@@ -56,78 +56,22 @@ def cluster_schur_eliminate(W, V, r, order, vptr, vpoint, cam, damp_p, cn_p, g_p
         C = np.empty((3, 3))
         L = np.empty((3, 3))
         Ci = np.empty((3, 3))
-        cn = np.empty(3)
         g = np.empty(3)
         for v in range(v0, v1):
             s0 = vptr[v]
             t = vptr[v + 1] - s0
             p = vpoint[v]
-            c00 = 0.0
-            c01 = 0.0
-            c02 = 0.0
-            c11 = 0.0
-            c12 = 0.0
-            c22 = 0.0
-            g0 = 0.0
-            g1 = 0.0
-            g2 = 0.0
-            for k in range(t):
-                i = order[s0 + k]
-                for rr in range(R):
-                    a0 = V[i, rr, 0]
-                    a1 = V[i, rr, 1]
-                    a2 = V[i, rr, 2]
-                    rv = r[i, rr]
-                    g0 += a0 * rv
-                    g1 += a1 * rv
-                    g2 += a2 * rv
-                    c00 += a0 * a0
-                    c01 += a0 * a1
-                    c02 += a0 * a2
-                    c11 += a1 * a1
-                    c12 += a1 * a2
-                    c22 += a2 * a2
-                for b in range(3):
-                    for c in range(D):
-                        Et[k, b, c] = 0.0
-                for rr in range(R):
-                    for b in range(3):
-                        vb = V[i, rr, b]
-                        for c in range(D):
-                            Et[k, b, c] += W[i, rr, c] * vb
-            cn[0] = c00
-            cn[1] = c11
-            cn[2] = c22
-            g[0] = g0
-            g[1] = g1
-            g[2] = g2
+            _accumulate_point(W, V, r, order, s0, t, Et, C, g)
             for a in range(3):
-                d = damp_p[p, a] * cn[a] / cn_p[p, a] if cn_p[p, a] > 0.0 else damp_p[p, a]
+                cn = C[a, a]
+                d = damp_p[p, a] * cn / cn_p[p, a] if cn_p[p, a] > 0.0 else damp_p[p, a]
                 if correct:
                     h = cn_p[p, a] + damp_p[p, a]
-                    g[a] = (cn[a] + d) * g_p[p, a] / h if h > 0.0 else 0.0
-                C[a, a] = cn[a] + d
-            C[0, 1] = c01
-            C[1, 0] = c01
-            C[0, 2] = c02
-            C[2, 0] = c02
-            C[1, 2] = c12
-            C[2, 1] = c12
+                    g[a] = (cn + d) * g_p[p, a] / h if h > 0.0 else 0.0
+                C[a, a] = cn + d
             if not _spd_inverse(C, L, Ci):
                 ok_parts[chunk] = False
-            w0 = Ci[0, 0] * g[0] + Ci[0, 1] * g[1] + Ci[0, 2] * g[2]
-            w1 = Ci[1, 0] * g[0] + Ci[1, 1] * g[1] + Ci[1, 2] * g[2]
-            w2 = Ci[2, 0] * g[0] + Ci[2, 1] * g[1] + Ci[2, 2] * g[2]
-            for k in range(t):
-                base = cam[order[s0 + k]] * D
-                for c in range(D):
-                    e0 = Et[k, 0, c]
-                    e1 = Et[k, 1, c]
-                    e2 = Et[k, 2, c]
-                    Ft[k, 0, c] = e0 * Ci[0, 0] + e1 * Ci[1, 0] + e2 * Ci[2, 0]
-                    Ft[k, 1, c] = e0 * Ci[0, 1] + e1 * Ci[1, 1] + e2 * Ci[2, 1]
-                    Ft[k, 2, c] = e0 * Ci[0, 2] + e1 * Ci[1, 2] + e2 * Ci[2, 2]
-                    rhs[base + c] += e0 * w0 + e1 * w1 + e2 * w2
+            _eliminate_point(Et, Ci, g, order, s0, t, rhs_base, Ft, rhs)
             for k1 in range(t):
                 i = order[s0 + k1]
                 ci = cam[i]
@@ -139,43 +83,19 @@ def cluster_schur_eliminate(W, V, r, order, vptr, vpoint, cam, damp_p, cn_p, g_p
                 f2v = Ft[k1, 2]
                 # diagonal block: W_iᵀW_i − F_i E_iᵀ, in full
                 blk = mat + bi * D * N + bi * D
-                e0v = Et[k1, 0]
-                e1v = Et[k1, 1]
-                e2v = Et[k1, 2]
-                for x in range(D):
-                    f0 = f0v[x]
-                    f1 = f1v[x]
-                    f2 = f2v[x]
-                    row = S[blk + x * N : blk + x * N + D]
-                    for y in range(D):
-                        row[y] -= f0 * e0v[y] + f1 * e1v[y] + f2 * e2v[y]
-                    for rr in range(R):
-                        wx = W[i, rr, x]
-                        wr = W[i, rr]
-                        for y in range(D):
-                            row[y] += wx * wr[y]
+                _block_update(S, blk, N, f0v, f1v, f2v, Et[k1, 0], Et[k1, 1], Et[k1, 2], W, i, True)
                 for k2 in range(k1 + 1, t):
                     bj = cam_block[cam[order[s0 + k2]]]
                     if bj > bi:
                         # upper block (block row of camera i, block column of camera j) = −F_i E_jᵀ
-                        blk = mat + bi * D * N + bj * D
-                        e0v = Et[k2, 0]
-                        e1v = Et[k2, 1]
-                        e2v = Et[k2, 2]
-                        for x in range(D):
-                            f0 = f0v[x]
-                            f1 = f1v[x]
-                            f2 = f2v[x]
-                            row = S[blk + x * N : blk + x * N + D]
-                            for y in range(D):
-                                row[y] -= f0 * e0v[y] + f1 * e1v[y] + f2 * e2v[y]
+                        _block_update(S, mat + bi * D * N + bj * D, N, f0v, f1v, f2v, Et[k2, 0], Et[k2, 1], Et[k2, 2], W, i, False)
                     else:
                         # bj < bi (observations not sorted by camera) or a repeated observation (bj == bi):
                         # the block (j, i) = −E_j F_iᵀ
                         blk = mat + bj * D * N + bi * D
                         for y in range(D):
                             for x in range(D):
-                                val = f0v[x] * Et[k2, 0, y] + f1v[x] * Et[k2, 1, y] + f2v[x] * Et[k2, 2, y]
+                                val = Ft[k1, 0, x] * Et[k2, 0, y] + Ft[k1, 1, x] * Et[k2, 1, y] + Ft[k1, 2, x] * Et[k2, 2, y]
                                 S[blk + y * N + x] -= val
                                 if bj == bi:
                                     S[blk + x * N + y] -= val

@@ -212,6 +212,99 @@ def _spd_inverse(C, L, out):
     return True
 
 
+@nb.njit(inline="always")
+def _accumulate_point(W, V, r, order, s0, t, Et, C, g):
+    """One (virtual) point's observations ``order[s0:s0+t]``: C = Σ V_iᵀV_i [3, 3] (no damping),
+    g = Σ V_iᵀr_i [3] and Et[k] = (W_kᵀV_k)ᵀ [3, D] per observation k."""
+    R = W.shape[1]
+    D = W.shape[2]
+    c00 = 0.0
+    c01 = 0.0
+    c02 = 0.0
+    c11 = 0.0
+    c12 = 0.0
+    c22 = 0.0
+    g0 = 0.0
+    g1 = 0.0
+    g2 = 0.0
+    for k in range(t):
+        i = order[s0 + k]
+        for rr in range(R):
+            v0 = V[i, rr, 0]
+            v1 = V[i, rr, 1]
+            v2 = V[i, rr, 2]
+            rv = r[i, rr]
+            g0 += v0 * rv
+            g1 += v1 * rv
+            g2 += v2 * rv
+            c00 += v0 * v0
+            c01 += v0 * v1
+            c02 += v0 * v2
+            c11 += v1 * v1
+            c12 += v1 * v2
+            c22 += v2 * v2
+        for b in range(3):
+            for c in range(D):
+                Et[k, b, c] = 0.0
+        for rr in range(R):
+            for b in range(3):
+                vb = V[i, rr, b]
+                for c in range(D):
+                    Et[k, b, c] += W[i, rr, c] * vb
+    C[0, 0] = c00
+    C[0, 1] = c01
+    C[0, 2] = c02
+    C[1, 0] = c01
+    C[1, 1] = c11
+    C[1, 2] = c12
+    C[2, 0] = c02
+    C[2, 1] = c12
+    C[2, 2] = c22
+    g[0] = g0
+    g[1] = g1
+    g[2] = g2
+
+
+@nb.njit(inline="always")
+def _eliminate_point(Et, Ci, g, order, s0, t, rhs_base, Ft, rhs):
+    """Ft[k] = (E_k C⁻¹)ᵀ [3, D] per observation and rhs[rhs_base[i] + c] += (E_i C⁻¹ g)_c."""
+    D = Et.shape[2]
+    w0 = Ci[0, 0] * g[0] + Ci[0, 1] * g[1] + Ci[0, 2] * g[2]
+    w1 = Ci[1, 0] * g[0] + Ci[1, 1] * g[1] + Ci[1, 2] * g[2]
+    w2 = Ci[2, 0] * g[0] + Ci[2, 1] * g[1] + Ci[2, 2] * g[2]
+    for k in range(t):
+        base = rhs_base[order[s0 + k]]
+        for c in range(D):
+            e0 = Et[k, 0, c]
+            e1 = Et[k, 1, c]
+            e2 = Et[k, 2, c]
+            Ft[k, 0, c] = e0 * Ci[0, 0] + e1 * Ci[1, 0] + e2 * Ci[2, 0]
+            Ft[k, 1, c] = e0 * Ci[0, 1] + e1 * Ci[1, 1] + e2 * Ci[2, 1]
+            Ft[k, 2, c] = e0 * Ci[0, 2] + e1 * Ci[1, 2] + e2 * Ci[2, 2]
+            rhs[base + c] += e0 * w0 + e1 * w1 + e2 * w2
+
+
+@nb.njit(inline="always")
+def _block_update(S, blk, ld, f0v, f1v, f2v, e0v, e1v, e2v, W, i, add_wtw):
+    """S[blk + x·ld + y] −= Σ_b f_b[x] e_b[y] (F Eᵀ, F and E given by their three columns): one
+    D × D block of a matrix with leading dimension ``ld``. With ``add_wtw`` (a camera's diagonal
+    block) it also adds (W_iᵀW_i)[x, y], each row read and written once."""
+    R = W.shape[1]
+    D = e0v.shape[0]
+    for x in range(D):
+        f0 = f0v[x]
+        f1 = f1v[x]
+        f2 = f2v[x]
+        row = S[blk + x * ld : blk + x * ld + D]
+        for y in range(D):
+            row[y] -= f0 * e0v[y] + f1 * e1v[y] + f2 * e2v[y]
+        if add_wtw:
+            for rr in range(R):
+                wr = W[i, rr]
+                wx = wr[x]
+                for y in range(D):
+                    row[y] += wx * wr[y]
+
 @nb.njit(cache=True, parallel=True, fastmath={"contract", "reassoc"})
 def schur_eliminate_ba(W, V, r, ptr, order, row_ptr, col_idx, blk, damp_e, f_scalar, num_f_scalars, flat_size, num_chunks, max_track, point_order,
                        ge_in, use_ge_in):
@@ -226,7 +319,6 @@ def schur_eliminate_ba(W, V, r, ptr, order, row_ptr, col_idx, blk, damp_e, f_sca
     """
     n = ptr.shape[0] - 1
     D = W.shape[2]
-    R = W.shape[1]
     S_parts = np.zeros((num_chunks, flat_size))
     rhs_parts = np.zeros((num_chunks, num_f_scalars))
     Cinv_all = np.zeros((n, 3, 3))
@@ -238,117 +330,52 @@ def schur_eliminate_ba(W, V, r, ptr, order, row_ptr, col_idx, blk, damp_e, f_sca
         S = S_parts[chunk]
         rhs = rhs_parts[chunk]
         Et = np.empty((max_track, 3, D))  # E_i transposed: [b, c]
-        F = np.empty((max_track, D, 3))
+        Ft = np.empty((max_track, 3, D))  # F_i transposed
         C = np.empty((3, 3))
         L = np.empty((3, 3))
         Ci = np.empty((3, 3))
+        g = np.empty(3)
+        rhs_base = f_scalar[:, 0]
         for pp in range(p0, p1):
             p = point_order[pp]
             s0 = ptr[p]
             t = ptr[p + 1] - s0
-            c00 = damp_e[p, 0]
-            c11 = damp_e[p, 1]
-            c22 = damp_e[p, 2]
-            c01 = 0.0
-            c02 = 0.0
-            c12 = 0.0
-            g0 = 0.0
-            g1 = 0.0
-            g2 = 0.0
-            for k in range(t):
-                i = order[s0 + k]
-                for rr in range(R):
-                    v0 = V[i, rr, 0]
-                    v1 = V[i, rr, 1]
-                    v2 = V[i, rr, 2]
-                    rv = r[i, rr]
-                    g0 += v0 * rv
-                    g1 += v1 * rv
-                    g2 += v2 * rv
-                    c00 += v0 * v0
-                    c01 += v0 * v1
-                    c02 += v0 * v2
-                    c11 += v1 * v1
-                    c12 += v1 * v2
-                    c22 += v2 * v2
-                for b in range(3):
-                    for c in range(D):
-                        Et[k, b, c] = 0.0
-                for rr in range(R):
-                    for b in range(3):
-                        vb = V[i, rr, b]
-                        for c in range(D):
-                            Et[k, b, c] += W[i, rr, c] * vb
-            C[0, 0] = c00
-            C[0, 1] = c01
-            C[0, 2] = c02
-            C[1, 0] = c01
-            C[1, 1] = c11
-            C[1, 2] = c12
-            C[2, 0] = c02
-            C[2, 1] = c12
-            C[2, 2] = c22
+            _accumulate_point(W, V, r, order, s0, t, Et, C, g)
+            for a in range(3):
+                C[a, a] += damp_e[p, a]
             if not _spd_inverse(C, L, Ci):
                 ok_parts[chunk] = False
             for a in range(3):
                 for b in range(3):
                     Cinv_all[p, a, b] = Ci[a, b]
             if use_ge_in:
-                g0 = ge_in[p, 0]
-                g1 = ge_in[p, 1]
-                g2 = ge_in[p, 2]
-            ge_all[p, 0] = g0
-            ge_all[p, 1] = g1
-            ge_all[p, 2] = g2
-            w0 = Ci[0, 0] * g0 + Ci[0, 1] * g1 + Ci[0, 2] * g2
-            w1 = Ci[1, 0] * g0 + Ci[1, 1] * g1 + Ci[1, 2] * g2
-            w2 = Ci[2, 0] * g0 + Ci[2, 1] * g1 + Ci[2, 2] * g2
-            for k in range(t):
-                i = order[s0 + k]
-                base = f_scalar[i, 0]
-                for c in range(D):
-                    e0 = Et[k, 0, c]
-                    e1 = Et[k, 1, c]
-                    e2 = Et[k, 2, c]
-                    F[k, c, 0] = e0 * Ci[0, 0] + e1 * Ci[1, 0] + e2 * Ci[2, 0]
-                    F[k, c, 1] = e0 * Ci[0, 1] + e1 * Ci[1, 1] + e2 * Ci[2, 1]
-                    F[k, c, 2] = e0 * Ci[0, 2] + e1 * Ci[1, 2] + e2 * Ci[2, 2]
-                    rhs[base + c] += e0 * w0 + e1 * w1 + e2 * w2
+                for a in range(3):
+                    g[a] = ge_in[p, a]
+            for a in range(3):
+                ge_all[p, a] = g[a]
+            _eliminate_point(Et, Ci, g, order, s0, t, rhs_base, Ft, rhs)
             for k1 in range(t):
                 i = order[s0 + k1]
-                Fi = F[k1]
+                f0v = Ft[k1, 0]
+                f1v = Ft[k1, 1]
+                f2v = Ft[k1, 2]
                 for k2 in range(k1, t):
                     j = order[s0 + k2]
                     row = blk[i, 0]
                     col = blk[j, 0]
                     slot = _block_slot(row_ptr, col_idx, min(row, col), max(row, col)) * D * D
-                    e0 = Et[k2, 0]
-                    e1 = Et[k2, 1]
-                    e2 = Et[k2, 2]
-                    if k1 == k2 or row < col:
-                        for x in range(D):
-                            f0 = Fi[x, 0]
-                            f1 = Fi[x, 1]
-                            f2 = Fi[x, 2]
-                            out = S[slot + x * D : slot + (x + 1) * D]
-                            for y in range(D):
-                                out[y] -= f0 * e0[y] + f1 * e1[y] + f2 * e2[y]
-                        if k1 == k2:
-                            for rr in range(R):
-                                wi = W[i, rr]
-                                for x in range(D):
-                                    wx = wi[x]
-                                    out = S[slot + x * D : slot + (x + 1) * D]
-                                    for y in range(D):
-                                        out[y] += wx * wi[y]
+                    if k1 == k2:
+                        _block_update(S, slot, D, f0v, f1v, f2v, Et[k2, 0], Et[k2, 1], Et[k2, 2], W, i, True)
+                    elif row < col:
+                        _block_update(S, slot, D, f0v, f1v, f2v, Et[k2, 0], Et[k2, 1], Et[k2, 2], W, i, False)
                     else:
                         # row > col (observations not ordered by camera) or a duplicate observation (row == col)
                         for x in range(D):
-                            f0 = Fi[x, 0]
-                            f1 = Fi[x, 1]
-                            f2 = Fi[x, 2]
+                            f0 = Ft[k1, 0, x]
+                            f1 = Ft[k1, 1, x]
+                            f2 = Ft[k1, 2, x]
                             for y in range(D):
-                                v = f0 * e0[y] + f1 * e1[y] + f2 * e2[y]
+                                v = f0 * Et[k2, 0, y] + f1 * Et[k2, 1, y] + f2 * Et[k2, 2, y]
                                 if row > col:
                                     S[slot + y * D + x] -= v
                                 else:

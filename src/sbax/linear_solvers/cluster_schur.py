@@ -146,6 +146,7 @@ class ClusterSchurSolver(LinearSolver):
         self.num_points = problem.parameter_groups[e_name].num_blocks
         self.D = problem.parameter_groups[self.c_name].block_size
         self.cam = rg.indices[self.c_pos].cpu().numpy().astype(np.int64)
+        self.cam_scalar = self.cam * self.D  # where each observation's camera starts in the camera vector
         self.pt = rg.indices[self.e_pos].cpu().numpy().astype(np.int64)
         # Physical points' observations (for the point step), sorted by camera within a point.
         self.phys_order = np.lexsort((self.cam, self.pt)).astype(np.int64)
@@ -327,7 +328,7 @@ class ClusterSchurSolver(LinearSolver):
         rhs = np.zeros(m * D)
         ok = cluster_schur_eliminate(x["W"], x["V"], x["r"], self.order, self.vptr, self.vpoint, self.cam, x["damp_p"],
                                      x["cn_p"], x["g_p"], self.correct, self.cam_base, self.cam_block, self.cam_ld,
-                                     self.chunk_ptr, self.zero_ptr, self.max_track, S, rhs)
+                                     self.cam_scalar, self.chunk_ptr, self.zero_ptr, self.max_track, S, rhs)
         if not ok:
             return None
         S[self.diag_index] += x["damp_c"].reshape(-1)[self.diag_scalar]
