@@ -105,3 +105,29 @@ def test_small_rotation_branch_matches_autodiff():
 
 def test_num_intrinsics_table_is_complete():
     assert set(NUM_INTRINSICS) == set(CameraModel)
+
+
+def test_compiled_products_equal_torch_reference(ladybug):
+    """Jᵀy, Jx and diag(JᵀJ) from sbax.kernels.products against the evaluator's torch code."""
+    from sbax.evaluator import Evaluator, Linearization
+
+    problem = problem_from_scene(read_bal(ladybug))
+    values = problem.values()
+    lin = Evaluator(problem).linearize(values)
+    ref = Linearization(problem, lin.groups, lin.cost)
+    ref.use_compiled = False
+    assert lin._compiled(lin.groups[0].jacobians[0]) and not ref._compiled(lin.groups[0].jacobians[0])
+    gen = torch.Generator().manual_seed(0)
+    x = {n: torch.randn(v.shape, generator=gen, dtype=v.dtype) for n, v in values.items()}
+    y = [torch.randn(gl.residuals.shape, generator=gen, dtype=gl.residuals.dtype) for gl in lin.groups]
+
+    def close(a, b):
+        assert float((a - b).abs().max()) <= 1e-12 * float(b.abs().max()), (float((a - b).abs().max()), float(b.abs().max()))
+
+    for fast, slow in ((lin.jt(y), ref.jt(y)), (lin.jacobian_column_norms_squared(), ref.jacobian_column_norms_squared()),
+                       (lin.gradient, ref.gradient)):
+        assert fast.keys() == slow.keys()
+        for name in fast:
+            close(fast[name], slow[name])
+    for a, b in zip(lin.j(x), ref.j(x)):
+        close(a, b)

@@ -36,7 +36,7 @@ def _add_solve_options(p: argparse.ArgumentParser) -> None:
     p.add_argument("--learning-rate", type=float, default=1e-3, help="sgd/rmsprop/adam")
     p.add_argument("--clustering", default="stochastic", choices=["stochastic", "fixed", "louvain", "kmeans", "ncut"], help="STBA")
     p.add_argument("--no-correction", action="store_true", help="STBA: no steepest-descent correction (STBA*)")
-    p.add_argument("--cluster-solve", default="dense", choices=["dense", "cholmod"], help="STBA: dense batched Cholesky per cluster, or CHOLMOD")
+    p.add_argument("--cluster-solve", default="dense", choices=["dense", "cholmod"], help="STBA: dense Cholesky per cluster, or CHOLMOD")
     p.add_argument("--edge-weighting", default="covisible", choices=["covisible", "jaccard"], help="STBA camera graph (jaccard: public code)")
     p.add_argument("--local-softmax", action="store_true", help="STBA SGC: per-cluster softmax (public code)")
     p.add_argument("--complementary", action="store_true", help="STBA SGC: first merge the pairs the last clustering cut (public code)")

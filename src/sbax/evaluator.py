@@ -14,6 +14,7 @@ from dataclasses import dataclass
 
 import torch
 
+from sbax.kernels import use_kernels
 from sbax.losses import triggs_correction
 from sbax.problem import Problem, ResidualGroup
 
@@ -54,13 +55,31 @@ class Linearization:
         for a in range(0, q, self.CHUNK):
             yield a, min(q, a + self.CHUNK)
 
+    # The compiled kernels (sbax.kernels.products) serve CPU tensors; False: the torch reference.
+    use_compiled = True
+
+    def _compiled(self, *tensors) -> bool:
+        return self.use_compiled and use_kernels(*tensors) and all(t.dtype in (torch.float32, torch.float64) for t in tensors)
+
+    def _scatter_jt(self, out, idx, J, y, squared: bool) -> None:
+        """out += Jᵀ y (or diag(JᵀJ) with ``squared``) for one argument's block column."""
+        if self._compiled(J, y, out):
+            from sbax.kernels.products import scatter_jt
+
+            chunks = max(1, min(torch.get_num_threads(), idx.shape[0] // 4096))
+            host = lambda t: t.detach().contiguous().numpy()  # noqa: E731
+            out += torch.from_numpy(scatter_jt(host(J), host(y), host(idx), out.shape[0], squared, chunks))
+            return
+        for a, b in self._ranges(idx.shape[0]):
+            prod = torch.einsum("qrd,qrd->qd", J[a:b], J[a:b]) if squared else torch.einsum("qrd,qr->qd", J[a:b], y[a:b])
+            out.index_add_(0, idx[a:b], prod)
+
     def jt(self, ys: list[torch.Tensor]) -> dict[str, torch.Tensor]:
         """Jᵀ y for ``ys`` = one ``[q, r]`` per residual group."""
         out = self.zeros_like_parameters()
         for gl, y in zip(self.groups, ys):
             for arg, idx, J in zip(gl.group.arguments, gl.group.indices, gl.jacobians):
-                for a, b in self._ranges(idx.shape[0]):
-                    out[arg].index_add_(0, idx[a:b], torch.einsum("qrd,qr->qd", J[a:b], y[a:b]))
+                self._scatter_jt(out[arg], idx, J, y, False)
         return out
 
     def j(self, x: dict[str, torch.Tensor]) -> list[torch.Tensor]:
@@ -69,6 +88,12 @@ class Linearization:
         for gl in self.groups:
             y = torch.zeros_like(gl.residuals)
             for arg, idx, J in zip(gl.group.arguments, gl.group.indices, gl.jacobians):
+                if self._compiled(J, x[arg], y):
+                    from sbax.kernels.products import gather_j
+
+                    host = lambda t: t.detach().contiguous().numpy()  # noqa: E731
+                    gather_j(host(J), host(x[arg]), host(idx), y.numpy())
+                    continue
                 for a, b in self._ranges(idx.shape[0]):
                     y[a:b] += torch.einsum("qrd,qd->qr", J[a:b], x[arg][idx[a:b]])
             outs.append(y)
@@ -86,8 +111,7 @@ class Linearization:
             out = self.zeros_like_parameters()
             for gl in self.groups:
                 for arg, idx, J in zip(gl.group.arguments, gl.group.indices, gl.jacobians):
-                    for a, b in self._ranges(idx.shape[0]):
-                        out[arg].index_add_(0, idx[a:b], torch.einsum("qrd,qrd->qd", J[a:b], J[a:b]))
+                    self._scatter_jt(out[arg], idx, J, gl.residuals, True)
             self._column_norms = out
         return self._column_norms
 

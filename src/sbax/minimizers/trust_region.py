@@ -13,9 +13,13 @@ give NO_CONVERGENCE. The loop is monotone, so the point it returns is the best s
 
 At the top of every iteration the loop's whole state is a :class:`TrustRegionState`; the
 ``state_callbacks`` see it (a checkpoint writer keeps it), and ``minimize(values, state=...)``
-continues from one to the same result as the unbroken solve. Ctrl-C (KeyboardInterrupt) ends
-the solve with USER_INTERRUPT and the best point reached; ``self.state`` then is the state at
-the top of the interrupted iteration, from which a resumed solve repeats it exactly.
+continues from one to the same result as the unbroken solve. Ctrl-C ends the solve with
+USER_INTERRUPT and the best point reached. In the main thread the loop takes SIGINT over while
+it runs: the first one is noted and the solve ends at the top of the next iteration (never in
+the middle of a compiled kernel, where an exception cannot be raised cleanly); a second one
+raises KeyboardInterrupt at once. A KeyboardInterrupt raised inside an iteration (another
+thread's handler, a callback) ends it the same way; ``self.state`` then is the state at the
+top of the interrupted iteration, from which a resumed solve repeats it exactly.
 
 Levenberg–Marquardt, Dog-leg and STBA are strategies / linear solvers of this one loop.
 """
@@ -24,6 +28,8 @@ from __future__ import annotations
 
 import logging
 import math
+import signal
+import threading
 import time
 from typing import Callable
 
@@ -39,6 +45,45 @@ log = logging.getLogger(__name__)
 
 Callback = Callable[[IterationSummary], "bool | None"]  # return False to stop (USER_SUCCESS)
 StateCallback = Callable[[TrustRegionState], None]  # sees the state at the top of each iteration
+
+
+class _DeferredInterrupt:
+    """While active (main thread only), the first SIGINT sets ``requested``; a second one raises
+    KeyboardInterrupt at once. The previous handler is restored on exit."""
+
+    def __init__(self):
+        self.requested = False
+        self._previous = None
+        self._installed = False
+
+    def _handle(self, signum, frame):
+        if self.requested:
+            raise KeyboardInterrupt
+        self.requested = True
+        log.warning("interrupt requested: the solve ends after this iteration (Ctrl-C again to stop at once)")
+
+    def __enter__(self):
+        if threading.current_thread() is threading.main_thread() and signal.getsignal(signal.SIGINT) is signal.default_int_handler:
+            self._previous = signal.signal(signal.SIGINT, self._handle)
+            self._installed = True
+        return self
+
+    def __exit__(self, *exc):
+        if self._installed:
+            signal.signal(signal.SIGINT, self._previous)
+            self._installed = False
+        return False
+
+
+def _interrupted(exc: BaseException) -> bool:
+    """True if ``exc`` is, or was caused by, a KeyboardInterrupt (numba reports one that lands
+    inside a compiled call as a SystemError whose cause is the interrupt)."""
+    seen = 0
+    while exc is not None and seen < 16:
+        if isinstance(exc, KeyboardInterrupt):
+            return True
+        exc, seen = exc.__cause__ or exc.__context__, seen + 1
+    return False
 
 
 def _plus(problem, values, step):
@@ -193,9 +238,14 @@ class TrustRegionMinimizer:
             records.append(record)
             return self._notify(record)
 
+        interrupt = _DeferredInterrupt()
         try:
+            interrupt.__enter__()
             while True:
                 self._snapshot(iteration, x, cost, initial_cost, scaling, invalid_steps, records, now())
+                if interrupt.requested:
+                    return finish(TerminationType.USER_INTERRUPT, f"Interrupted (SIGINT) after iteration {iteration}; the best point reached is kept.",
+                                  x, cost, initial_cost)
                 if iteration >= o.max_num_iterations:
                     return finish(TerminationType.NO_CONVERGENCE, f"Maximum number of iterations reached. Number of iterations: {iteration}.", x, cost, initial_cost)
                 elapsed = now()
@@ -275,6 +325,10 @@ class TrustRegionMinimizer:
                     return finish(TerminationType.CONVERGENCE, f"Gradient tolerance reached. Gradient max norm: {grad_norm:.6e} <= {o.gradient_tolerance:.6e}", x, cost, initial_cost)
                 if self.strategy.radius < o.min_trust_region_radius:
                     return finish(TerminationType.CONVERGENCE, f"Minimum trust region radius reached. Trust region radius: {self.strategy.radius:.6e} <= {o.min_trust_region_radius:.6e}", x, cost, initial_cost)
-        except KeyboardInterrupt:
+        except (KeyboardInterrupt, SystemError) as exc:
+            if not _interrupted(exc):
+                raise
             return finish(TerminationType.USER_INTERRUPT, f"Interrupted (SIGINT) in iteration {iteration}; the best point reached is kept.",
                           x, cost, initial_cost)
+        finally:
+            interrupt.__exit__(None, None, None)

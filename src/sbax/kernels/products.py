@@ -1,0 +1,50 @@
+"""Numba kernels for the Jacobian products of :class:`sbax.evaluator.Linearization` (CPU).
+
+One argument of one residual group at a time: J [q, R, D] (residual i's block for the
+parameter block ``idx[i]``). The torch code in the evaluator (``index_add_`` of ``einsum``
+products) is the reference and the CUDA path; these are the same sums without the
+[q, D] temporaries, in parallel over chunks of residuals. A scatter-add chunk writes its own
+copy of the output, and the copies are summed, so no two threads write the same memory.
+"""
+
+from __future__ import annotations
+
+import numba as nb
+import numpy as np
+
+
+@nb.njit(cache=True, parallel=True, fastmath={"contract", "reassoc"})
+def scatter_jt(J, y, idx, num_blocks, squared, num_chunks):
+    """out[k] = Σ_{i: idx[i] = k} J_iᵀ y_i, or with ``squared`` Σ_i Σ_r J_i[r, :]² (diag(JᵀJ));
+    returns out [num_blocks, D]."""
+    q = J.shape[0]
+    R = J.shape[1]
+    D = J.shape[2]
+    parts = np.zeros((num_chunks, num_blocks, D), dtype=J.dtype)
+    for c in nb.prange(num_chunks):
+        out = parts[c]
+        for i in range((q * c) // num_chunks, (q * (c + 1)) // num_chunks):
+            k = idx[i]
+            for rr in range(R):
+                yr = y[i, rr]
+                for d in range(D):
+                    v = J[i, rr, d]
+                    out[k, d] += v * v if squared else v * yr
+    for c in range(1, num_chunks):
+        parts[0] += parts[c]
+    return parts[0]
+
+
+@nb.njit(cache=True, parallel=True, fastmath={"contract", "reassoc"})
+def gather_j(J, x, idx, y):
+    """y_i += J_i x[idx[i]] for every residual i (y [q, R], x [num_blocks, D])."""
+    q = J.shape[0]
+    R = J.shape[1]
+    D = J.shape[2]
+    for i in nb.prange(q):
+        k = idx[i]
+        for rr in range(R):
+            s = 0.0
+            for d in range(D):
+                s += J[i, rr, d] * x[k, d]
+            y[i, rr] += s
