@@ -235,6 +235,9 @@ def run_solve(scene, args, *, input_path: str | None, progress=None):
                 for record in resume.records:
                     (progress.print if progress is not None else print)(format_iteration(record))
         checkpointer = Checkpointer(checkpoint_dir, fingerprint, every=args.checkpoint_every)
+    from sbax.kernels import warm_up
+
+    warm_up()  # the JIT runtime's one-time start-up, before the solve's clock
     try:
         values, summary = solve(problem, options, callbacks=callbacks,
                                 state_callbacks=[checkpointer] if checkpointer is not None else None, resume=resume)

@@ -8,6 +8,7 @@
 from __future__ import annotations
 
 import logging
+import time
 from dataclasses import dataclass, field, replace
 from enum import StrEnum
 
@@ -119,6 +120,7 @@ def solve(problem: Problem, options: SolverOptions | None = None, callbacks=None
     (a checkpoint keeps the last); ``resume`` continues from such a state, with the same problem
     and options, to the result of the unbroken solve.
     """
+    started = time.perf_counter()
     options = options or SolverOptions()
     if options.method == Method.DOGLEG and options.trust_region.strategy != TrustRegionStrategyType.DOGLEG:
         options = replace(options, trust_region=replace(options.trust_region, strategy=TrustRegionStrategyType.DOGLEG))
@@ -174,7 +176,7 @@ def solve(problem: Problem, options: SolverOptions | None = None, callbacks=None
         check_state_fits(problem, resume)
         first = next(iter(problem.parameter_groups.values())).values
         resume = resume.to(first.device, first.dtype)
-    values, summary = minimizer.minimize(problem.values(), state=resume)
+    values, summary = minimizer.minimize(problem.values(), state=resume, setup_s=time.perf_counter() - started)
     summary.options_given = given
     used = dict(given)
     used["linear_solver"] = str(options.linear_solver.type)

@@ -22,3 +22,17 @@ except ImportError:  # pragma: no cover
 def use_kernels(*tensors) -> bool:
     """True when the compiled kernels can serve these tensors (CPU, contiguous float)."""
     return HAVE_NUMBA and all(t.device.type == "cpu" for t in tensors)
+
+
+def warm_up() -> None:
+    """Initialises numba's compiler runtime (its CPU target: about half a second, once per
+    process) by calling one small cached kernel. The command line does this before the solve's
+    clock starts, as loading Ceres's shared libraries happens before its own: process start-up,
+    not solving. Each kernel's own first load, and all of a solve's setup, stay timed."""
+    if not HAVE_NUMBA:
+        return
+    import numpy as np
+
+    from sbax.kernels.products import gather_j
+
+    gather_j(np.zeros((0, 1, 1)), np.zeros((0, 1)), np.zeros(0, dtype=np.int64), np.zeros((0, 1)))

@@ -174,11 +174,14 @@ class TrustRegionMinimizer:
             cb(self.state)
         return self.state
 
-    def minimize(self, values: dict[str, torch.Tensor], state: TrustRegionState | None = None
+    def minimize(self, values: dict[str, torch.Tensor], state: TrustRegionState | None = None, *, setup_s: float = 0.0
                  ) -> tuple[dict[str, torch.Tensor], SolverSummary]:
-        """Runs the loop from ``values``, or continues from ``state`` (``values`` is then ignored)."""
+        """Runs the loop from ``values``, or continues from ``state`` (``values`` is then ignored).
+
+        ``setup_s``: time already spent preparing this solve (the linear solver's structure, STBA's
+        camera graph), counted in every reported time as Ceres counts its preprocessor."""
         o = self.options
-        start = time.perf_counter()
+        start = time.perf_counter() - setup_s
         elapsed_before = state.elapsed_s if state is not None else 0.0
 
         def now() -> float:
