@@ -92,6 +92,8 @@ def solve_cluster_systems(S_groups: list[np.ndarray], b_groups: list[np.ndarray]
     """
     device = torch.device(device)
     xs, good = [], True
+    # One factor buffer for all clusters (they are factored one after the other): few fresh pages.
+    L_buf = torch.empty(max((S.shape[1] ** 2 for S in S_groups), default=0), dtype=torch.float64) if device.type == "cpu" else None
     for g, (S_np, b_np) in enumerate(zip(S_groups, b_groups)):
         S, b = torch.from_numpy(S_np), torch.from_numpy(b_np)
         if device.type != "cpu":
@@ -101,7 +103,6 @@ def solve_cluster_systems(S_groups: list[np.ndarray], b_groups: list[np.ndarray]
             xs.append(x.cpu().numpy())
             continue
         x = torch.zeros(b.shape, dtype=b.dtype)
-        L_buf = torch.empty(S.shape[1] ** 2, dtype=S.dtype)  # one factor buffer per group: no fresh pages per call
         info = torch.empty((), dtype=torch.int32)
         for j in range(S.shape[0]):
             d = int(dims[g][j]) if dims is not None else S.shape[1]
