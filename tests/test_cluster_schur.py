@@ -61,10 +61,10 @@ def _dense_split_system(problem, lin, damping, labels, corrected_gradient=None):
 
 # dense: every cluster by dense Cholesky; max_dense_cluster_size=1: the 2- and 3-camera clusters
 # through the CHOLMOD path beside dense singletons; cholmod: every cluster through CHOLMOD.
-SOLVE_PATHS = [dict(), dict(max_dense_cluster_size=1), dict(cluster_solve="cholmod")]
+SOLVE_PATHS = [dict(), dict(max_dense_cluster_size=1), dict(cluster_solve="cholmod"), dict(batched=True)]  # batched: the CUDA path
 
 
-@pytest.mark.parametrize("path", SOLVE_PATHS, ids=["dense", "mixed", "cholmod"])
+@pytest.mark.parametrize("path", SOLVE_PATHS, ids=["dense", "mixed", "cholmod", "batched"])
 @pytest.mark.parametrize("labels", [np.array([0, 1, 2]), np.array([0, 0, 1]), np.array([0, 0, 0]), np.array([4, 1, 4])], ids=str)
 def test_cluster_blocks_equal_dense_split_system(labels, path):
     if not TINY.exists():
@@ -118,6 +118,28 @@ def test_solve_paths_agree_on_a_real_clustering(ladybug_subset, correct):
     assert torch.allclose(steps[0]["points"], de_ref, rtol=1e-9, atol=1e-12)
 
 
+
+def test_padded_size_classes_give_the_same_step(ladybug_subset):
+    """A 35-camera cluster is padded to 36 where clusters are batched by size class (the CUDA
+    path, run here on the CPU); the step equals the unpadded per-cluster one and CHOLMOD's."""
+    problem, lin, damping = _setup(ladybug_subset, lam=0.3)
+    labels = np.where(np.arange(49) < 35, 0, 1 + np.arange(49) % 2)
+    steps = []
+    for path in (dict(), dict(batched=True), dict(cluster_solve="cholmod")):
+        solver = ClusterSchurSolver(problem, **path)
+        solver.set_clustering(labels)
+        step, summary = solver.solve(lin, damping)
+        assert summary.termination == "SUCCESS" and solver.num_clusters == 3
+        sizes = [g[2] for g in solver.groups]
+        if path.get("batched"):
+            assert 36 in sizes and len(solver.pad_index) == 9  # one padding camera, its 9 diagonal entries
+        elif not path:
+            assert 35 in sizes and len(solver.pad_index) == 0
+        steps.append(step)
+    for step in steps[1:]:
+        for k in step:
+            assert float((step[k] - steps[0][k]).norm() / steps[0][k].norm()) <= 1e-9
+
 def _point_step_reference(problem, lin, damping, dc):
     rg = problem.residual_groups[0]
     cam, pt = rg.indices
@@ -129,7 +151,7 @@ def _point_step_reference(problem, lin, damping, dc):
     return C, torch.linalg.solve(C, -lin.gradient["points"] - z)
 
 
-@pytest.mark.parametrize("path", SOLVE_PATHS, ids=["dense", "mixed", "cholmod"])
+@pytest.mark.parametrize("path", SOLVE_PATHS, ids=["dense", "mixed", "cholmod", "batched"])
 def test_corrected_right_hand_side_equals_dense_split_system(path):
     """The kernel's closed-form correction gives the b' of the split system with g' = g − Aᵀν (Eq. 9)."""
     if not TINY.exists():

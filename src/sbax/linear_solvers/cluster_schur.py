@@ -26,8 +26,8 @@ How the clusters are solved (``cluster_solve``):
   inside camera clusters", Sec. 5.1): one compiled kernel writes each cluster's S'_i straight
   into a column-major dense matrix in one buffer kept from iteration to iteration
   (:mod:`sbax.kernels.cluster`, in parallel over chunks of whole clusters). The clusters are
-  grouped by size (sizes above 16 rounded up by at most 1/16, the padding rows set to the
-  identity) and handed to :func:`solve_cluster_systems`, a pure function of plain arrays, as
+  grouped by size (on CUDA sizes above 16 are rounded up by at most 1/16, the padding rows set
+  to the identity, so that each size class is one batch) and handed to :func:`solve_cluster_systems`, a pure function of plain arrays, as
   zero-copy views: on CUDA (when the linearization is there) one batched
   ``torch.linalg.cholesky_ex`` per group; on the CPU one call per cluster on its exact,
   unpadded leading block, each using all of torch's threads (measured faster than batched
@@ -74,7 +74,7 @@ def padded_cluster_size(size: np.ndarray) -> np.ndarray:
 
 
 def solve_cluster_systems(S_groups: list[np.ndarray], b_groups: list[np.ndarray], *, dims: list[np.ndarray] | None = None,
-                          device: str | torch.device = "cpu") -> tuple[list[np.ndarray], bool]:
+                          device: str | torch.device = "cpu", batched: bool | None = None) -> tuple[list[np.ndarray], bool]:
     """Solves S_k x_k = b_k for every cluster k by dense Cholesky.
 
     ``S_groups[g]`` is [n_g, d_g, d_g] (float64; only the lower triangle is read), ``b_groups[g]``
@@ -82,8 +82,9 @@ def solve_cluster_systems(S_groups: list[np.ndarray], b_groups: list[np.ndarray]
     leading block of its padded matrix (the rest of the solution is zero). Returns the solutions
     [n_g, d_g] per group and False if a matrix was not positive definite or a solution not
     finite. A pure function of plain arrays, so it can run anywhere (a worker process, another
-    machine). On CUDA each group is one batched call on the padded matrices (padding rows must
-    be the identity); on the CPU each cluster is one call on its exact leading block.
+    machine). ``batched`` (default: on CUDA) makes each group one batched call on the padded
+    matrices (padding rows must be the identity); otherwise each cluster is one call on its exact
+    leading block, which is faster on the CPU.
 
     >>> S = np.array([[[4.0, 0.0], [2.0, 3.0]]]); b = np.array([[2.0, 1.0]])
     >>> x, ok = solve_cluster_systems([S], [b])
@@ -91,12 +92,13 @@ def solve_cluster_systems(S_groups: list[np.ndarray], b_groups: list[np.ndarray]
     ([[0.5, 0.0]], True)
     """
     device = torch.device(device)
+    batched = device.type != "cpu" if batched is None else batched
     xs, good = [], True
     # One factor buffer for all clusters (they are factored one after the other): few fresh pages.
-    L_buf = torch.empty(max((S.shape[1] ** 2 for S in S_groups), default=0), dtype=torch.float64) if device.type == "cpu" else None
+    L_buf = None if batched else torch.empty(max((S.shape[1] ** 2 for S in S_groups), default=0), dtype=torch.float64)
     for g, (S_np, b_np) in enumerate(zip(S_groups, b_groups)):
         S, b = torch.from_numpy(S_np), torch.from_numpy(b_np)
-        if device.type != "cpu":
+        if batched:
             L, info = torch.linalg.cholesky_ex(S.to(device))
             x = torch.cholesky_solve(b.to(device)[..., None], L)[..., 0]
             good = good and bool((info == 0).all()) and bool(torch.isfinite(x).all())
@@ -125,7 +127,9 @@ class ClusterSchurSolver(LinearSolver):
 
     def __init__(self, problem, options: LinearSolverOptions | None = None, *,
                  cluster_solve: ClusterSolveType | str = ClusterSolveType.DENSE, max_dense_cluster_size: int = 256,
-                 model: StepModel | str = StepModel.FULL):
+                 model: StepModel | str = StepModel.FULL, batched: bool | None = None):
+        """``batched``: pad the clusters to size classes and factor each class in one batched call
+        (default: when the problem lives on CUDA)."""
         self.options = options or LinearSolverOptions()
         self.model = StepModel(model)
         self.cluster_solve = ClusterSolveType(cluster_solve)
@@ -141,6 +145,7 @@ class ClusterSchurSolver(LinearSolver):
                 or problem.parameter_groups[e_name].block_size != 3:
             raise ValueError("STBA needs one camera-side argument per residual and 3-d points (BAL-style problems)")
         self.problem = problem
+        self.batched = problem.parameter_groups[e_name].values.device.type == "cuda" if batched is None else bool(batched)
         self.e_name, self.c_name = e_name, others[0]
         self.residual_group = rg
         self.e_pos, self.c_pos = rg.arguments.index(e_name), rg.arguments.index(self.c_name)
@@ -192,7 +197,8 @@ class ClusterSchurSolver(LinearSolver):
         compact[present] = np.arange(K)
         lab = compact[self.labels]
         dense = sizes <= (self.max_dense if self.cluster_solve == ClusterSolveType.DENSE else 0)
-        padded = np.where(dense, padded_cluster_size(sizes), sizes)
+        # Size classes (padding) only where the clusters are batched (CUDA); the CPU factors each at its size.
+        padded = np.where(dense, padded_cluster_size(sizes), sizes) if self.batched else sizes
         # Processing order of the clusters: the dense ones by size class, then the sparse ones.
         corder = np.lexsort((np.arange(K), padded, ~dense))
         rank = np.empty(K, dtype=np.int64)
@@ -430,7 +436,8 @@ class ClusterSchurSolver(LinearSolver):
             rhs_ext = np.append(rhs, 0.0)
             S_groups = self._dense_matrices(S)
             b_groups = [rhs_ext[scal] for _, _, _, scal, _ in self.groups]
-            xs, ok = solve_cluster_systems(S_groups, b_groups, dims=[g[4] for g in self.groups], device=device)
+            xs, ok = solve_cluster_systems(S_groups, b_groups, dims=[g[4] for g in self.groups], device=device,
+                                           batched=self.batched)
             if not ok:
                 return None, "a cluster's reduced camera system is not positive definite"
             dc_ext = np.zeros(m * D + 1)
