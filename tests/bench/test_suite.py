@@ -141,6 +141,13 @@ def test_latest_records_and_benchmarks_md(tmp_path):
     got = report.latest_records([old, *new, dict(_rec("p", "b"), run_id="r0")], None)
     a = next(r for r in got if r["solver"] == "a")
     assert a["run_id"] == "r2" and a["report"]["total_time_s"] == 4.0 and a["num_repeats"] == 3  # median of 3, 4, 5
+    # Times to τ are medians over the repeats, not those of the run with the median total time.
+    reps = [dict(_rec("p", "a", rows=((10.0, 1.0, 1.0), (1.0, t1, 1.0), (0.5, t2, 1.0))), run_id="r3", repeat=i)
+            for i, (t1, t2) in enumerate(((2.0, 9.0), (7.0, 8.0), (3.0, 10.0)))]
+    b = next(r for r in report.latest_records(reps, None) if r["solver"] == "a")
+    assert b["report"]["total_time_s"] == 9.0  # the picked run reaches cost 1 at 2 s
+    ref = {"f0": 10.0, "fstar": 0.5}
+    assert metrics.run_metrics(b, ref)["time_to_tau"][0.1] == 3.0  # median of 2, 7, 3 (target 1.45)
     assert any(r["solver"] == "b" for r in got)
     md = tmp_path / "BENCHMARKS.md"
     report.update_benchmarks_md(md, "quick", "## quick\n\none")

@@ -135,9 +135,10 @@ def run_metrics(record: Mapping, ref: Mapping | None, taus: Sequence[float] = TA
         "peak_rss_mb": as_float(rep.get("peak_rss_mb")),
         "time_to_tau": {},
     }
+    repeats = record.get("repeat_iterations") or [its]  # repeats of the pair: the median over them
     for tau in taus:
         if ok and ref is not None:
-            m["time_to_tau"][tau] = time_to_tau(its, ref["f0"], ref["fstar"], tau)
+            m["time_to_tau"][tau] = statistics.median(time_to_tau(r, ref["f0"], ref["fstar"], tau) for r in repeats)
         else:
             m["time_to_tau"][tau] = INF
     return m

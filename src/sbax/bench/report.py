@@ -36,7 +36,9 @@ def latest_records(records: Sequence[Mapping], suite: str | None = None) -> list
     """For each (problem, solver): the records of the newest ``run_id`` that ran the pair.
 
     Repeats of that pair within the run are reduced to one record: among the ``ok`` ones the
-    one with the median total time (its ``repeat_times_s`` lists them all); otherwise the last.
+    one with the median total time (its ``repeat_times_s`` lists them all, and
+    ``repeat_iterations`` every repeat's iterations, from which the times to τ are medians over
+    the repeats); otherwise the last.
     """
     chosen: dict[tuple, list[dict]] = {}
     newest: dict[tuple, str] = {}
@@ -60,6 +62,7 @@ def latest_records(records: Sequence[Mapping], suite: str | None = None) -> list
             ok.sort(key=lambda g: as_float(g["report"].get("total_time_s")))
             pick = dict(ok[(len(ok) - 1) // 2])
             pick["repeat_times_s"] = [as_float(g["report"].get("total_time_s")) for g in ok]
+            pick["repeat_iterations"] = [g["report"].get("iterations") or [] for g in ok]
         else:
             pick = dict(group[-1])
         pick["num_repeats"] = len(group)
@@ -422,7 +425,8 @@ def _header_lines(meta: Mapping, records: Sequence[Mapping]) -> list[str]:
             f"wall-clock timeout {as_float(settings.get('timeout_s')):g} s per run"
         )  # fmt: skip
     if meta.get("repeats", 1) and meta.get("repeats", 1) > 1:
-        lines.append(f"* Repeats: {meta['repeats']} per pair; the tables show the run with the median total time")
+        lines.append(f"* Repeats: {meta['repeats']} per pair; the times to τ are the medians over the repeats, the other "
+                     "columns and the curves show the run with the median total time")
     return lines
 
 
