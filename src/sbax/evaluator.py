@@ -67,8 +67,7 @@ class Linearization:
             from sbax.kernels.products import scatter_jt
 
             chunks = max(1, min(torch.get_num_threads(), idx.shape[0] // 4096))
-            host = lambda t: t.detach().contiguous().numpy()  # noqa: E731
-            out += torch.from_numpy(scatter_jt(host(J), host(y), host(idx), out.shape[0], squared, chunks))
+            out += torch.from_numpy(scatter_jt(_host(J), _host(y), _host(idx), out.shape[0], squared, chunks))
             return
         for a, b in self._ranges(idx.shape[0]):
             prod = torch.einsum("qrd,qrd->qd", J[a:b], J[a:b]) if squared else torch.einsum("qrd,qr->qd", J[a:b], y[a:b])
@@ -91,8 +90,7 @@ class Linearization:
                 if self._compiled(J, x[arg], y):
                     from sbax.kernels.products import gather_j
 
-                    host = lambda t: t.detach().contiguous().numpy()  # noqa: E731
-                    gather_j(host(J), host(x[arg]), host(idx), y.numpy())
+                    gather_j(_host(J), _host(x[arg]), _host(idx), y.numpy())
                     continue
                 for a, b in self._ranges(idx.shape[0]):
                     y[a:b] += torch.einsum("qrd,qd->qr", J[a:b], x[arg][idx[a:b]])
@@ -124,6 +122,11 @@ class Linearization:
                 for a, b in self._ranges(idx.shape[0]):
                     out[arg].index_add_(0, idx[a:b], J[a:b].transpose(1, 2) @ J[a:b])
         return out
+
+
+def _host(t: torch.Tensor):
+    """A CPU tensor as a contiguous NumPy array (no copy when it already is one)."""
+    return t.detach().contiguous().numpy()
 
 
 def _cat(parts: list[torch.Tensor]) -> torch.Tensor:

@@ -27,11 +27,11 @@ How the clusters are solved (``cluster_solve``):
   into a column-major dense matrix in one buffer kept from iteration to iteration
   (:mod:`sbax.kernels.cluster`, in parallel over chunks of whole clusters). The clusters are
   grouped by size (on CUDA sizes above 16 are rounded up by at most 1/16, the padding rows set
-  to the identity, so that each size class is one batch) and handed to :func:`solve_cluster_systems`, a pure function of plain arrays, as
-  zero-copy views: on CUDA (when the linearization is there) one batched
-  ``torch.linalg.cholesky_ex`` per group; on the CPU one call per cluster on its exact,
-  unpadded leading block, each using all of torch's threads (measured faster than batched
-  calls or a thread pool of single-threaded ones). Nothing of the factorisation is shared
+  to the identity, so that each size class is one batch) and handed as zero-copy views to
+  :func:`solve_cluster_systems`, a pure function of plain arrays: on CUDA one batched
+  ``torch.linalg.cholesky_ex`` per group; on the CPU one call per cluster at its own size,
+  each using all of torch's threads (measured faster than batched calls or a thread pool of
+  single-threaded ones). Nothing of the factorisation is shared
   between iterations, so a new clustering costs nothing extra.
   Clusters of more than ``max_dense_cluster_size`` cameras (Γ = ∞: one cluster of all
   cameras) go to the ``cholmod`` path instead.
@@ -214,9 +214,9 @@ class ClusterSchurSolver(LinearSolver):
         self.cluster_cameras = cam_sorted
         self.cluster_start = cstart
 
-        # Dense storage: cluster k (< Kd) is row-major [D P_k, D P_k] at mat_off[k] (see the kernel).
+        # Dense storage: cluster k (< Kd) is [D P_k, D P_k] at mat_off[k], its upper triangle written
+        # row-major = its lower triangle column-major (see the kernel).
         mat_off = np.concatenate([[0], np.cumsum((D * padded[:Kd]) ** 2)]).astype(np.int64)
-        self.mat_off = mat_off
         self.dense_size = int(mat_off[-1])
         is_dense_cam = lab < Kd
         self.cam_base = np.zeros(m, dtype=np.int64)

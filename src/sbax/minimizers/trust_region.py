@@ -62,17 +62,17 @@ class _DeferredInterrupt:
         self.requested = True
         log.warning("interrupt requested: the solve ends after this iteration (Ctrl-C again to stop at once)")
 
-    def __enter__(self):
+    def install(self) -> _DeferredInterrupt:
+        """Takes SIGINT over if this is the main thread and nobody else has."""
         if threading.current_thread() is threading.main_thread() and signal.getsignal(signal.SIGINT) is signal.default_int_handler:
             self._previous = signal.signal(signal.SIGINT, self._handle)
             self._installed = True
         return self
 
-    def __exit__(self, *exc):
+    def restore(self) -> None:
         if self._installed:
             signal.signal(signal.SIGINT, self._previous)
             self._installed = False
-        return False
 
 
 def _interrupted(exc: BaseException) -> bool:
@@ -241,9 +241,8 @@ class TrustRegionMinimizer:
             records.append(record)
             return self._notify(record)
 
-        interrupt = _DeferredInterrupt()
+        interrupt = _DeferredInterrupt().install()
         try:
-            interrupt.__enter__()
             while True:
                 self._snapshot(iteration, x, cost, initial_cost, scaling, invalid_steps, records, now())
                 if interrupt.requested:
@@ -334,4 +333,4 @@ class TrustRegionMinimizer:
             return finish(TerminationType.USER_INTERRUPT, f"Interrupted (SIGINT) in iteration {iteration}; the best point reached is kept.",
                           x, cost, initial_cost)
         finally:
-            interrupt.__exit__(None, None, None)
+            interrupt.restore()
