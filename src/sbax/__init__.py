@@ -20,6 +20,8 @@ _EXPORTS = {
     "TrustRegionOptions": "sbax.minimizers",
     "LinearSolverOptions": "sbax.linear_solvers",
     "DecompositionOptions": "sbax.decomposition",
+    "Descriptor": "sbax.decomposition",
+    "BlockDescriptor": "sbax.decomposition",
     "load_scene": "sbax.io.formats",
     "save_scene": "sbax.io.formats",
     "problem_from_scene": "sbax.ba",

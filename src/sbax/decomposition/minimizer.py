@@ -5,8 +5,10 @@ Each epoch e:
 1. draw a clustering of the variable graph (a new one every epoch, or one fixed draw for
    Ours-B-Fixed) and derive blocks and separators (:mod:`sbax.decomposition.partition`);
 2. separators: one LM step on the separators with the blocks fixed (Eq. 4 with c = 1), or,
-   with global reinitialisation, one LM step on the separators jointly with one rigid
-   descriptor per block (Eq. 5), after which every block is moved by its descriptor;
+   with global reinitialisation, one LM step on the separators jointly with one descriptor
+   per block (Eq. 5: BA's rigid or similarity transform, or a user's
+   :class:`~sbax.decomposition.descriptors.Descriptor`), after which every block is moved by
+   its descriptor;
 3. blocks: one LM step on every block with the separators fixed, all blocks in parallel
    through an :class:`~sbax.execution.Executor` — no residual touches two blocks, so the
    block problems are independent and together decrease the cost exactly as their sum says.
@@ -59,7 +61,7 @@ from scipy.sparse.csgraph import connected_components
 
 from sbax.clustering import ModularityType, StochasticClusteringOptions, stochastic_graph_clustering
 from sbax.decomposition.acceleration import chunked_cost, secant_extrapolation
-from sbax.decomposition.descriptors import DESCRIPTOR_GROUP, DescriptorType, RigidBlockTransform
+from sbax.decomposition.descriptors import DESCRIPTOR_GROUP, BlockDescriptor, DescriptorType, make_descriptor
 from sbax.decomposition.partition import SEPARATOR, Partition, SeparatorRule, VariableGraph
 from sbax.decomposition.subproblem import SubproblemTask, extract, solve_subproblem, threads_for
 from sbax.execution import Executor, LocalExecutor
@@ -85,7 +87,7 @@ class DecompositionOptions:
     beta: float = 10.0  # Eq. 16 of STBA, with DeepLM's modularity
     max_block_imbalance: float = 1.5  # with num_clusters: a block holds at most this × the mean
     global_reinit: bool = False  # Eq. 5 (Ours-BG)
-    descriptor: DescriptorType = DescriptorType.RIGID
+    descriptor: DescriptorType | BlockDescriptor = DescriptorType.RIGID  # BA's, or a user's sbax.Descriptor
     max_num_epochs: int = 20
     separator_rule: SeparatorRule = SeparatorRule.POINTS  # PAPER: one random end of every cut edge (Sec. 3.4)
     inner_iterations: int = 1  # accepted LM steps per sub-problem and epoch (paper: one step)
@@ -98,7 +100,8 @@ class DecompositionOptions:
 
     def __post_init__(self):
         object.__setattr__(self, "clustering", DecompositionClustering(self.clustering))
-        object.__setattr__(self, "descriptor", DescriptorType(self.descriptor))
+        if not isinstance(self.descriptor, BlockDescriptor):
+            object.__setattr__(self, "descriptor", DescriptorType(self.descriptor))
         object.__setattr__(self, "separator_rule", SeparatorRule(self.separator_rule))
 
     @classmethod
@@ -126,8 +129,8 @@ class DecompositionOptions:
             value = getattr(self, name)
             if int(value) != value or value < (1 if name == "inner_iterations" else 0):
                 raise ValueError(f"{name} must be an integer >= {1 if name == 'inner_iterations' else 0}, got {value!r}")
-        if self.global_reinit and self.separator_rule == SeparatorRule.PAPER:
-            raise ValueError("global_reinit needs separator_rule='points': the block descriptors move a block's points, "
+        if self.global_reinit and self.separator_rule == SeparatorRule.PAPER and not isinstance(self.descriptor, BlockDescriptor):
+            raise ValueError("global_reinit with BA's descriptor needs separator_rule='points': it moves a block's points, "
                              "and a residual between a separator camera and a block point has no descriptor")
         if self.function_tolerance < 0:
             raise ValueError(f"function_tolerance must be >= 0, got {self.function_tolerance}")
@@ -173,11 +176,7 @@ class DomainDecompositionMinimizer:
             function_tolerance=0.0, parameter_tolerance=0.0))
         self.descriptor = None
         if self.dd.global_reinit:
-            if not RigidBlockTransform.supports(problem):
-                raise ValueError("--global-reinit needs a bundle-adjustment problem (one reprojection residual group with "
-                                 "an eliminated point group); this problem has no block descriptor")
-            self.descriptor = RigidBlockTransform(self.graph.cluster_group, problem.eliminate,
-                                                  similarity=self.dd.descriptor == DescriptorType.SIMILARITY)
+            self.descriptor = make_descriptor(self.dd.descriptor, problem, self.graph.cluster_group)
         self.times = PhaseTimes()
         self._fixed_labels: np.ndarray | None = None
 
