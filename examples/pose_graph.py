@@ -7,7 +7,15 @@ gauge). The residual of an edge i → j with measurement (Δx, Δy, Δθ) is
     r = [R(θ_i)ᵀ (t_j − t_i) − Δt,  wrap(θ_j − θ_i − Δθ)],
 
 each component divided by its standard deviation. Starting from dead reckoning (the
-odometry chained), LM brings the cost down to the noise level. ``python examples/pose_graph.py``.
+odometry chained), LM brings the cost down to the noise level.
+
+DeepLM's domain decomposition (``method="ddlm"``) with global reinitialisation (Eq. 5) needs a
+descriptor that moves a whole block of poses without changing the residuals inside it: a 2-D
+rigid transform t = (φ, τx, τy) acting on a pose as ``(R(φ) (x, y) + τ, θ + φ)``. Then
+``R(θ_i + φ)ᵀ (R(φ) (t_j − t_i)) = R(θ_i)ᵀ (t_j − t_i)`` and θ_j − θ_i is unchanged, so every
+relative-pose residual between two poses of one block is unchanged (:func:`rigid_2d`,
+:data:`POSE_DESCRIPTOR`). ``python examples/pose_graph.py`` solves with LM, ddlm and ddlm with
+global reinitialisation.
 """
 
 import math
@@ -56,6 +64,23 @@ def synthetic_loop(num_poses: int = 400, num_laps: int = 2, sigma_t: float = 0.0
     return truth, edges, torch.cat([meas, sig], 1), torch.stack(start)
 
 
+def rigid_2d(descriptor, poses):
+    """``t ∘ pose``: descriptor [n, 3] = (φ, τx, τy), poses [n, 3] = (x, y, θ) -> [n, 3]."""
+    c, s = torch.cos(descriptor[:, :1]), torch.sin(descriptor[:, :1])
+    x, y = poses[:, :1], poses[:, 1:2]
+    return torch.cat([c * x - s * y + descriptor[:, 1:2], s * x + c * y + descriptor[:, 2:3], poses[:, 2:3] + descriptor[:, :1]], 1)
+
+
+POSE_DESCRIPTOR = sbax.Descriptor(size=3, transforms={"poses": rigid_2d}, name="rigid-2d")
+
+
+def ddlm_options(global_reinit: bool = True, num_clusters: int = 17, max_num_epochs: int = 20, seed: int = 0) -> sbax.SolverOptions:
+    """ddlm on the pose graph, with the 2-D rigid descriptor when ``global_reinit``."""
+    return sbax.SolverOptions(method="ddlm", decomposition=sbax.DecompositionOptions(
+        num_clusters=num_clusters, max_num_epochs=max_num_epochs, global_reinit=global_reinit,
+        descriptor=POSE_DESCRIPTOR, seed=seed))
+
+
 def build_problem(num_poses: int = 400, seed: int = 0) -> sbax.Problem:
     _, edges, measured, start = synthetic_loop(num_poses, seed=seed)
     problem = sbax.Problem()
@@ -68,6 +93,8 @@ def build_problem(num_poses: int = 400, seed: int = 0) -> sbax.Problem:
 
 if __name__ == "__main__":
     problem = build_problem()
-    for method in ("lm", "ddlm"):
-        _, summary = sbax.solve(problem, sbax.SolverOptions(method=method))
-        print(f"{method}: {summary.brief_report()}")
+    _, summary = sbax.solve(problem, sbax.SolverOptions(method="lm"))
+    print(f"lm:                 {summary.brief_report()}")
+    for reinit in (False, True):
+        _, summary = sbax.solve(problem, ddlm_options(global_reinit=reinit))
+        print(f"ddlm{' + global reinit' if reinit else '                '}: {summary.brief_report()}")
