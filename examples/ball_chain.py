@@ -51,8 +51,12 @@ def build_problem(num_balls: int = NUM_BALLS) -> sbax.Problem:
     return problem
 
 
-TRANSLATION = sbax.Descriptor(size=1, transforms={"x": lambda t, x: x + t}, preserves_block_residuals=False,
-                              name="translation")
+def translate(t, x):
+    """``t ∘ x = x + t``: moves a domain's balls up or down together."""
+    return x + t
+
+
+TRANSLATION = sbax.Descriptor(size=1, transforms={"x": translate}, preserves_block_residuals=False, name="translation")
 
 
 def solve(problem, clustering: str, num_epochs: int, num_clusters: int = 3, seed: int = 0, acceleration_depth: int = 0):
