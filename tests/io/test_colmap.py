@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import os
 import shutil
 import struct
 import time
@@ -533,3 +534,77 @@ def test_image_without_keypoints_and_scene_without_points(tmp_path, binary):
     again = read_colmap(tmp_path / "b")
     assert (again.num_cameras, again.num_points, again.num_observations) == (5, 0, 0)
     assert again.points.shape == (0, 3) and again.observations.shape == (0, 2)
+
+
+# --------------------------------------------------------------------------------------------
+# Replacing a model in an existing folder: all three files or none, the folder's other files kept
+# --------------------------------------------------------------------------------------------
+
+
+def _folder_state(folder) -> dict[str, bytes]:
+    return {p.name: p.read_bytes() for p in sorted(folder.iterdir())}
+
+
+def _model_with_user_files(tmp_path, binary):
+    folder = tmp_path / "model"
+    write_colmap(folder, synthetic_scene(), binary=binary)
+    (folder / "project.ini").write_text("[General]\n")  # the user's, not a model file
+    (folder / "notes.txt").write_text("keep me\n")
+    return folder, _folder_state(folder)
+
+
+def _moved(scene: Scene) -> Scene:
+    return Scene(**{**vars(scene), "points": scene.points + 1.0, "translations": scene.translations * 2})
+
+
+@pytest.mark.parametrize("binary", [False, True])
+def test_replacing_a_model_that_fails_after_the_first_file_leaves_the_old_model(tmp_path, monkeypatch, binary):
+    import sbax.io.colmap as colmap
+
+    folder, before = _model_with_user_files(tmp_path, binary)
+    real, calls = colmap.atomic_write_bytes, []
+
+    def fail_after_first(path, writer):
+        calls.append(path)
+        if len(calls) > 1:
+            raise OSError(28, "No space left on device")
+        real(path, writer)
+
+    monkeypatch.setattr(colmap, "atomic_write_bytes", fail_after_first)
+    with pytest.raises(OSError, match="No space left"):
+        write_colmap(folder, _moved(synthetic_scene()), binary=binary)
+    assert len(calls) == 2
+    assert _folder_state(folder) == before  # the old model, byte for byte, and no temporary left
+
+
+@pytest.mark.parametrize("binary", [False, True])
+def test_replacing_a_model_that_fails_between_the_renames_puts_the_old_files_back(tmp_path, monkeypatch, binary):
+    import sbax.io.colmap as colmap
+
+    folder, before = _model_with_user_files(tmp_path, binary)
+    real, renames = colmap.os.replace, []
+
+    def refuse_second_rename_into_the_model(src, dst):
+        if os.path.dirname(os.fspath(dst)) == str(folder):
+            renames.append(dst)
+            if len(renames) == 2:
+                raise PermissionError(13, "Permission denied", os.fspath(dst))
+        real(src, dst)
+
+    monkeypatch.setattr(colmap.os, "replace", refuse_second_rename_into_the_model)
+    with pytest.raises(PermissionError):
+        write_colmap(folder, _moved(synthetic_scene()), binary=binary)
+    monkeypatch.undo()
+    assert _folder_state(folder) == before
+
+
+@pytest.mark.parametrize("binary", [False, True])
+def test_replacing_a_model_keeps_the_folders_other_files(tmp_path, binary):
+    folder, before = _model_with_user_files(tmp_path, binary)
+    moved = _moved(synthetic_scene())
+    write_colmap(folder, moved, binary=binary)
+    after = _folder_state(folder)
+    assert set(after) == set(before)  # no temporary left, nothing removed
+    assert after["project.ini"] == before["project.ini"] and after["notes.txt"] == before["notes.txt"]
+    again = read_colmap(folder)
+    assert np.array_equal(again.points, moved.points) and np.array_equal(again.translations, moved.translations)

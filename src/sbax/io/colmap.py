@@ -879,7 +879,8 @@ def _check_int32(values: np.ndarray, what: str) -> None:
         raise ValueError(f"COLMAP stores {what} as 32-bit integers")
 
 
-def _write_text(folder: Path, cams: _Cameras, imgs: _Images, pts: _Points) -> None:
+def _text_files(cams: _Cameras, imgs: _Images, pts: _Points) -> list[tuple[str, object]]:
+    """The model's files as ``(name, writer)`` pairs; ``writer(binary_file)`` writes one."""
     if pts.ids.size and pts.ids.max() >= _MAX_EXACT:
         raise ValueError("point ids must be below 2**53 to be written as text")
 
@@ -913,12 +914,11 @@ def _write_text(folder: Path, cams: _Cameras, imgs: _Images, pts: _Points) -> No
         write_ragged(f, "%d %r %r %r %d %d %d %r", head.reshape(n, 8), " %d %d",
                      np.column_stack([pts.image_ids, pts.point2d_idx]), pts.lengths)
 
-    atomic_write_bytes(folder / "cameras.txt", cameras)
-    atomic_write_bytes(folder / "images.txt", images)
-    atomic_write_bytes(folder / "points3D.txt", points)
+    return [("cameras.txt", cameras), ("images.txt", images), ("points3D.txt", points)]
 
 
-def _write_binary(folder: Path, cams: _Cameras, imgs: _Images, pts: _Points) -> None:
+def _binary_files(cams: _Cameras, imgs: _Images, pts: _Points) -> list[tuple[str, object]]:
+    """The model's files as ``(name, writer)`` pairs, as :func:`_text_files`."""
     _check_int32(cams.ids, "camera ids")
     _check_int32(imgs.ids, "image ids")
 
@@ -952,22 +952,60 @@ def _write_binary(folder: Path, cams: _Cameras, imgs: _Images, pts: _Points) -> 
         out[(pos[:, None] + np.arange(8)).ravel()] = track.view(np.uint8).ravel()
         f.write(out.tobytes())
 
-    atomic_write_bytes(folder / "cameras.bin", cameras)
-    atomic_write_bytes(folder / "images.bin", images)
-    atomic_write_bytes(folder / "points3D.bin", points)
+    return [("cameras.bin", cameras), ("images.bin", images), ("points3D.bin", points)]
+
+
+def _replace_model(folder: Path, files: list[tuple[str, object]]) -> None:
+    """Replaces the model files of the existing ``folder`` all at once, as far as a process can:
+    every new file is first written in full into a hidden staging folder inside ``folder`` (the
+    same file system), then the old files are kept as hard links (copies where links fail) and
+    the new ones renamed over them. A failure before the renames changes nothing; one during
+    them (a rename refused) puts the old files back. Only the model's own files are touched:
+    whatever else the folder holds stays, and the staging folder is removed on any exit the
+    process can catch."""
+    staging = Path(tempfile.mkdtemp(prefix=".sbax-model.", suffix=".tmp", dir=folder))
+    try:
+        for name, writer in files:
+            atomic_write_bytes(staging / name, writer)
+        old = staging / "old"
+        old.mkdir()
+        targets = [(name, Path(os.path.realpath(folder / name))) for name, _ in files]  # a link: its target
+        kept = set()
+        for name, target in targets:
+            if os.path.lexists(target):
+                try:
+                    os.link(target, old / name)
+                except OSError:
+                    shutil.copy2(target, old / name)
+                kept.add(name)
+        done = []
+        try:
+            for name, target in targets:
+                os.replace(staging / name, target)
+                done.append((name, target))
+        except BaseException:
+            for name, target in reversed(done):
+                if name in kept:
+                    os.replace(old / name, target)
+                else:
+                    os.unlink(target)
+            raise
+    finally:
+        shutil.rmtree(staging, ignore_errors=True)
 
 
 def write_colmap(folder: str | os.PathLike, scene: Scene, binary: bool = False) -> None:
     """Writes ``scene`` as a COLMAP sparse model in ``folder`` (created if needed): the scene's
     poses, points and intrinsics, with ids, names and untracked keypoints from ``extras`` when
-    they still fit. Each file is written atomically; a new folder is written as a temporary
-    folder beside it and renamed, so an interrupted write leaves no half model behind."""
+    they still fit. Never a mix of an old and a new model: a new folder is written as a
+    temporary folder beside it and renamed; in an existing folder the model's three files are
+    replaced together (:func:`_replace_model`), and its other files are left alone."""
     folder = Path(os.path.realpath(folder))
     cams, imgs, pts = _scene_to_model(scene)
     _check_int32(pts.image_ids, "image ids")
-    write = _write_binary if binary else _write_text
+    files = (_binary_files if binary else _text_files)(cams, imgs, pts)
     if folder.is_dir():
-        write(folder, cams, imgs, pts)
+        _replace_model(folder, files)
         return
     folder.parent.mkdir(parents=True, exist_ok=True)
     staging = Path(tempfile.mkdtemp(prefix=f".{folder.name}.", suffix=".tmp", dir=folder.parent))
@@ -975,7 +1013,8 @@ def write_colmap(folder: str | os.PathLike, scene: Scene, binary: bool = False) 
         umask = os.umask(0)
         os.umask(umask)
         os.chmod(staging, 0o777 & ~umask)  # mkdtemp makes 0700; give the folder the usual permissions
-        write(staging, cams, imgs, pts)
+        for name, writer in files:
+            atomic_write_bytes(staging / name, writer)
         os.rename(staging, folder)
     except BaseException:
         shutil.rmtree(staging, ignore_errors=True)
