@@ -35,7 +35,7 @@ from sbax.io.formats import load_scene
 from sbax.minimizers import TrustRegionMinimizer, TrustRegionOptions
 from sbax.minimizers.stba import StbaOptions
 from sbax.solver import ExecutionOptions, SolverOptions, solve
-from tests.conftest import LADYBUG_SUBSET, REPO, require
+from tests.conftest import LADYBUG_SUBSET, REPO, TINY, require
 
 RTOL = 1e-9
 
@@ -339,3 +339,89 @@ def test_ddlm_survives_a_worker_killed_mid_task(connected, problem):
     assert killed, "the watcher found no running sub-problem to kill"
     assert summary.num_iterations == 3
     assert_same_costs(got, want)
+
+
+# -- nothing hangs: workers that never start, tasks that never end, workers that die ----------
+def _free_port() -> int:
+    import socket
+
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+def _sbax(args, cwd, env=None, timeout=120):
+    return subprocess.run([sys.executable, "-m", "sbax.cli", *args], cwd=cwd, env=env, capture_output=True, text=True,
+                          timeout=timeout)
+
+
+def _error_lines(stderr: str) -> list[str]:
+    """sbax's own lines of stderr (Ray's native log lines start with '[' and its INFO lines with a date)."""
+    return [line for line in stderr.splitlines() if line.startswith("sbax: error")]
+
+
+def test_unreachable_ray_address_is_one_line_not_a_hang(tmp_path):
+    """ray.init retries an address that does not answer for ever; sbax checks it first."""
+    pytest.importorskip("ray")
+    scene = require(TINY[0] if TINY else LADYBUG_SUBSET)
+    port = _free_port()
+    started = time.perf_counter()
+    proc = _sbax(["solve", str(scene), "--method", "ddlm", "--executor", "ray", "--address", f"127.0.0.1:{port}",
+                  "--start-timeout", "5", "--output", "out.txt"], tmp_path)
+    assert time.perf_counter() - started < 60
+    assert proc.returncode == 1, proc.stderr
+    assert _error_lines(proc.stderr) == [
+        f"sbax: error: --address 127.0.0.1:{port}: no Ray cluster answers there (Connection refused, --start-timeout 5 s); "
+        "start one with 'ray start --head' or drop --address"], proc.stderr
+    assert "Traceback" not in proc.stderr and not (tmp_path / "out.txt").exists()
+
+
+@pytest.mark.ray
+def test_ray_workers_that_die_at_start_are_one_line_not_a_hang(tmp_path):
+    """Every Ray worker process exits as it starts (a sitecustomize that sees Ray's worker
+    script): ``sbax solve --executor ray`` ends after --start-timeout with one line, status 1,
+    and writes nothing; its local Ray is gone."""
+    import_ray_or_skip()
+    site = tmp_path / "site"
+    site.mkdir()
+    (site / "sitecustomize.py").write_text("import os, sys\n"
+                                           "if any('default_worker' in a for a in sys.argv):\n    os._exit(3)\n")
+    env = {**os.environ, "PYTHONPATH": os.pathsep.join([str(site), os.environ.get("PYTHONPATH", "")]).rstrip(os.pathsep)}
+    scene = require(TINY[0] if TINY else LADYBUG_SUBSET)
+    started = time.perf_counter()
+    proc = _sbax(["solve", str(scene), "--method", "ddlm", "--executor", "ray", "--workers", "1", "--start-timeout", "8",
+                  "--output", "out.txt"], tmp_path, env=env)
+    assert time.perf_counter() - started < 90
+    assert proc.returncode == 1, proc.stderr
+    lines = _error_lines(proc.stderr)
+    assert len(lines) == 1 and lines[0].startswith(
+        "sbax: error: --executor ray: no Ray worker started within 8 s (--start-timeout): their processes die at start"), proc.stderr
+    assert "Traceback" not in proc.stderr and not (tmp_path / "out.txt").exists()
+
+
+@pytest.mark.ray
+def test_ray_task_past_its_timeout_and_a_worker_that_dies_are_clear_errors(connected):
+    """A task that sleeps past task_timeout_s, and one that kills its own worker (os._exit) on
+    every try: an ExecutionError each, naming what happened, instead of ray.get waiting for ever."""
+    from sbax.distributed import RayExecutor
+    from sbax.errors import ExecutionError
+
+    ray = import_ray_or_skip()
+    with RayExecutor(address=connected.address, max_retries=1, task_timeout_s=2.0) as ex:
+        started = time.perf_counter()
+        with pytest.raises(ExecutionError, match=r"^--executor ray: a task of sleep: 1 of 1 tasks did not finish within 2 s \(--task-timeout\)"):
+            ex.map(time.sleep, [60.0])
+        assert time.perf_counter() - started < 20
+        ex.task_timeout_s = 60.0
+        with pytest.raises(ExecutionError, match=r"^--executor ray: a task of _exit failed: its Ray worker died .*, also on its 1 retries"):
+            ex.map(os._exit, [3])
+        assert ex.map(abs, [-2]) == [2]  # the executor still works after both
+    assert ray.is_initialized()  # it did not connect, so it left the connection alone
+
+
+def test_timeouts_are_validated():
+    with pytest.raises(ValueError, match="start_timeout_s must be finite and > 0"):
+        ExecutionOptions(start_timeout_s=float("nan")).validate()
+    with pytest.raises(ValueError, match="task_timeout_s must be finite and > 0"):
+        ExecutionOptions(task_timeout_s=0.0).validate()
+    ExecutionOptions(task_timeout_s=None).validate()

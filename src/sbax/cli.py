@@ -18,7 +18,8 @@ from pathlib import Path
 
 import numpy as np
 
-from sbax.errors import SbaxInputError
+from sbax.errors import ExecutionError, SbaxInputError
+from sbax.execution import DEFAULT_START_TIMEOUT_S, DEFAULT_TASK_TIMEOUT_S
 
 log = logging.getLogger("sbax")
 
@@ -99,6 +100,10 @@ def _add_solve_options(p: argparse.ArgumentParser) -> None:
     p.add_argument("--address", default=None, help="--executor ray: HOST:PORT of a running Ray cluster (default: start a local one)")
     p.add_argument("--workers", type=int_in(1, MAX_THREADS), default=1,
                    help="ddlm: sub-problems solved at once; --executor ray without --address: CPUs of the local Ray (stba: its shards)")
+    p.add_argument("--start-timeout", type=POSITIVE, default=DEFAULT_START_TIMEOUT_S, metavar="SECONDS",
+                   help="--executor ray: fail when the cluster does not answer, or no worker runs a task, within this time")
+    p.add_argument("--task-timeout", type=NON_NEGATIVE, default=DEFAULT_TASK_TIMEOUT_S, metavar="SECONDS",
+                   help="--executor ray: fail when no task finishes within this time (0: no limit)")
     p.add_argument("--learning-rate", type=POSITIVE, default=1e-3, help="sgd/rmsprop/adam")
     p.add_argument("--clustering", default="stochastic", choices=["stochastic", "fixed", "louvain", "kmeans", "ncut"], help="STBA")
     p.add_argument("--no-correction", action="store_true", help="STBA: no steepest-descent correction (STBA*)")
@@ -191,7 +196,8 @@ def _solver_options(args):
         global_reinit=args.global_reinit, descriptor=args.descriptor, max_num_epochs=args.max_epochs,
         inner_iterations=args.inner_iterations, inner_retries=args.inner_retries, acceleration_depth=args.acceleration_depth,
         separator_rule=args.separator_rule, function_tolerance=args.function_tolerance, seed=args.seed)
-    execution = ExecutionOptions(num_threads=args.threads, executor=args.executor, num_workers=args.workers, address=args.address)
+    execution = ExecutionOptions(num_threads=args.threads, executor=args.executor, num_workers=args.workers, address=args.address,
+                                 start_timeout_s=args.start_timeout, task_timeout_s=args.task_timeout or None)
     return SolverOptions(method=args.method, trust_region=tr, linear_solver=ls, execution=execution,
                          clustering=clustering, stba=stba, decomposition=decomposition,
                          first_order=FirstOrderOptions(learning_rate=args.learning_rate))
@@ -849,6 +855,9 @@ def main(argv: list[str] | None = None) -> int:
         except (ValueError, FileNotFoundError) as exc:
             print(f"sbax: error: {_one_line(exc)}", file=sys.stderr)
             return 2
+        except ExecutionError as exc:  # Ray workers that did not start or died, a task past --task-timeout
+            print(f"sbax: error: {_one_line(exc)}", file=sys.stderr)
+            return 1
         except KeyboardInterrupt:
             name, status = _interrupt_status()
             print(f"sbax: interrupted ({name})", file=sys.stderr)

@@ -25,3 +25,9 @@ class SbaxInputError(Exception):
         else:
             where = self.path
         super().__init__(f"{where}: {message}")
+
+
+class ExecutionError(RuntimeError):
+    """The executor could not run the work: Ray workers that did not start or died, a task past
+    its time limit, a cluster that cannot be reached. One line that says what happened and which
+    option bounds it; the command line prints it and exits with status 1."""

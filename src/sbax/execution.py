@@ -21,6 +21,11 @@ from typing import Callable, Protocol, Sequence, TypeVar
 T = TypeVar("T")
 R = TypeVar("R")
 
+#: Ray: seconds to reach the cluster and for its first worker to run a task (``--start-timeout``).
+DEFAULT_START_TIMEOUT_S = 120.0
+#: Ray: seconds a wait for results may pass with no task finished (``--task-timeout``).
+DEFAULT_TASK_TIMEOUT_S = 3600.0
+
 
 class ExecutorType(StrEnum):
     LOCAL = "local"
@@ -61,8 +66,11 @@ class LocalExecutor:
         self.close()
 
 
-def make_executor(kind: ExecutorType | str = ExecutorType.LOCAL, *, num_workers: int = 1, address: str | None = None) -> Executor:
-    """The executor of that kind; ``ray`` needs the ``ray`` package (imported only here)."""
+def make_executor(kind: ExecutorType | str = ExecutorType.LOCAL, *, num_workers: int = 1, address: str | None = None,
+                  start_timeout_s: float = DEFAULT_START_TIMEOUT_S,
+                  task_timeout_s: float | None = DEFAULT_TASK_TIMEOUT_S) -> Executor:
+    """The executor of that kind; ``ray`` needs the ``ray`` package (imported only here). The
+    timeouts bound Ray's start and its waits for results (see :mod:`sbax.distributed.runtime`)."""
     kind = ExecutorType(kind)
     if kind == ExecutorType.LOCAL:
         return LocalExecutor(num_workers)
@@ -70,4 +78,5 @@ def make_executor(kind: ExecutorType | str = ExecutorType.LOCAL, *, num_workers:
         from sbax.distributed import RayExecutor
     except ImportError as exc:  # ray missing, or the distributed module not importable
         raise RuntimeError(f"--executor ray needs the 'ray' package (pip install 'ray[default]'): {exc}") from exc
-    return RayExecutor(num_workers=num_workers, address=address)
+    return RayExecutor(num_workers=num_workers, address=address, start_timeout_s=start_timeout_s,
+                       task_timeout_s=task_timeout_s)

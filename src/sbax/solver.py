@@ -8,6 +8,7 @@
 from __future__ import annotations
 
 import logging
+import math
 import time
 from dataclasses import dataclass, field, replace
 from enum import StrEnum
@@ -17,7 +18,7 @@ import torch
 from sbax.clustering import ClusteringOptions
 from sbax.decomposition import DecompositionOptions, DomainDecompositionMinimizer
 from sbax.evaluator import Evaluator, EvaluatorOptions
-from sbax.execution import ExecutorType, make_executor
+from sbax.execution import DEFAULT_START_TIMEOUT_S, DEFAULT_TASK_TIMEOUT_S, ExecutorType, make_executor
 from sbax.linear_solvers import LinearSolverOptions, LinearSolverType, make_linear_solver, options_for
 from sbax.minimizers import TrustRegionMinimizer, TrustRegionOptions, TrustRegionStrategyType
 from sbax.minimizers.state import TrustRegionState
@@ -48,6 +49,8 @@ class ExecutionOptions:
     executor: ExecutorType = ExecutorType.LOCAL  # where independent sub-problems run (ddlm)
     num_workers: int = 1  # threads of the local executor, or Ray workers
     address: str | None = None  # Ray: HOST:PORT of a running cluster (None: start a local one)
+    start_timeout_s: float = DEFAULT_START_TIMEOUT_S  # Ray: to reach the cluster and for its first worker to run a task
+    task_timeout_s: float | None = DEFAULT_TASK_TIMEOUT_S  # Ray: longest wait with no task finished (None: no limit)
 
     def validate(self) -> None:
         if self.num_threads < 1:
@@ -55,6 +58,10 @@ class ExecutionOptions:
         ExecutorType(self.executor)
         if self.num_workers < 1:
             raise ValueError(f"num_workers must be >= 1, got {self.num_workers}")
+        if not (math.isfinite(self.start_timeout_s) and self.start_timeout_s > 0):
+            raise ValueError(f"start_timeout_s must be finite and > 0, got {self.start_timeout_s}")
+        if self.task_timeout_s is not None and not (math.isfinite(self.task_timeout_s) and self.task_timeout_s > 0):
+            raise ValueError(f"task_timeout_s must be finite and > 0 (or None: no limit), got {self.task_timeout_s}")
 
 
 @dataclass(frozen=True, kw_only=True)
@@ -192,7 +199,8 @@ def solve(problem: Problem, options: SolverOptions | None = None, callbacks=None
 def _solve_decomposed(problem, options: SolverOptions, callbacks, given):
     """DeepLM's domain decomposition: sub-problems through the executor, each by this module's loop."""
     ex = options.execution
-    executor = make_executor(ex.executor, num_workers=ex.num_workers, address=ex.address)
+    executor = make_executor(ex.executor, num_workers=ex.num_workers, address=ex.address,
+                             start_timeout_s=ex.start_timeout_s, task_timeout_s=ex.task_timeout_s)
     try:
         minimizer = DomainDecompositionMinimizer(problem, options, executor, callbacks)
         values, summary = minimizer.minimize(problem.values())

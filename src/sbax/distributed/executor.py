@@ -9,6 +9,11 @@ is replaced by Ray and its task run again, up to ``max_retries`` times: the task
 the solve ends with the result it would have had. Results come back with writable arrays
 (the object store's zero-copy views are copied).
 
+Nothing waits for ever (:mod:`sbax.distributed.runtime`): the executor checks on start that a
+worker runs a task within ``start_timeout_s``, ``map`` fails when ``task_timeout_s`` pass with
+no task finished, and a worker that dies on every retry is one clear
+:class:`~sbax.errors.ExecutionError`, not a hang.
+
 >>> from sbax.distributed import RayExecutor           # doctest: +SKIP
 >>> with RayExecutor(num_workers=2) as ex:              # doctest: +SKIP
 ...     ex.map(abs, [-1, 2, -3])
@@ -21,7 +26,17 @@ import dataclasses
 
 import numpy as np
 
-from sbax.distributed.runtime import cluster_cpus, connect, import_ray, register_torch, set_worker_threads
+from sbax.distributed.runtime import (
+    DEFAULT_START_TIMEOUT_S,
+    DEFAULT_TASK_TIMEOUT_S,
+    check_workers_start,
+    cluster_cpus,
+    connect,
+    import_ray,
+    register_torch,
+    set_worker_threads,
+    wait_results,
+)
 
 
 def _writable(obj):
@@ -54,32 +69,49 @@ class RayExecutor:
 
     ``num_workers`` is the number of tasks that run at once: with ``address`` it is the
     cluster's CPUs. ``close()`` disconnects (and stops the local Ray) only when this executor
-    connected; a process already connected to Ray keeps its connection.
+    connected; a process already connected to Ray keeps its connection. ``start_timeout_s``
+    bounds the start (a cluster that does not answer, workers that do not start);
+    ``task_timeout_s`` (None: no limit) how long ``map`` waits with no task finished.
     """
 
     def __init__(self, num_workers: int = 1, address: str | None = None, *, cpus_per_task: int = 1,
-                 max_retries: int = 3, object_store_memory: int | None = None):
+                 max_retries: int = 3, object_store_memory: int | None = None,
+                 start_timeout_s: float = DEFAULT_START_TIMEOUT_S, task_timeout_s: float | None = DEFAULT_TASK_TIMEOUT_S):
         if num_workers < 1:
             raise ValueError(f"num_workers must be >= 1, got {num_workers}")
         if cpus_per_task < 1:
             raise ValueError(f"cpus_per_task must be >= 1, got {cpus_per_task}")
         if max_retries < 0:
             raise ValueError(f"max_retries must be >= 0, got {max_retries}")
+        if not start_timeout_s > 0:
+            raise ValueError(f"start_timeout_s must be > 0, got {start_timeout_s}")
+        if task_timeout_s is not None and not task_timeout_s > 0:
+            raise ValueError(f"task_timeout_s must be > 0 or None, got {task_timeout_s}")
         self.ray = import_ray()
         self.address = address
+        self.start_timeout_s = float(start_timeout_s)
+        self.task_timeout_s = None if task_timeout_s is None else float(task_timeout_s)
         self._owns_connection = connect(address, num_cpus=num_workers * cpus_per_task,
-                                        object_store_memory=object_store_memory)
-        register_torch()
-        self.cpus_per_task = int(cpus_per_task)
-        self.num_workers = max(1, cluster_cpus() // self.cpus_per_task)
-        self.max_retries = int(max_retries)
-        self._remote = self.ray.remote(num_cpus=self.cpus_per_task, max_retries=self.max_retries)(_run_task)
+                                        object_store_memory=object_store_memory, start_timeout_s=self.start_timeout_s)
+        try:
+            register_torch()
+            self.cpus_per_task = int(cpus_per_task)
+            self.num_workers = max(1, cluster_cpus() // self.cpus_per_task)
+            self.max_retries = int(max_retries)
+            self._remote = self.ray.remote(num_cpus=self.cpus_per_task, max_retries=self.max_retries)(_run_task)
+            check_workers_start(start_timeout_s=self.start_timeout_s, cpus_per_task=self.cpus_per_task)
+        except BaseException:
+            self.close()
+            raise
 
     def map(self, fn, tasks):
         if self.ray is None:
             raise RuntimeError("the executor is closed")
         refs = [self._remote.remote(fn, self.ray.put(task), self.cpus_per_task) for task in tasks]
-        return [_writable(r) for r in self.ray.get(refs)]
+        name = getattr(fn, "__qualname__", None) or type(fn).__name__
+        results = wait_results(refs, what=f"--executor ray: a task of {name}", task_timeout_s=self.task_timeout_s,
+                               retries=self.max_retries)
+        return [_writable(r) for r in results]
 
     def close(self) -> None:
         if self.ray is not None and self._owns_connection and self.ray.is_initialized():

@@ -329,31 +329,49 @@ class LocalShards:
 
 
 class RayShards:
-    """One Ray actor per shard, spread over the nodes; restarted (and its call retried) if it dies."""
+    """One Ray actor per shard, spread over the nodes; restarted (and its call retried) if it dies.
 
-    def __init__(self, datas: list[ShardData], options: ShardOptions, *, cpus_per_shard: int = 1, max_restarts: int = 4):
-        from sbax.distributed.runtime import import_ray, register_torch
+    Every wait is bounded (:func:`sbax.distributed.runtime.wait_results`): the actors' start by
+    ``start_timeout_s``, each call by ``task_timeout_s`` (None: no limit); an actor that dies
+    more than ``max_restarts`` times is an :class:`~sbax.errors.ExecutionError`."""
+
+    def __init__(self, datas: list[ShardData], options: ShardOptions, *, cpus_per_shard: int = 1, max_restarts: int = 4,
+                 start_timeout_s: float | None = None, task_timeout_s: float | None = None):
+        from sbax.distributed.runtime import DEFAULT_START_TIMEOUT_S, import_ray, register_torch
 
         self.ray = ray = import_ray()
         register_torch()
+        self.max_restarts = int(max_restarts)
+        self.task_timeout_s = task_timeout_s
         actor = ray.remote(num_cpus=cpus_per_shard, max_restarts=max_restarts, max_task_retries=max_restarts)(ShardWorker)
         # The references are kept: a restarted actor is built again from the same objects.
         self._data = [ray.put(d) for d in datas]
         self.actors = [actor.options(scheduling_strategy="SPREAD").remote(ref, options) for ref in self._data]
-        self.pids()  # wait until every actor is up, so that its start is not timed as an evaluation
+        try:  # wait until every actor is up, so that its start is not timed as an evaluation
+            self._get([a.get_pid.remote() for a in self.actors], "the start of the shard actors",
+                      start_timeout_s or DEFAULT_START_TIMEOUT_S)
+        except BaseException:
+            self.close()
+            raise
+
+    def _get(self, refs: list, what: str, timeout_s: float | None) -> list:
+        from sbax.distributed.runtime import wait_results
+
+        return wait_results(refs, what=f"--executor ray: {what}", task_timeout_s=timeout_s, retries=self.max_restarts)
 
     def put(self, obj):
         return [self.ray.put(obj)]  # boxed: fetched by the actor only when it needs it
 
     def call(self, method: str, args: list[tuple]) -> list:
-        return self.ray.get([getattr(a, method).remote(*arg) for a, arg in zip(self.actors, args)])
+        return self._get([getattr(a, method).remote(*arg) for a, arg in zip(self.actors, args)],
+                         f"the shard actors' {method}", self.task_timeout_s)
 
     def pids(self) -> list[int]:
-        return self.ray.get([a.get_pid.remote() for a in self.actors])
+        return self._get([a.get_pid.remote() for a in self.actors], "the shard actors' get_pid", self.task_timeout_s)
 
     def nodes(self) -> list[str]:
         """The Ray node of every shard's actor."""
-        return self.ray.get([a.get_node.remote() for a in self.actors])
+        return self._get([a.get_node.remote() for a in self.actors], "the shard actors' get_node", self.task_timeout_s)
 
     def close(self) -> None:
         for a in self.actors:
@@ -601,7 +619,9 @@ def build_distributed_stba(problem: Problem, options, num_shards: int, *, backen
         max_dense_cluster_size=options.stba.max_dense_cluster_size, model=options.stba.model,
         num_threads=cpus_per_shard if backend == "ray" else 0)
     if backend == "ray":
-        workers = RayShards(datas, shard_options, cpus_per_shard=cpus_per_shard)
+        ex = options.execution
+        workers = RayShards(datas, shard_options, cpus_per_shard=cpus_per_shard, start_timeout_s=ex.start_timeout_s,
+                            task_timeout_s=ex.task_timeout_s)
     elif backend == "local":
         workers = LocalShards(datas, shard_options)
     else:
@@ -623,7 +643,8 @@ def solve_distributed_stba(problem: Problem, options, callbacks=None, *, state_c
     from sbax.minimizers import TrustRegionMinimizer
 
     ex = options.execution
-    executor = make_executor("ray", num_workers=ex.num_workers, address=ex.address) if backend == "ray" else None
+    executor = make_executor("ray", num_workers=ex.num_workers, address=ex.address, start_timeout_s=ex.start_timeout_s,
+                             task_timeout_s=ex.task_timeout_s) if backend == "ray" else None
     try:
         num_shards = executor.num_workers if executor is not None else ex.num_workers
         parts = build_distributed_stba(problem, options, num_shards, backend=backend)
