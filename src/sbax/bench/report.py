@@ -10,6 +10,9 @@
   log-log axes, STBA Fig. 6 style).
 * :func:`update_benchmarks_md` — replaces one suite's section of ``BENCHMARKS.md``, keeping
   the other sections.
+
+Every file is written as the other commands write theirs (:mod:`sbax.io.outputs`): into a
+temporary file beside it, renamed over it, so an interrupted report leaves the previous one.
 """
 
 from __future__ import annotations
@@ -21,6 +24,7 @@ from collections.abc import Mapping, Sequence
 from pathlib import Path
 
 from sbax.bench.metrics import TAUS, as_float, current_costs, finite, performance_profile, problem_metrics
+from sbax.io._text import atomic_output
 
 __all__ = [
     "latest_records", "render_report", "write_plots", "plot_profiles", "plot_convergence", "update_benchmarks_md",
@@ -444,6 +448,16 @@ def _tau_times(records, metrics, solvers, problems) -> dict[float, dict[str, dic
 # Figures
 
 
+def _save_figure(fig, path: Path) -> None:
+    """``fig`` as a PNG at ``path``, atomically (a temporary ``.png`` beside it, renamed); closed."""
+    plt = _pyplot()
+    try:
+        with atomic_output(path, make_parents=False) as tmp:
+            fig.savefig(tmp, dpi=90, format="png")
+    finally:
+        plt.close(fig)
+
+
 def _safe(name: str) -> str:
     return re.sub(r"[^A-Za-z0-9._-]+", "_", str(name))
 
@@ -497,8 +511,7 @@ def plot_profiles(records: Sequence[Mapping], path: str | Path, problems: Sequen
     fig.suptitle("Performance profiles (time to reach F* + τ (F₀ − F*))", fontsize=11)
     fig.tight_layout(rect=(0, 0.1, 1, 0.95))
     path = Path(path)
-    fig.savefig(path, dpi=90)
-    plt.close(fig)
+    _save_figure(fig, path)
     return path
 
 
@@ -534,8 +547,7 @@ def plot_convergence(records: Sequence[Mapping], problem: str, path: str | Path)
     ax.legend(fontsize=7)
     fig.tight_layout()
     path = Path(path)
-    fig.savefig(path, dpi=90)
-    plt.close(fig)
+    _save_figure(fig, path)
     return path
 
 
@@ -565,10 +577,14 @@ replaces its own section only. Raw results (`results.jsonl`) stay in the bench o
 
 
 def update_benchmarks_md(path: str | Path, section: str, content: str) -> Path:
-    """Replaces (or appends) the ``section`` of ``path`` between its begin/end markers."""
+    """Replaces (or appends) the ``section`` of ``path`` between its begin/end markers; the rest
+    of the file is kept as it is, and the file is replaced atomically. A ``path`` that exists and
+    is not a regular file is a ValueError."""
     path = Path(path)
     begin, end = f"<!-- sbax-bench:{section}:begin -->", f"<!-- sbax-bench:{section}:end -->"
     block = f"{begin}\n{content.rstrip()}\n{end}\n"
+    if path.exists() and not path.is_file():
+        raise ValueError(f"{path} is not a regular file: cannot update its benchmark section")
     text = path.read_text() if path.is_file() else _INTRO
     if begin in text and end in text:
         pre, rest = text.split(begin, 1)
@@ -576,7 +592,8 @@ def update_benchmarks_md(path: str | Path, section: str, content: str) -> Path:
         text = pre + block + post.lstrip("\n")
     else:
         text = text.rstrip() + "\n\n" + block
-    path.write_text(text)
+    with atomic_output(path, make_parents=False) as tmp:
+        tmp.write_text(text)
     return path
 
 
