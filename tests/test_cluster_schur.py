@@ -306,18 +306,61 @@ def test_coarse_matrix_is_the_projection_of_the_exact_system(ladybug_subset):
     assert np.allclose(G, ref, rtol=1e-9, atol=1e-9 * np.abs(ref).max())
 
 
+@pytest.mark.parametrize("lam", [1e-4, 1e-1])
+def test_subspace_coarse_vectors_give_the_exact_eigenvectors_step(ladybug_subset, lam, monkeypatch):
+    """Above FULL_EIGENPROBLEM_MAX_SIZE the coarse vectors come from subspace iteration: on a
+    35-camera cluster (315 × 315) the step's model decrease is that of the exact eigenvectors'
+    step to 1 %, and at small λ (μ spread over decades) the leading Ritz vector is the top
+    eigenvector of (S_kk, S'_k)."""
+    from sbax.linear_solvers import cluster_coarse
+    from sbax.linear_solvers.cluster_coarse import _clusters, _symmetric, _top_generalised_eigenvectors
+
+    problem, lin, damping = _setup(ladybug_subset, lam=lam)
+    labels = np.where(np.arange(49) < 35, 0, 1 + np.arange(49) % 2)
+    S, b = _exact_system(problem, lin, damping)
+    decrease = {}
+    for limit in (192, 10**6):
+        monkeypatch.setattr(cluster_coarse, "FULL_EIGENPROBLEM_MAX_SIZE", limit)
+        solver, x = _clustered(problem, lin, damping, labels, coarse_vectors=8)
+        step, summary = solver.solve(lin, damping)
+        assert summary.termination == "SUCCESS"
+        decrease[limit] = _reduced_model(S, b, step["cameras"].numpy().reshape(-1))
+    assert decrease[192] > 0.99 * decrease[10**6]
+    if lam > 1e-3:
+        return  # μ all below 2 here: the split system is nearly exact and the Ritz vectors need not converge
+    monkeypatch.setattr(cluster_coarse, "FULL_EIGENPROBLEM_MAX_SIZE", 192)
+    solver, x = _clustered(problem, lin, damping, labels)
+    solver.solve(lin, damping)
+    _, Se, _ = cluster_coarse.exact_cluster_system(solver, x, split=solver._dense_buffer[: solver.dense_size])
+    fine, exact = solver._dense_matrices(solver._dense_buffer[: solver.dense_size]), solver._dense_matrices(Se)
+    k, g, j, rows = next(c for c in _clusters(solver) if c[3].size == 315)
+    A, B = _symmetric(exact[g][j, :315, :315]), _symmetric(fine[g][j, :315, :315])
+    Z = _top_generalised_eigenvectors(A, fine[g][j, :315, :315], 8)
+    assert Z.shape[1] >= 1
+    mu_ref = np.linalg.eigvals(np.linalg.solve(B, A)).real.max()
+    z = Z[:, -1]
+    mu = (z @ A @ z) / (z @ B @ z)
+    assert mu == pytest.approx(mu_ref, rel=1e-6)
+    assert np.linalg.norm(A @ z - mu * B @ z) <= 1e-3 * np.linalg.norm(A @ z)
+
+
 def _reduced_model(S, b, dc):
     return float(b @ dc - 0.5 * dc @ S @ dc)  # decrease of −bᵀΔc + ½ ΔcᵀSΔc
 
 
 @pytest.mark.parametrize("batched", [False, True], ids=["cpu", "batched"])  # batched: the CUDA path's padded size classes
 @pytest.mark.parametrize("lam", [1e-4, 1e-1])
-def test_two_level_step_is_the_galerkin_step_of_its_coarse_space(ladybug_subset, lam, batched):
+def test_two_level_step_is_the_galerkin_step_of_its_coarse_space(ladybug_subset, lam, batched, monkeypatch):
     """The camera step minimises the exact reduced model over each cluster's split step and the top
     generalised eigenvectors of (S_kk, S'_k), as a dense reference with SciPy finds it; it decreases
-    the model more than the split step or any multiple of it, and the points follow by Eq. 15."""
+    the model more than the split step or any multiple of it, and the points follow by Eq. 15.
+    (Exact eigenvectors at every size here; the subspace iteration above the size limit is held
+    to them by ``test_subspace_coarse_vectors_...``.)"""
     import scipy.linalg as sla
 
+    from sbax.linear_solvers import cluster_coarse
+
+    monkeypatch.setattr(cluster_coarse, "FULL_EIGENPROBLEM_MAX_SIZE", 10**6)
     problem, lin, damping = _setup(ladybug_subset, lam=lam)
     # batched: a 35-camera cluster padded to the size class 36, beside two of 7
     labels = np.where(np.arange(49) < 35, 0, 1 + np.arange(49) % 2) if batched else LABELS_7

@@ -240,3 +240,16 @@ def test_public_code_reclusters_after_accepted_steps(ladybug_subset, monkeypatch
     _, s = solve(problem_from_scene(read_bal(ladybug_subset)), opts)
     accepted = sum(1 for it in s.iterations[1:-1] if it.step_is_successful)  # each followed by another iteration
     assert len(calls) == 1 + accepted < len(s.iterations) - 1
+
+
+def test_two_level_from_first_rejection(ladybug_subset):
+    """``two_level_from="first-rejection"``: the paper's split step while every step is accepted
+    (the same iterates as ``--split-step`` up to the first rejection), the two-level step after it;
+    within 1 % of LM after 100 iterations (Γ = 10), where the split step alone is not."""
+    f_star = _lm_final(problem_from_scene(read_bal(ladybug_subset)))
+    _, split = solve(problem_from_scene(read_bal(ladybug_subset)), _small_clusters(10, iterations=100, coarse_vectors=None))
+    _, mixed = solve(problem_from_scene(read_bal(ladybug_subset)), _small_clusters(10, iterations=100,
+                                                                                      two_level_from="first-rejection"))
+    first = next(i for i, it in enumerate(split.iterations) if i > 0 and not it.step_is_successful)
+    assert [it.cost for it in mixed.iterations[:first + 1]] == [it.cost for it in split.iterations[:first + 1]]
+    assert mixed.final_cost <= 1.01 * f_star < split.final_cost

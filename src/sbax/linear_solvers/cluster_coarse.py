@@ -55,19 +55,49 @@ def _symmetric(lower: np.ndarray) -> np.ndarray:
     return np.tril(lower) + np.tril(lower, -1).T
 
 
-def _top_generalised_eigenvectors(A: np.ndarray, B_lower: np.ndarray, count: int) -> np.ndarray | None:
+# Above this size the coarse vectors come from a few subspace iterations instead of the full
+# eigenproblem: at Γ = 100 (900 × 900 for 9-parameter cameras) the dense eigensolver and its two
+# full triangular solves took about 60 % of an iteration, and the Galerkin step needs a good
+# span of the top directions, not exact eigenvectors (measured in docs/stba.md, section 2).
+FULL_EIGENPROBLEM_MAX_SIZE = 192
+SUBSPACE_OVERSAMPLING = 8
+SUBSPACE_ITERATIONS = 3
+
+
+def _top_generalised_eigenvectors(A: np.ndarray, B_lower: np.ndarray, count: int, *, seed: int = 0,
+                                  iterations: int = SUBSPACE_ITERATIONS) -> np.ndarray | None:
     """The ``count`` eigenvectors of A z = μ B z with the largest μ > 1 (B given by its lower
     triangle, positive definite), as columns with zᵀBz = 1; None if B is not positive definite.
-    Through B = LLᵀ and the symmetric eigenproblem of L⁻¹AL⁻ᵀ (torch: measured faster than
-    LAPACK's generalised drivers through SciPy at these sizes)."""
+    Through B = LLᵀ and the symmetric matrix M = L⁻¹AL⁻ᵀ (torch: measured faster than LAPACK's
+    generalised drivers through SciPy at these sizes): its full eigendecomposition up to
+    :data:`FULL_EIGENPROBLEM_MAX_SIZE`, above it ``iterations`` steps of subspace iteration
+    Y ← M Y on ``count`` + :data:`SUBSPACE_OVERSAMPLING` columns (a seeded Gaussian start, so the
+    result is deterministic) and the Rayleigh–Ritz vectors of the last subspace: 4·d²·p flops
+    per step instead of ~11·d³. The μ of BA clusters spread over decades (docs/stba.md), so the
+    top directions converge in a few steps."""
     Bt = torch.from_numpy(np.ascontiguousarray(B_lower))
     L, info = torch.linalg.cholesky_ex(Bt)
     if int(info) != 0:
         return None
     At = torch.from_numpy(A)
-    X = torch.linalg.solve_triangular(L, At, upper=False)
-    M = torch.linalg.solve_triangular(L, X.mT, upper=False)
-    mu, Y = torch.linalg.eigh(0.5 * (M + M.mT))
+    d = A.shape[0]
+    p = min(d, count + SUBSPACE_OVERSAMPLING)
+    if d <= FULL_EIGENPROBLEM_MAX_SIZE or 2 * p >= d:
+        X = torch.linalg.solve_triangular(L, At, upper=False)
+        M = torch.linalg.solve_triangular(L, X.mT, upper=False)
+        mu, Y = torch.linalg.eigh(0.5 * (M + M.mT))
+    else:
+        def apply_M(Q):  # L⁻¹ A L⁻ᵀ Q
+            return torch.linalg.solve_triangular(L, At @ torch.linalg.solve_triangular(L.mT, Q, upper=True), upper=False)
+
+        gen = torch.Generator().manual_seed(int(seed))
+        Q = torch.linalg.qr(torch.randn(d, p, generator=gen, dtype=At.dtype))[0]
+        for _ in range(max(1, int(iterations))):
+            Q = torch.linalg.qr(apply_M(Q))[0]
+        MQ = apply_M(Q)
+        T = Q.mT @ MQ
+        mu, W = torch.linalg.eigh(0.5 * (T + T.mT))
+        Y = Q @ W
     keep = mu[-count:] > 1.0 + 1e-6  # μ = 1: the split system is exact in that direction
     Z = torch.linalg.solve_triangular(L.mT, Y[:, -count:][:, keep], upper=True)
     return Z.numpy()
@@ -131,25 +161,35 @@ def _clusters(solver):
             k += 1
 
 
-def exact_cluster_system(solver, x, Cpi: np.ndarray | None = None):
+def exact_cluster_system(solver, x, Cpi: np.ndarray | None = None, split: np.ndarray | None = None):
     """(C_p⁻¹ [n, 3, 3], the exact cluster blocks S_kk in the layout of the split ones, the exact
     right-hand side b = −g_c + E C⁻¹ g_p [m·D]) of the current inputs ``x``, or None if a point
-    block C_p is not positive definite. The buffer is the solver's, reused across iterations."""
-    from sbax.kernels.cluster import cluster_exact_blocks, physical_point_inverses
+    block C_p is not positive definite. ``split``: the split cluster matrices S' of the same
+    inputs (the solver's dense buffer after its assembly; assembled here if None): S_kk differs
+    from S'_k only by the points that several clusters see (:func:`cluster_exact_correction`).
+    The result's buffer is the solver's, reused across iterations."""
+    from sbax.kernels.cluster import cluster_exact_correction, physical_point_inverses
 
     m, D = solver.num_cameras, solver.D
     if Cpi is None:
         Cpi, ok = physical_point_inverses(x["V"], solver.phys_order, solver.phys_ptr, x["damp_p"])
         if not ok:
             return None
+    if split is None:
+        assembled = solver._assemble(x)
+        if assembled is None:
+            return None
+        split = assembled[0]
     if solver._exact_buffer.size < solver.dense_size:
         solver._exact_buffer = np.empty(max(solver._dense_buffer.size, solver.dense_size))
     Se = solver._exact_buffer[: solver.dense_size]
+    np.copyto(Se, split[: solver.dense_size])
+    counts = np.bincount(solver.vpoint, minlength=solver.num_points)
     rhs = np.zeros(m * D)
-    cluster_exact_blocks(x["W"], x["V"], x["r"], solver.order, solver.vptr, solver.vpoint, solver.cam, Cpi, x["g_p"],
-                         solver.cam_base, solver.cam_block, solver.cam_ld, solver.cam_scalar, solver.chunk_ptr, solver.zero_ptr,
-                         solver.max_track, Se, rhs)
-    Se[solver.diag_index] += x["damp_c"].reshape(-1)[solver.diag_scalar]
+    cluster_exact_correction(x["W"], x["V"], x["r"], solver.order, solver.vptr, solver.vpoint, solver.cam,
+                             counts[solver.vpoint] > 1, x["damp_p"], x["cn_p"], x["g_p"], solver.correct, Cpi,
+                             solver.cam_base, solver.cam_block, solver.cam_ld, solver.cam_scalar, solver.chunk_ptr,
+                             solver.max_track, Se, rhs)
     return Cpi, Se, rhs - x["g_c"].reshape(-1)
 
 
@@ -301,7 +341,7 @@ def two_level_camera_step(solver, x, dc: np.ndarray, num_vectors: int, free: np.
     cluster's coarse vectors (with one cluster the span then holds LM's step). Returns ``(None, None, why)`` where the exact system cannot be
     formed (a point block not positive definite)."""
     m, D, K = solver.num_cameras, solver.D, solver.num_clusters
-    system = exact_cluster_system(solver, x, Cpi)
+    system = exact_cluster_system(solver, x, Cpi, solver._dense_buffer[: solver.dense_size])
     if system is None:
         return None, None, "a point block C_p is not positive definite"
     Cpi, Se, b = system
@@ -320,7 +360,7 @@ def two_level_camera_step(solver, x, dc: np.ndarray, num_vectors: int, free: np.
             U = np.zeros((d, nc))
             U[:, 0] = dc[rows]
             if has_split[k] and num_vectors > 0:
-                Z = _top_generalised_eigenvectors(Sk, fine_S[g][j, :d, :d], min(num_vectors, d))
+                Z = _top_generalised_eigenvectors(Sk, fine_S[g][j, :d, :d], min(num_vectors, d), seed=k)
                 if Z is None:
                     return None, None, "a cluster's reduced camera system is not positive definite"
                 U[:, 1 : 1 + Z.shape[1]] = Z

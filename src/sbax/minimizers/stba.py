@@ -36,6 +36,14 @@ class ReclusterRule(StrEnum):
     AFTER_SUCCESS = "after-success"
 
 
+class TwoLevelFrom(StrEnum):
+    START = "start"  # the two-level step from the first iteration
+    # the paper's split step while every step is accepted, the two-level step from the first
+    # rejected one on: far from the solution (λ large, the split system nearly exact) the split
+    # step is as good and costs about half
+    FIRST_REJECTION = "first-rejection"
+
+
 @dataclass(frozen=True, kw_only=True)
 class StbaOptions:
     """STBA's own options (the clustering has its own, :class:`~sbax.clustering.ClusteringOptions`)."""
@@ -49,6 +57,7 @@ class StbaOptions:
     # The two-level step (sbax.linear_solvers.cluster_coarse): this many coarse vectors per cluster
     # besides its own split step; None: the paper's split step alone.
     coarse_vectors: int | None = 16
+    two_level_from: TwoLevelFrom = TwoLevelFrom.START
     # λ = 1/μ is held at or above this while there are several clusters (the cluster systems of the
     # split problem have gauge directions that only λ holds; measured: see the two-level module).
     min_lambda: float = 1e-6
@@ -60,6 +69,9 @@ class StbaOptions:
         if self.recluster not in set(ReclusterRule):
             raise ValueError(f"recluster must be one of {[str(k) for k in ReclusterRule]}, got {self.recluster!r}")
         object.__setattr__(self, "recluster", ReclusterRule(self.recluster))
+        if self.two_level_from not in set(TwoLevelFrom):
+            raise ValueError(f"two_level_from must be one of {[str(k) for k in TwoLevelFrom]}, got {self.two_level_from!r}")
+        object.__setattr__(self, "two_level_from", TwoLevelFrom(self.two_level_from))
         if self.model not in set(StepModel):
             raise ValueError(f"model must be one of {[str(k) for k in StepModel]}, got {self.model!r}")
         object.__setattr__(self, "model", StepModel(self.model))
@@ -125,6 +137,10 @@ class StbaDriver:
                     and last.step_is_successful == (rule == ReclusterRule.AFTER_REJECTION))
             if not keep:
                 self.solver.set_clustering(self.clusterer.next(iteration))
+        if self.stba.coarse_vectors is not None and self.stba.two_level_from == TwoLevelFrom.FIRST_REJECTION:
+            state = self.minimizer.state if self.minimizer is not None else None
+            rejected = state is not None and any(not r.step_is_successful for r in state.records[1:])
+            self.solver.coarse_vectors = self.stba.coarse_vectors if rejected else None
         strategy = self.minimizer.strategy
         if not self.single and self.stba.min_lambda > 0 and isinstance(strategy, LevenbergMarquardtStrategy):
             strategy.radius = min(strategy.radius, 1.0 / self.stba.min_lambda)
