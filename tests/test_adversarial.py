@@ -19,6 +19,11 @@ before and after, with only the files the command is meant to write added. The c
 - one number grammar whatever the file size, with the right line;
 - SIGTERM as Ctrl-C: best point written, report says why, checkpoint kept, exit 143.
 
+Elsewhere, because they need ray or are about one writer: ``--executor ray`` with workers that
+die at start, an address nobody answers, a task past ``--task-timeout`` and a task that kills
+its worker (tests/test_distributed.py); a COLMAP model replaced all or nothing
+(tests/io/test_colmap.py); ``sbax bench``'s output folder (tests/bench/test_outputs.py).
+
 Inputs are tiny (the 3-camera Dubrovnik cut, a 5-camera synthetic scene, a 40-point COLMAP cut).
 """
 

@@ -413,7 +413,7 @@ def test_ray_task_past_its_timeout_and_a_worker_that_dies_are_clear_errors(conne
             ex.map(time.sleep, [60.0])
         assert time.perf_counter() - started < 20
         ex.task_timeout_s = 60.0
-        with pytest.raises(ExecutionError, match=r"^--executor ray: a task of _exit failed: its Ray worker died .*, also on its 1 retries"):
+        with pytest.raises(ExecutionError, match=r"^--executor ray: a task of _exit failed: its Ray worker died .*, also on its 1 retry \("):
             ex.map(os._exit, [3])
         assert ex.map(abs, [-2]) == [2]  # the executor still works after both
     assert ray.is_initialized()  # it did not connect, so it left the connection alone

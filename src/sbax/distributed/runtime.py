@@ -146,7 +146,7 @@ def _ray_failure(ray, exc: BaseException, what: str, retries: int = 0) -> Execut
     else:
         happened = f"Ray failed ({type(exc).__name__})"
     first = next((line.strip() for line in str(exc).splitlines() if line.strip()), "")
-    again = f", also on its {retries} retries" if retries else ""
+    again = f", also on its {retries} {'retry' if retries == 1 else 'retries'}" if retries else ""
     return ExecutionError(f"{what} failed: {happened}{again}" + (f" ({first[:200]})" if first else ""))
 
 
