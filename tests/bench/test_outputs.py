@@ -148,3 +148,45 @@ def test_a_first_run_stopped_early_can_be_run_again(tmp_path):
     (out / "notes.txt").write_text("mine")
     with pytest.raises(ValueError, match="holds files that are not sbax bench results"):
         check_bench_outputs(str(out), "tiny", benchmarks_md=False)
+
+
+def test_the_ablation_plot_is_atomic(tmp_path, monkeypatch):
+    from matplotlib.figure import Figure
+
+    from sbax.bench import ablation
+
+    names = {ablation.sweep_solver(c, g) for c in ablation.CLUSTERINGS for g in ablation.GAMMAS}
+    records = [_rec("p", s) for s in sorted(names | set(ablation.CORRECTION_SOLVERS + ablation.FIXED_SOLVERS))]
+    [path] = ablation.plot(records, tmp_path)
+    assert Path(path).name == "ablation-p.png"
+    before = _sums(tmp_path)
+
+    def full_disk(self, *args, **kwargs):
+        Path(args[0]).write_bytes(b"half a PNG")
+        raise OSError(28, "No space left on device")
+
+    monkeypatch.setattr(Figure, "savefig", full_disk)
+    with pytest.raises(OSError, match="No space left"):
+        ablation.plot(records, tmp_path)
+    assert _sums(tmp_path) == before
+
+
+def test_evals_report_only_rewrites_its_report_atomically(tmp_path, capsys, monkeypatch):
+    out = tmp_path / "bench"
+    out.mkdir()
+    (out / "evals.jsonl").write_text("")
+    status, _ = _bench(["--suite", "evals", "--output-dir", str(out), "--report-only", "--no-benchmarks-md"], capsys)
+    assert status == 0 and (out / "evals.md").is_file()
+    before = _sums(tmp_path)
+
+    def fail(self, *args, **kwargs):
+        self.write_bytes(b"half")
+        raise OSError(28, "No space left on device")
+
+    monkeypatch.setattr(Path, "write_text", fail)
+    with pytest.raises(OSError):
+        from sbax.bench.evals import run_evals
+
+        run_evals(out, benchmarks_md=False, report_only=True, log=lambda *a: None)
+    monkeypatch.undo()
+    assert _sums(tmp_path) == before

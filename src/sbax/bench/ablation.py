@@ -19,6 +19,8 @@ import math
 from pathlib import Path
 from typing import Mapping, Sequence
 
+from sbax.io._text import atomic_output
+
 GAMMAS = (1, 25, 50, 100, 200, 0)  # 0: ∞
 CLUSTERINGS = {"sgc": "stochastic", "nsgc": "louvain", "kmeans": "kmeans", "ncut": "ncut"}
 CORRECTION_GAMMA = 25
@@ -137,7 +139,10 @@ def plot(records: Sequence[Mapping], out_dir: str | Path) -> list[str]:
         b.legend(fontsize=8)
         fig.tight_layout()
         path = Path(out_dir) / f"ablation-{_safe(p)}.png"
-        fig.savefig(path, dpi=110)
-        plt.close(fig)
+        try:
+            with atomic_output(path, make_parents=False) as tmp:  # a temporary .png beside it, renamed
+                fig.savefig(tmp, dpi=110, format="png")
+        finally:
+            plt.close(fig)
         out.append(str(path))
     return out

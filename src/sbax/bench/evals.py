@@ -31,6 +31,8 @@ import sys
 import time
 from pathlib import Path
 
+from sbax.io._text import atomic_output
+
 PROBLEMS = ("ladybug-49", "sequential-1000")
 VARIANTS = ("analytic-numba", "analytic-torch", "autodiff")
 _DESCRIPTIONS = {
@@ -150,6 +152,12 @@ def _run_ceres_eval(path: str, threads: int, timeout_s: float) -> dict:
     return out
 
 
+def _write_text(path: Path, text: str) -> None:
+    """``text`` into ``path`` through a temporary file beside it, renamed over it."""
+    with atomic_output(path, make_parents=False) as tmp:
+        tmp.write_text(text)
+
+
 def run_evals(out: Path, *, benchmarks_md: bool = True, command: str | None = None, report_only: bool = False,
               log=print, repeats: int | None = None, problems=PROBLEMS, threads: int = 2, timeout_s: float = 900.0) -> int:  # fmt: skip
     from sbax.bench import report as rep
@@ -196,10 +204,10 @@ def run_evals(out: Path, *, benchmarks_md: bool = True, command: str | None = No
         meta = {"suite": "evals", "run_id": run_id, "command": command, "started": started.isoformat(timespec="seconds"),
                 "elapsed_s": time.perf_counter() - t_start, "timing_repeats": n_rep, "threads": threads, "skipped_problems": skipped,
                 "machine": machine, "git": git, "load_average_end": _loadavg()}  # fmt: skip
-        meta_path.write_text(json.dumps(_clean(meta), indent=1))
+        _write_text(meta_path, json.dumps(_clean(meta), indent=1))
     recs = [r for r in load_results(results) if r.get("run_id") == meta.get("run_id")] or load_results(results)
     text = render_evals(recs, meta)
-    (out / "evals.md").write_text(text)
+    _write_text(out / "evals.md", text)
     log(f"wrote {out / 'evals.md'}")
     if benchmarks_md:
         rep.update_benchmarks_md(REPO_ROOT / "BENCHMARKS.md", "evals", render_evals(recs, meta, heading_level=2))
