@@ -233,3 +233,25 @@ def test_stba_that_draws_one_cluster_is_labelled_lm(ladybug_subset, tmp_path, ga
     assert _one_cluster(json.loads(out.read_text())) == one_cluster
     assert not _one_cluster({"iterations": [{"num_clusters": None}, {"num_clusters": None}]}), "LM itself has no clusterings"
     assert ONE_CLUSTER_LABEL.startswith("lm")
+
+
+def test_report_quality_ratios_and_speedups():
+    """The final / reference table (with its median row) and the target-vs-fastest-peer speed-up table."""
+    recs = [
+        _rec("p", "lm", rows=((100.0, 0.5, 0.5), (10.0, 4.0, 3.5))),
+        _rec("p", "ddlm", rows=((100.0, 0.5, 0.5), (10.2, 1.0, 0.5))),
+        _rec("p", "peer", rows=((100.0, 0.5, 0.5), (10.0, 2.0, 1.5))),
+    ]
+    meta = {"suite": "t", "problems": ["p"], "started": "2026-01-01T00:00:00", "elapsed_s": 1.0, "command": "sbax bench",
+            "quality_reference": "lm", "speedups": [["ddlm", ["lm", "peer"]]]}
+    text = report.render_report(recs, meta, [])
+    quality = text.split("## Final cost / `lm`'s final cost")[1].split("##")[0]
+    row = next(line for line in quality.splitlines() if line.startswith("| p |"))
+    assert row.split("|")[1:4] == [" p ", " 1 ", " 1.02 "]
+    assert "| median | 1 | 1.02 |" in quality
+    speed = text.split("## `ddlm` against the fastest of `lm`, `peer`")[1].split("##")[0]
+    # F* = 10 (lm and peer): ddlm reaches τ = 0.01 (10.2 ≤ 10 + 0.9) at 1 s, peer at 2 s; τ = 0.001 never
+    assert "| p | τ = 0.01 | 1 | `peer` | 2 | 2× |" in speed
+    assert "| p | τ = 0.001 | ∞ | `peer` | 2 | – |" in speed
+    fstar = text.split("## Final cost / F*")[1].split("##")[0]
+    assert "1.02" in fstar

@@ -236,6 +236,57 @@ def render_report(
     grid("Final MSE (px²)", lambda m: m["mse"], 5,
          "⏱: stopped by the solver time limit; †: stopped by the iteration limit (NO_CONVERGENCE); "
          "**failed** / **diverged** show the last cost where the run reported one.")  # fmt: skip
+    out.append(f"{hh} Final cost / F*")
+    out.append("")
+    rows = []
+    for p in problems:
+        row = [p]
+        for s in solvers:
+            r, m, ref = idx.get((p, s)), metrics.get((p, s)), refs.get(p)
+            ok = r is not None and m is not None and ref is not None and finite(m["final_cost"]) and ref["fstar"] > 0
+            row.append(cell(r, m["final_cost"] / ref["fstar"], 6) if ok else "–")
+        rows.append(row)
+    out.append(_table(["problem", *[f"`{s}`" for s in solvers]], rows))
+    out.append("")
+    qref = meta.get("quality_reference")
+    if qref:
+        out.append(f"{hh} Final cost / `{qref}`'s final cost")
+        out.append("")
+        rows = []
+        for p in problems:
+            mq = metrics.get((p, qref))
+            row = [p]
+            for s in solvers:
+                r, m = idx.get((p, s)), metrics.get((p, s))
+                ok = r is not None and m is not None and mq is not None and finite(m["final_cost"]) and finite(mq["final_cost"])
+                row.append(cell(r, m["final_cost"] / mq["final_cost"], 5) if ok and mq["final_cost"] > 0 else "–")
+            rows.append(row)
+        medians = ["median"]
+        for s in solvers:
+            vals = [metrics[(p, s)]["final_cost"] / metrics[(p, qref)]["final_cost"] for p in problems
+                    if (p, s) in metrics and (p, qref) in metrics and finite(metrics[(p, s)]["final_cost"])
+                    and finite(metrics[(p, qref)]["final_cost"]) and metrics[(p, qref)]["final_cost"] > 0]
+            medians.append(_fmt(statistics.median(vals), 5) if vals else "–")
+        rows.append(medians)
+        out.append(_table(["problem", *[f"`{s}`" for s in solvers]], rows))
+        out.append("")
+    for target, peers in meta.get("speedups") or ():
+        out.append(f"{hh} `{target}` against the fastest of " + ", ".join(f"`{q}`" for q in peers))
+        out.append("")
+        rows = []
+        for p in problems:
+            mt = metrics.get((p, target))
+            for tau in TAUS[1:]:
+                peer_t = {q: metrics[(p, q)]["time_to_tau"][tau] for q in peers if (p, q) in metrics}
+                best = min(peer_t, key=peer_t.get) if peer_t else None
+                tt = mt["time_to_tau"][tau] if mt else math.inf
+                bt = peer_t[best] if best else math.inf
+                rows.append([p, f"τ = {tau:g}", _fmt(tt, 3), f"`{best}`" if best else "–", _fmt(bt, 3),
+                             _fmt(bt / tt, 3) + "×" if (finite(tt) and finite(bt) and tt > 0) else "–"])
+        out.append(_table(["problem", "τ", f"`{target}` (s)", "fastest peer", "its time (s)", "speed-up"], rows, left=2))
+        out.append("")
+        out.append("Speed-up = the fastest peer's time to τ / the target's (medians over the repeats); above 1: the target is faster.")
+        out.append("")
     grid("Time to reach τ = 0.01 (s)", lambda m: m["time_to_tau"][0.01], 3,
          "Time to τ: the first cumulative solver time at which cost ≤ F* + τ (F₀ − F*); ∞: never reached "
          "(and for every run that is not ok). Solver-reported times: process start and reading the file are excluded.",

@@ -128,6 +128,10 @@ class SuiteSpec:
     threads: int = 2
     repeats: int = 1
     loss: str = "trivial"
+    # Reported as ratios: each solver's final cost over this solver's (None: no such table) ...
+    quality_reference: str | None = None
+    # ... and, per (target, peers), the time to τ of the fastest peer over the target's.
+    speedups: tuple[tuple[str, tuple[str, ...]], ...] = ()
 
 
 # Perturbation of the synthetic scenes: the scenes' median camera-to-point distance is about
@@ -170,6 +174,26 @@ for _p in (
 ):  # fmt: skip
     register_problem(_p)
 
+# BAL-like starting points: sigma 0.06 m (about 0.4 % of the scene scale) gives an initial MSE of
+# tens of px² (measured 26 and 45 px² on the 2000-camera scenes below), as the real BAL files
+# have, instead of the thousands of the sigma above: the solvers then spend their time near the
+# solution, where the linear solves are hard, not on the first big step.
+_SIGMA_BAL = 0.06
+for _p in (
+    ProblemSpec("community-2000-1m", "synthetic community, 2000 cameras / ~1.1M observations, BAL-like start",
+                synth_args=("--kind", "community", "--cameras", "2000", "--points", "230000", "--seed", "3"),
+                point_sigma=_SIGMA_BAL, camera_sigma=_SIGMA_BAL),
+    ProblemSpec("sequential-2000-1m", "synthetic sequential (a long street), 2000 cameras / ~1.2M observations, BAL-like start",
+                synth_args=("--kind", "sequential", "--cameras", "2000", "--points", "250000", "--seed", "3"),
+                point_sigma=_SIGMA_BAL, camera_sigma=_SIGMA_BAL),
+    *(ProblemSpec(f"{kind}-300-s{seed}", f"synthetic {kind}, 300 cameras, scene seed {seed}, BAL-like start",
+                  synth_args=("--kind", kind, "--cameras", "300", "--points", "30000" if kind == "community" else "40000",
+                              "--seed", str(seed)),
+                  point_sigma=_SIGMA_BAL, camera_sigma=_SIGMA_BAL, perturb_seed=seed + 1)
+      for kind in ("community", "sequential") for seed in range(3)),
+):  # fmt: skip
+    register_problem(_p)
+
 
 # --------------------------------------------------------------------------------------------
 # Solvers
@@ -202,6 +226,8 @@ for _s in (
     SolverSpec("sbax-stba", "sbax", "sbax STBA (stochastic graph clustering, Γ = 100, correction)", ("--method", "stba")),
     SolverSpec("sbax-stba-fixed", "sbax", "sbax STBA, one clustering drawn once (STBA-fixed)",
                ("--method", "stba", "--clustering", "fixed")),
+    SolverSpec("sbax-stba-split-first", "sbax", "sbax STBA, the split step until the first rejected step, two-level after",
+               ("--method", "stba", "--two-level-from", "first-rejection")),
     SolverSpec("sbax-stba-g10", "sbax", "sbax STBA with Γ = 10 (clusters scenes of tens of cameras)",
                ("--method", "stba", "--max-cluster-size", "10")),
     # The STBA ablations (sbax.bench.ablation): Γ sweep per clustering, λ ≥ 0.1, STBA-fixed.
@@ -257,6 +283,21 @@ SUITES: dict[str, SuiteSpec] = {
         "stba", "STBA against LM and Ceres on two community-photo scenes of 2000+ cameras (the STBA paper's setting)",
         problems=("community-2000", "community-2000-s1"), solvers=_STBA_SOLVERS, max_iterations=100,
         max_solver_time_s=400.0, timeout_s=700.0,
+    ),
+    "stba-1m": SuiteSpec(
+        "stba-1m", "STBA against sbax LM (iterative and sparse Schur) and Ceres iterative_schur on a community-photo and a "
+        "sequential scene of 2000 cameras and more than 1M observations, BAL-like start, 3 repeats",
+        problems=("community-2000-1m", "sequential-2000-1m"),
+        solvers=("sbax-lm-sparse-schur", "sbax-lm-iterative-schur", "sbax-stba", "ceres-iterative-schur"),
+        max_iterations=100, max_solver_time_s=150.0, timeout_s=400.0, repeats=3,
+        speedups=(("sbax-stba", ("sbax-lm-iterative-schur", "ceres-iterative-schur")), ("sbax-stba", ("sbax-lm-sparse-schur",))),
+    ),
+    "ddlm-300": SuiteSpec(
+        "ddlm-300", "DeepLM's setting (17 clusters, 20 epochs) against LM on 300-camera community and sequential scenes, "
+        "three scene seeds each, BAL-like start",
+        problems=tuple(f"{kind}-300-s{seed}" for kind in ("community", "sequential") for seed in range(3)),
+        solvers=("sbax-lm-sparse-schur", "sbax-ddlm", "sbax-ddlm-global"), max_iterations=100,
+        max_solver_time_s=300.0, timeout_s=600.0, quality_reference="sbax-lm-sparse-schur",
     ),
     "stba-ablation": SuiteSpec(
         "stba-ablation", "the STBA paper's ablations on a 158-camera community scene: final loss vs Γ per clustering "
@@ -557,7 +598,7 @@ def prepare_problem(spec: ProblemSpec, data_dir: Path, log=print) -> dict:
             return {"missing": f"generating {spec.name} failed: {(p.stderr or p.stdout).strip()[-2000:]}", "source": "synthetic"}
     info = {"commands": [_display(c) for c in cmds], "generation_time_s": time.perf_counter() - t0}
     info.update(_truth_stats(truth))
-    key_file.write_text(json.dumps(_clean({"key": key, "info": info}), indent=1))
+    _write_text(key_file, json.dumps(_clean({"key": key, "info": info}), indent=1))
     return {"path": str(out), "source": "synthetic", "cached": False, **info}
 
 
@@ -923,13 +964,14 @@ def _run_suite_body(spec, suite, out, results, meta_path, run_id, started, t_sta
     elapsed = time.perf_counter() - t_start
     meta = {
         "suite": suite, "description": spec.description, "run_id": run_id, "command": command,
+        "quality_reference": spec.quality_reference, "speedups": [[t, list(peers)] for t, peers in spec.speedups],
         "started": started.isoformat(timespec="seconds"), "elapsed_s": elapsed, "settings": settings,
         "repeats": n_repeats, "problems": list(chosen_problems), "solvers": list(chosen_solvers),
         "skipped_problems": skipped, "problem_info": problem_info, "machine": machine, "git": git,
         "ceres_build_time_s": ceres_state.get("build_time_s"), "ceres_unavailable": ceres_state.get("unavailable"),
         "load_average_end": _loadavg(),
     }  # fmt: skip
-    meta_path.write_text(json.dumps(_clean(meta), indent=1))
+    _write_text(meta_path, json.dumps(_clean(meta), indent=1))
     rc = _write_reports(spec, out, meta, benchmarks_md, log)
     log(f"sbax bench --suite {suite}: {n_records} runs in {elapsed:.0f} s (reports written in {time.perf_counter() - t_start - elapsed:.0f} s)")
     return rc
@@ -945,6 +987,21 @@ def _one_line(rec: dict) -> str:
     return f"  {rec['solver']:<26s} {rec['status']:<11s} {rec.get('error') or ''}"[:300]
 
 
+def _write_text(path: Path, text: str) -> None:
+    """Writes ``text`` to ``path`` atomically (the output rule: a reader never sees half a file)."""
+    from sbax.io._text import atomic_output
+
+    with atomic_output(path) as tmp:
+        Path(tmp).write_text(text)
+
+
+def _copy(src, dest: Path) -> None:
+    from sbax.io._text import atomic_output
+
+    with atomic_output(dest) as tmp:
+        shutil.copyfile(src, tmp)
+
+
 def _write_reports(spec: SuiteSpec, out: Path, meta: dict, benchmarks_md: bool, log) -> int:
     from sbax.bench import report
 
@@ -953,7 +1010,7 @@ def _write_reports(spec: SuiteSpec, out: Path, meta: dict, benchmarks_md: bool, 
         log(f"sbax bench: no results for suite {spec.name} in {out / 'results.jsonl'}")
     pngs = report.write_plots(records, out, meta)
     text = report.render_report(records, meta, [Path(p).name for p in pngs], RATIO_PAIRS)
-    (out / "report.md").write_text(text)
+    _write_text(out / "report.md", text)
     log(f"wrote {out / 'report.md'}")
     if benchmarks_md:
         docs = REPO_ROOT / "docs" / "bench"
@@ -961,7 +1018,7 @@ def _write_reports(spec: SuiteSpec, out: Path, meta: dict, benchmarks_md: bool, 
         linked = []
         for p in pngs:
             dest = docs / f"{spec.name}-{Path(p).name}"
-            shutil.copyfile(p, dest)
+            _copy(p, dest)
             linked.append(dest)
         section = report.render_report(records, meta, [str(p.relative_to(REPO_ROOT)) for p in linked], RATIO_PAIRS,
                                        heading_level=2, for_benchmarks_md=True)  # fmt: skip
@@ -969,7 +1026,7 @@ def _write_reports(spec: SuiteSpec, out: Path, meta: dict, benchmarks_md: bool, 
             figs = []
             for p in _ablation.plot(records, out):
                 dest = docs / f"{spec.name}-{Path(p).name}"
-                shutil.copyfile(p, dest)
+                _copy(p, dest)
                 figs.append(str(dest.relative_to(REPO_ROOT)))
             section += "\n" + _ablation.render(records, figs)
         report.update_benchmarks_md(REPO_ROOT / "BENCHMARKS.md", spec.name, section)
