@@ -289,7 +289,7 @@ SUITES: dict[str, SuiteSpec] = {
         "sequential scene of 2000 cameras and more than 1M observations, BAL-like start, 3 repeats",
         problems=("community-2000-1m", "sequential-2000-1m"),
         solvers=("sbax-lm-sparse-schur", "sbax-lm-iterative-schur", "sbax-stba", "ceres-iterative-schur"),
-        max_iterations=100, max_solver_time_s=150.0, timeout_s=400.0, repeats=3,
+        max_iterations=100, max_solver_time_s=120.0, timeout_s=400.0, repeats=3,
         speedups=(("sbax-stba", ("sbax-lm-iterative-schur", "ceres-iterative-schur")), ("sbax-stba", ("sbax-lm-sparse-schur",))),
     ),
     "ddlm-300": SuiteSpec(
