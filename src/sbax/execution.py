@@ -1,9 +1,12 @@
 """Executors: where independent sub-problems run.
 
 The decomposition minimiser (and, in the distributed issue, STBA's cluster solves) hands an
-executor a pure function and a list of tasks made of plain arrays; the executor returns the
-results in the order of the tasks. :class:`LocalExecutor` runs them in threads of this
-process (torch, numba and CHOLMOD release the GIL in their kernels). The Ray executor lives
+executor a pure function and its tasks made of plain arrays (a list, or an iterable that builds
+each task when asked); the executor returns the results in the order of the tasks.
+:class:`LocalExecutor` runs them in threads of this process (torch, numba and CHOLMOD release
+the GIL in their kernels), and takes a task from the iterable only when a worker is free: with
+a generator of sub-problems, at most ``num_workers`` of them (and their Jacobians) are alive at
+once, each dropped when its result is back. The Ray executor lives
 in :mod:`sbax.distributed`; the core never imports ray, and asking for it without ray
 installed is a clear error.
 
@@ -14,9 +17,9 @@ installed is a clear error.
 
 from __future__ import annotations
 
-from concurrent.futures import ThreadPoolExecutor
+from concurrent.futures import FIRST_COMPLETED, ThreadPoolExecutor, wait
 from enum import StrEnum
-from typing import Callable, Protocol, Sequence, TypeVar
+from typing import Callable, Iterable, Protocol, TypeVar
 
 T = TypeVar("T")
 R = TypeVar("R")
@@ -35,7 +38,7 @@ class ExecutorType(StrEnum):
 class Executor(Protocol):
     num_workers: int
 
-    def map(self, fn: Callable[[T], R], tasks: Sequence[T]) -> list[R]: ...
+    def map(self, fn: Callable[[T], R], tasks: Iterable[T]) -> list[R]: ...
 
     def close(self) -> None: ...
 
@@ -50,9 +53,23 @@ class LocalExecutor:
         self._pool = ThreadPoolExecutor(self.num_workers) if self.num_workers > 1 else None
 
     def map(self, fn, tasks):
-        if self._pool is None or len(tasks) <= 1:
+        if self._pool is None:
             return [fn(t) for t in tasks]
-        return list(self._pool.map(fn, tasks))
+        results, pending, source = {}, {}, enumerate(tasks)
+
+        def submit() -> None:
+            for i, task in source:  # at most one: the next task, built only now
+                pending[self._pool.submit(fn, task)] = i
+                return
+
+        for _ in range(self.num_workers):
+            submit()
+        while pending:
+            done, _ = wait(pending, return_when=FIRST_COMPLETED)
+            for future in done:
+                results[pending.pop(future)] = future.result()
+                submit()
+        return [results[i] for i in range(len(results))]
 
     def close(self) -> None:
         if self._pool is not None:

@@ -266,20 +266,21 @@ class DomainDecompositionMinimizer:
             new, results = self._run([task], aug_values)
             descriptors = new.pop(DESCRIPTOR_GROUP)
             return self.descriptor.apply(new, partition, descriptors), results
-        tasks = [t for rows in self._separator_chunks(partition)
-                 if (t := self._task(self.problem, values, free, rows, radius)) is not None]
+        tasks = (t for rows in self._separator_chunks(partition)
+                 if (t := self._task(self.problem, values, free, rows, radius)) is not None)
         return self._run(tasks, values)
 
     def block_step(self, values, partition: Partition, radius: float):
         blocks = self.graph.residual_blocks(partition)
-        tasks = []
-        for b in range(partition.num_blocks):
-            free = {name: lab == b for name, lab in partition.labels.items()}
-            rows = [np.flatnonzero(rb == b) for rb in blocks]
-            task = self._task(self.problem, values, free, rows, radius)
-            if task is not None:
-                tasks.append(task)
-        return self._run(tasks, values)
+
+        def tasks():  # each sub-problem built when a worker takes it, dropped when its result is back
+            for b in range(partition.num_blocks):
+                free = {name: lab == b for name, lab in partition.labels.items()}
+                task = self._task(self.problem, values, free, [np.flatnonzero(rb == b) for rb in blocks], radius)
+                if task is not None:
+                    yield task
+
+        return self._run(tasks(), values)
 
     # -- the loop -----------------------------------------------------------------------
     def _cost(self, values) -> float:
