@@ -186,6 +186,8 @@ for _p in (
     ProblemSpec("sequential-2000-1m", "synthetic sequential (a long street), 2000 cameras / ~1.2M observations, BAL-like start",
                 synth_args=("--kind", "sequential", "--cameras", "2000", "--points", "250000", "--seed", "3"),
                 point_sigma=_SIGMA_BAL, camera_sigma=_SIGMA_BAL),
+    ProblemSpec("sequential-3000-bal", "synthetic sequential-3000 (named spec, ~3M observations), BAL-like start",
+                synth_args=("--spec", "sequential-3000"), point_sigma=_SIGMA_BAL, camera_sigma=_SIGMA_BAL),
     *(ProblemSpec(f"{kind}-300-s{seed}", f"synthetic {kind}, 300 cameras, scene seed {seed}, BAL-like start",
                   synth_args=("--kind", kind, "--cameras", "300", "--points", "30000" if kind == "community" else "40000",
                               "--seed", str(seed)),
@@ -298,6 +300,13 @@ SUITES: dict[str, SuiteSpec] = {
         problems=tuple(f"{kind}-300-s{seed}" for kind in ("community", "sequential") for seed in range(3)),
         solvers=("sbax-lm-sparse-schur", "sbax-ddlm", "sbax-ddlm-global"), max_iterations=100,
         max_solver_time_s=300.0, timeout_s=600.0, quality_reference="sbax-lm-sparse-schur",
+    ),
+    "ddlm-3m": SuiteSpec(
+        "ddlm-3m", "ddlm's memory and time against sbax LM and Ceres sparse_schur on a 3000-camera / 3M-observation "
+        "sequential scene, BAL-like start",
+        problems=("sequential-3000-bal",), solvers=("sbax-lm-sparse-schur", "sbax-ddlm", "ceres-sparse-schur"),
+        max_iterations=100, max_solver_time_s=600.0, timeout_s=900.0, quality_reference="sbax-lm-sparse-schur",
+        speedups=(("sbax-ddlm", ("sbax-lm-sparse-schur",)),),
     ),
     "stba-ablation": SuiteSpec(
         "stba-ablation", "the STBA paper's ablations on a 158-camera community scene: final loss vs Γ per clustering "
