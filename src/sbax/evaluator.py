@@ -180,6 +180,27 @@ class Evaluator:
             total = total + 0.5 * rho.sum()
         return total
 
+    def gradient(self, values: dict[str, torch.Tensor]) -> dict[str, torch.Tensor]:
+        """g = Σ ρ'(s) Jᵀ r per parameter group, in each group's tangent space (constant entries 0),
+        chunk by chunk: only one chunk's Jacobian is alive at a time. The same vector as
+        ``linearize(values).gradient``, without the whole problem's Jacobian."""
+        out = {name: torch.zeros_like(values[name]) for name in self.problem.parameter_groups}
+        for rg in self.problem.residual_groups:
+            for a, b in self._chunks(rg.num_residuals):
+                r, Js = self._evaluate_chunk(rg, values, a, b, True)
+                if not rg.loss.is_trivial:
+                    r = rg.loss.evaluate((r * r).sum(1))[1][:, None] * r  # ∂(½ρ(‖r‖²))/∂r = ρ'(s) r
+                for arg, idx, J in zip(rg.arguments, rg.indices, Js):
+                    group = self.problem.parameter_groups[arg]
+                    plus_jac = group.manifold.plus_jacobian(values[arg])
+                    if plus_jac is not None:
+                        J = J @ plus_jac[idx[a:b]]
+                    g = torch.einsum("qrd,qr->qd", J, r)
+                    if group.constant_mask is not None:
+                        g = g * (~group.constant_mask[idx[a:b]]).to(g.dtype)
+                    out[arg].index_add_(0, idx[a:b], g)
+        return out
+
     def linearize(self, values: dict[str, torch.Tensor]) -> Linearization:
         groups = []
         total = torch.zeros((), dtype=self._dtype(), device=next(iter(values.values())).device)

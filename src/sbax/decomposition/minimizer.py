@@ -173,7 +173,7 @@ class DomainDecompositionMinimizer:
         # tolerances would discard a small but real step (Ceres checks them before accepting).
         self.inner = replace(options, trust_region=replace(
             options.trust_region, max_num_iterations=self.dd.inner_iterations + self.dd.inner_retries,
-            function_tolerance=0.0, parameter_tolerance=0.0))
+            function_tolerance=0.0, parameter_tolerance=0.0, gradient_tolerance=0.0))  # the epoch loop decides when to stop
         self.descriptor = None
         if self.dd.global_reinit:
             self.descriptor = make_descriptor(self.dd.descriptor, problem, self.graph.cluster_group)
@@ -283,6 +283,16 @@ class DomainDecompositionMinimizer:
         return self._run(tasks(), values)
 
     # -- the loop -----------------------------------------------------------------------
+    def _gradient_norm(self, values) -> float:
+        """The whole problem's gradient max norm (Ceres's), one chunk's Jacobian alive at a time."""
+        from sbax.decomposition.acceleration import CHUNK
+        from sbax.evaluator import Evaluator, EvaluatorOptions
+        from sbax.minimizers.trust_region import gradient_max_norm
+
+        with self.times.phase("gradient_evaluation"):
+            g = Evaluator(self.problem, EvaluatorOptions(chunk_size=CHUNK)).gradient(values)
+            return gradient_max_norm(self.problem, values, g)
+
     def _cost(self, values) -> float:
         """The whole problem's cost, in chunks (never more residuals alive than a chunk)."""
         with self.times.phase("residual_evaluation"):
@@ -322,8 +332,11 @@ class DomainDecompositionMinimizer:
 
         if not math.isfinite(cost):
             return finish(TerminationType.FAILURE, f"Initial cost is not finite: {cost}")
+        grad_norm = records[0].gradient_max_norm = self._gradient_norm(x)
         for cb in self.callbacks:
             cb(records[0])
+        if grad_norm <= tr.gradient_tolerance:
+            return finish(TerminationType.CONVERGENCE, f"Gradient tolerance reached. Gradient max norm: {grad_norm:.6e} <= {tr.gradient_tolerance:.6e}")
         sep_radius = block_radius = tr.initial_trust_region_radius
         history: list[dict[str, torch.Tensor]] = []  # iterates at the start of the last epochs, newest first
         for epoch in range(1, dd.max_num_epochs + 1):
@@ -348,11 +361,12 @@ class DomainDecompositionMinimizer:
                 x, new_cost, _ = secant_extrapolation(self.problem, x, history)
             change = cost - new_cost
             cost = new_cost
+            grad_norm = self._gradient_norm(x)
             record = IterationSummary(
                 epoch, cost, cost_change=change, trust_region_radius=block_radius,
                 linear_solver_iterations=len(sep_results) + len(block_results),
                 iteration_time_s=time.perf_counter() - t0, cumulative_time_s=time.perf_counter() - start,
-                step_is_successful=change > 0, num_clusters=partition.num_blocks + 1,
+                step_is_successful=change > 0, num_clusters=partition.num_blocks + 1, gradient_max_norm=grad_norm,
             )
             records.append(record)
             log.debug("epoch %d: %d blocks, %d separators, cost %.6e", epoch, partition.num_blocks,
@@ -363,6 +377,8 @@ class DomainDecompositionMinimizer:
             # Only an epoch whose sub-problems have all settled says anything about convergence: a
             # step rejected without a retry has shrunk its radius and tries again next epoch (as a
             # rejected LM step does); one rejected again after its retries has nowhere left to go.
+            if grad_norm <= tr.gradient_tolerance:
+                return finish(TerminationType.CONVERGENCE, f"Gradient tolerance reached. Gradient max norm: {grad_norm:.6e} <= {tr.gradient_tolerance:.6e}")
             settled = all(r.successful or r.num_iterations > 1 for r in sep_results + block_results)
             if settled and change <= dd.function_tolerance * cost:
                 return finish(TerminationType.CONVERGENCE, f"Function tolerance reached. |cost_change|/cost: {abs(change) / max(cost, 1e-300):.6e} <= {dd.function_tolerance:.6e}")

@@ -111,6 +111,21 @@ def _all_finite(d) -> bool:
     return all(bool(torch.isfinite(v).all()) for v in d.values())
 
 
+
+def gradient_max_norm(problem, values, g) -> float:
+    """Ceres's gradient norm ‖x − (x ⊞ −g)‖∞ (= ‖g‖∞ for Euclidean groups), the quantity the
+    gradient tolerance bounds; ``g`` per parameter group, in its tangent space."""
+    worst = 0.0
+    for name, group in problem.parameter_groups.items():
+        if name not in g or not g[name].numel():
+            continue
+        if group.manifold.is_euclidean:
+            worst = max(worst, float(g[name].abs().max()))
+        else:
+            moved = group.manifold.plus(values[name], -g[name])
+            worst = max(worst, float((values[name] - moved).abs().max()))
+    return worst
+
 class TrustRegionMinimizer:
     """Runs the loop on a problem with an evaluator and a linear solver.
 
@@ -150,16 +165,7 @@ class TrustRegionMinimizer:
             return self.evaluator.linearize(values)
 
     def _gradient_norm(self, values, lin) -> float:
-        """‖x − (x ⊞ −g)‖∞ (= ‖g‖∞ for Euclidean groups)."""
-        g = lin.gradient
-        worst = 0.0
-        for name, group in self.problem.parameter_groups.items():
-            if group.manifold.is_euclidean:
-                worst = max(worst, float(g[name].abs().max()) if g[name].numel() else 0.0)
-            else:
-                moved = group.manifold.plus(values[name], -g[name])
-                worst = max(worst, float((values[name] - moved).abs().max()))
-        return worst
+        return gradient_max_norm(self.problem, values, lin.gradient)
 
     def _notify(self, record: IterationSummary) -> bool:
         keep_going = True
