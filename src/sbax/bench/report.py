@@ -225,7 +225,7 @@ def render_report(
             for s in solvers:
                 r = idx.get((p, s))
                 m = metrics.get((p, s))
-                row.append(cell(r, value_of(m) if m else None, digits, show_limit=show_limit, unit=unit) if r else "–")
+                row.append(cell(r, value_of(m, p) if m else None, digits, show_limit=show_limit, unit=unit) if r else "–")
             rows.append(row)
         out.append(_table(["problem", *[f"`{s}`" for s in solvers]], rows))
         out.append("")
@@ -233,21 +233,14 @@ def render_report(
             out.append(note)
             out.append("")
 
-    grid("Final MSE (px²)", lambda m: m["mse"], 5,
+    grid("Final MSE (px²)", lambda m, p: m["mse"], 5,
          "⏱: stopped by the solver time limit; †: stopped by the iteration limit (NO_CONVERGENCE); "
          "**failed** / **diverged** show the last cost where the run reported one.")  # fmt: skip
-    out.append(f"{hh} Final cost / F*")
-    out.append("")
-    rows = []
-    for p in problems:
-        row = [p]
-        for s in solvers:
-            r, m, ref = idx.get((p, s)), metrics.get((p, s)), refs.get(p)
-            ok = r is not None and m is not None and ref is not None and finite(m["final_cost"]) and ref["fstar"] > 0
-            row.append(cell(r, m["final_cost"] / ref["fstar"], 6) if ok else "–")
-        rows.append(row)
-    out.append(_table(["problem", *[f"`{s}`" for s in solvers]], rows))
-    out.append("")
+    def over_fstar(m, p):
+        ref = refs.get(p)
+        return m["final_cost"] / ref["fstar"] if ref and finite(m["final_cost"]) and ref["fstar"] > 0 else None
+
+    grid("Final cost / F*", over_fstar, 6)
     qref = meta.get("quality_reference")
     if qref:
         out.append(f"{hh} Final cost / `{qref}`'s final cost")
@@ -287,7 +280,7 @@ def render_report(
         out.append("")
         out.append("Speed-up = the fastest peer's time to τ / the target's (medians over the repeats); above 1: the target is faster.")
         out.append("")
-    grid("Time to reach τ = 0.01 (s)", lambda m: m["time_to_tau"][0.01], 3,
+    grid("Time to reach τ = 0.01 (s)", lambda m, p: m["time_to_tau"][0.01], 3,
          "Time to τ: the first cumulative solver time at which cost ≤ F* + τ (F₀ − F*); ∞: never reached "
          "(and for every run that is not ok). Solver-reported times: process start and reading the file are excluded.",
          show_limit=False)  # fmt: skip
@@ -335,10 +328,10 @@ def render_report(
     )
     out.append("")
 
-    grid("Median per-iteration time (s)", lambda m: m["median_iteration_time_s"], 3,
+    grid("Median per-iteration time (s)", lambda m, p: m["median_iteration_time_s"], 3,
          "Median of the per-iteration times of iterations ≥ 1 (iteration 0, the initial evaluation, excluded).",
          show_limit=False)  # fmt: skip
-    grid("Peak memory (MB)", lambda m: m["peak_rss_mb"], 4,
+    grid("Peak memory (MB)", lambda m, p: m["peak_rss_mb"], 4,
          "Peak resident set size (VmHWM) of the solver's own process: for sbax that includes the Python interpreter, "
          "torch and numba (a few hundred MB before any data); for Ceres the driver binary.", show_limit=False)  # fmt: skip
 

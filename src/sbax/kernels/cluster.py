@@ -30,7 +30,7 @@ import numba as nb
 import numpy as np
 
 from sbax.kernels.jit import njit
-from sbax.kernels.schur import _accumulate_point, _block_update, _eliminate_point, _spd_inverse
+from sbax.kernels.schur import _accumulate_point, _block_update, _eliminate_point, _point_factors, _spd_inverse
 
 
 @nb.njit(inline="always")
@@ -44,20 +44,6 @@ def _damp_virtual_point(C, g, damp_p, cn_p, g_p, p, correct):
             h = cn_p[p, a] + damp_p[p, a]
             g[a] = (cn + d) * g_p[p, a] / h if h > 0.0 else 0.0
         C[a, a] = cn + d
-
-
-@nb.njit(inline="always")
-def _point_factors(Et, Ci, t, Ft):
-    """Ft[k] = (E_k Ci)ᵀ [3, D] for the point's t observations."""
-    D = Et.shape[2]
-    for k in range(t):
-        for c in range(D):
-            e0 = Et[k, 0, c]
-            e1 = Et[k, 1, c]
-            e2 = Et[k, 2, c]
-            Ft[k, 0, c] = e0 * Ci[0, 0] + e1 * Ci[1, 0] + e2 * Ci[2, 0]
-            Ft[k, 1, c] = e0 * Ci[0, 1] + e1 * Ci[1, 1] + e2 * Ci[2, 1]
-            Ft[k, 2, c] = e0 * Ci[0, 2] + e1 * Ci[1, 2] + e2 * Ci[2, 2]
 
 
 @njit(parallel=True, fastmath={"contract", "reassoc"})

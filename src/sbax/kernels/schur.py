@@ -268,14 +268,10 @@ def _accumulate_point(W, V, r, order, s0, t, Et, C, g):
 
 
 @nb.njit(inline="always")
-def _eliminate_point(Et, Ci, g, order, s0, t, rhs_base, Ft, rhs):
-    """Ft[k] = (E_k C⁻¹)ᵀ [3, D] per observation and rhs[rhs_base[i] + c] += (E_i C⁻¹ g)_c."""
+def _point_factors(Et, Ci, t, Ft):
+    """Ft[k] = (E_k Ci)ᵀ [3, D] for a point's t observations."""
     D = Et.shape[2]
-    w0 = Ci[0, 0] * g[0] + Ci[0, 1] * g[1] + Ci[0, 2] * g[2]
-    w1 = Ci[1, 0] * g[0] + Ci[1, 1] * g[1] + Ci[1, 2] * g[2]
-    w2 = Ci[2, 0] * g[0] + Ci[2, 1] * g[1] + Ci[2, 2] * g[2]
     for k in range(t):
-        base = rhs_base[order[s0 + k]]
         for c in range(D):
             e0 = Et[k, 0, c]
             e1 = Et[k, 1, c]
@@ -283,7 +279,20 @@ def _eliminate_point(Et, Ci, g, order, s0, t, rhs_base, Ft, rhs):
             Ft[k, 0, c] = e0 * Ci[0, 0] + e1 * Ci[1, 0] + e2 * Ci[2, 0]
             Ft[k, 1, c] = e0 * Ci[0, 1] + e1 * Ci[1, 1] + e2 * Ci[2, 1]
             Ft[k, 2, c] = e0 * Ci[0, 2] + e1 * Ci[1, 2] + e2 * Ci[2, 2]
-            rhs[base + c] += e0 * w0 + e1 * w1 + e2 * w2
+
+
+@nb.njit(inline="always")
+def _eliminate_point(Et, Ci, g, order, s0, t, rhs_base, Ft, rhs):
+    """Ft[k] = (E_k C⁻¹)ᵀ [3, D] per observation and rhs[rhs_base[i] + c] += (E_i C⁻¹ g)_c."""
+    D = Et.shape[2]
+    _point_factors(Et, Ci, t, Ft)
+    w0 = Ci[0, 0] * g[0] + Ci[0, 1] * g[1] + Ci[0, 2] * g[2]
+    w1 = Ci[1, 0] * g[0] + Ci[1, 1] * g[1] + Ci[1, 2] * g[2]
+    w2 = Ci[2, 0] * g[0] + Ci[2, 1] * g[1] + Ci[2, 2] * g[2]
+    for k in range(t):
+        base = rhs_base[order[s0 + k]]
+        for c in range(D):
+            rhs[base + c] += Et[k, 0, c] * w0 + Et[k, 1, c] * w1 + Et[k, 2, c] * w2
 
 
 @nb.njit(inline="always")
