@@ -387,14 +387,19 @@ def _scene_output(flag: str, path: str, like_input: str | None = None):
     if not path.strip():
         raise ValueError(f"{flag}: empty path")
     target = Path(path)
-    like = None if (like_input is None or target.suffix or target.is_dir()) else like_input
+    if target.is_dir():  # a model folder is replaced in its own format (else the old one shadows it), a new one in the input's
+        holds_model = any((target / name).exists() for name in ("cameras.txt", "cameras.bin"))
+        like = str(target) if holds_model else (like_input if like_input is not None and Path(like_input).is_dir() else None)
+    else:
+        like = None if (like_input is None or target.suffix) else like_input
     try:
         fmt = save_format(path, like=like)
     except ValueError as exc:
         raise ValueError(f"{flag} {path}: {str(exc).removeprefix(str(path) + ': ')}") from None
     if fmt in ("colmap", "colmap-binary"):
-        ext = ".bin" if fmt == "colmap-binary" else ".txt"
-        return OutputSpec(flag, path, kind="folder", writes=tuple(n + ext for n in ("cameras", "images", "points3D"))), fmt
+        from sbax.io.colmap import model_file_names
+
+        return OutputSpec(flag, path, kind="folder", writes=model_file_names(binary=fmt == "colmap-binary")), fmt
     return OutputSpec(flag, path), fmt
 
 

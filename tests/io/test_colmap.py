@@ -17,6 +17,7 @@ from sbax.errors import SbaxInputError
 from sbax.io.colmap import (
     angle_axis_to_quaternion,
     angle_axis_to_rotation_matrix,
+    point_errors,
     quaternion_to_angle_axis,
     read_colmap,
     rotation_matrix_to_angle_axis,
@@ -190,21 +191,27 @@ def test_round_trip_is_exact(data_dir, tmp_path, scenes_equal, name, binary):
     write_colmap(tmp_path / "out", scene, binary=binary)
     again = read_colmap(tmp_path / "out")
     assert again.extras["colmap_source"] == ("binary" if binary else "text")
-    scenes_equal(scene, again, skip_extras=("colmap_source",))
+    # Everything as read but ERROR, which is recomputed at the written values (same bits each time).
+    scenes_equal(scene, again, skip_extras=("colmap_source", "colmap_point_errors"))
+    assert np.array_equal(again.extras["colmap_point_errors"], point_errors(scene))
     write_colmap(tmp_path / "twice", again, binary=not binary)  # and the other format from there
-    scenes_equal(scene, read_colmap(tmp_path / "twice"), skip_extras=("colmap_source",))
+    twice = read_colmap(tmp_path / "twice")
+    scenes_equal(again, twice, skip_extras=("colmap_source",))
+    write_colmap(tmp_path / "kept", scene, binary=binary, recompute_errors=False)
+    scenes_equal(scene, read_colmap(tmp_path / "kept"), skip_extras=("colmap_source",))
 
 
 def test_binary_write_reproduces_the_files(data_dir, tmp_path):
     src = data_dir / "colmap" / "astrovision_opnav_022"
-    write_colmap(tmp_path / "out", read_colmap(src), binary=True)
+    write_colmap(tmp_path / "out", read_colmap(src), binary=True, recompute_errors=False)
+    assert sorted(p.name for p in (tmp_path / "out").iterdir()) == ["cameras.bin", "images.bin", "points3D.bin"]
     for name in ("cameras.bin", "images.bin", "points3D.bin"):
         assert (tmp_path / "out" / name).read_bytes() == (src / name).read_bytes(), name
 
 
 def test_text_write_keeps_comment_header_and_numbers(data_dir, tmp_path):
     scene = read_colmap(data_dir / "colmap" / "crane_mast_8imgs")
-    write_colmap(tmp_path / "out", scene)
+    write_colmap(tmp_path / "out", scene, recompute_errors=False)
     text = (tmp_path / "out" / "points3D.txt").read_text().splitlines()
     assert text[2].startswith("# Number of points: 2122,")
     original = (data_dir / "colmap" / "crane_mast_8imgs" / "points3D.txt").read_text().splitlines()[3]
@@ -249,7 +256,9 @@ def test_scene_without_extras(tmp_path, scenes_equal):
         assert list(again.extras["colmap_camera_ids"]) == [1, 2]
         assert list(again.extras["colmap_widths"]) == [640, 600]  # 2 cx when no size is known
         write_colmap(tmp_path / f"{binary}-2", again, binary=binary)
-        scenes_equal(again, read_colmap(tmp_path / f"{binary}-2"))
+        twice = read_colmap(tmp_path / f"{binary}-2")
+        scenes_equal(again, twice, skip_extras=("colmap_point_errors",))  # ERROR: at again's (rounded) rotations
+        assert np.array_equal(twice.extras["colmap_point_errors"], point_errors(again))
 
 
 def test_writer_rejects_other_models(tmp_path):

@@ -48,10 +48,10 @@ def test_save_scene_by_suffix(data_dir, tmp_path, scenes_equal):
     colmap = load_scene(data_dir / "colmap" / "crane_mast_8imgs")
     save_scene(tmp_path / "model", colmap)
     assert (tmp_path / "model" / "cameras.txt").exists()
-    scenes_equal(colmap, load_scene(tmp_path / "model"))
+    scenes_equal(colmap, load_scene(tmp_path / "model"), skip_extras=("colmap_point_errors",))  # ERROR: recomputed
     save_scene(tmp_path / "model_bin", colmap, binary=True)
     assert detect_format(tmp_path / "model_bin") == "colmap-binary"
-    scenes_equal(colmap, load_scene(tmp_path / "model_bin"), skip_extras=("colmap_source",))
+    scenes_equal(colmap, load_scene(tmp_path / "model_bin"), skip_extras=("colmap_source", "colmap_point_errors"))
     save_scene(tmp_path / "like", colmap, like=data_dir / "colmap" / "astrovision_opnav_022")
     assert detect_format(tmp_path / "like") == "colmap-binary"
     save_scene(tmp_path / "named.dat", bal, like="bundler")

@@ -1,37 +1,71 @@
-"""COLMAP sparse models (``cameras``, ``images``, ``points3D``), text and binary.
+"""COLMAP sparse models (``cameras``, ``images``, ``points3D``, and COLMAP ≥ 3.12's ``rigs`` and
+``frames``), text and binary.
 
 Text, as COLMAP's ``model_converter`` writes it (``#`` starts a comment line):
 
 * ``cameras.txt``: ``CAMERA_ID MODEL WIDTH HEIGHT PARAMS[]``, one line per camera;
 * ``images.txt``: two lines per image, ``IMAGE_ID QW QX QY QZ TX TY TZ CAMERA_ID NAME`` then
   ``POINTS2D[]`` as ``X Y POINT3D_ID`` triples (``-1``: not in a track; the line may be empty);
-* ``points3D.txt``: ``POINT3D_ID X Y Z R G B ERROR TRACK[]``, ``IMAGE_ID POINT2D_IDX`` pairs.
+* ``points3D.txt``: ``POINT3D_ID X Y Z R G B ERROR TRACK[]``, ``IMAGE_ID POINT2D_IDX`` pairs;
+* ``rigs.txt``: ``RIG_ID NUM_SENSORS`` then, when ``NUM_SENSORS > 0``, ``REF_SENSOR_TYPE
+  REF_SENSOR_ID`` and ``NUM_SENSORS - 1`` times ``SENSOR_TYPE SENSOR_ID HAS_POSE`` followed, when
+  ``HAS_POSE`` is 1, by ``sensor_from_rig`` as ``QW QX QY QZ TX TY TZ``; a sensor type is
+  ``CAMERA``, ``IMU`` or ``INVALID``, and a camera sensor's id is a ``CAMERA_ID``;
+* ``frames.txt``: ``FRAME_ID RIG_ID`` then ``rig_from_world`` as ``QW QX QY QZ TX TY TZ``, then
+  ``NUM_DATA_IDS`` and that many ``SENSOR_TYPE SENSOR_ID DATA_ID`` triples (a camera's data id
+  is an ``IMAGE_ID``).
 
-Binary, little-endian (COLMAP's ``read_write_model.py``): ``cameras.bin`` is ``u64 n`` then per
-camera ``i32 id, i32 model_id, u64 width, u64 height, f64 params[]``; ``images.bin`` is ``u64 n``
-then ``i32 id, f64 qvec[4] (w, x, y, z), f64 tvec[3], i32 camera_id, name NUL, u64 num_points2D,
-(f64 x, f64 y, i64 point3D_id)[]``; ``points3D.bin`` is ``u64 n`` then ``u64 id, f64 xyz[3],
-u8 rgb[3], f64 error, u64 track_length, (i32 image_id, i32 point2D_idx)[]``.
+Binary, little-endian (COLMAP's ``read_write_model.py``, ``reconstruction_io_binary.cc``):
+``cameras.bin`` is ``u64 n`` then per camera ``i32 id, i32 model_id, u64 width, u64 height,
+f64 params[]``; ``images.bin`` is ``u64 n`` then ``i32 id, f64 qvec[4] (w, x, y, z), f64 tvec[3],
+i32 camera_id, name NUL, u64 num_points2D, (f64 x, f64 y, i64 point3D_id)[]``; ``points3D.bin`` is
+``u64 n`` then ``u64 id, f64 xyz[3], u8 rgb[3], f64 error, u64 track_length, (i32 image_id,
+i32 point2D_idx)[]``; ``rigs.bin`` is ``u64 n`` then ``u32 rig_id, u32 num_sensors``, when
+``num_sensors > 0`` ``i32 ref_type, u32 ref_id``, and ``num_sensors - 1`` times ``i32 type,
+u32 id, u8 has_pose[, f64 qvec[4], f64 tvec[3]]`` (type: -1 INVALID, 0 CAMERA, 1 IMU);
+``frames.bin`` is ``u64 n`` then ``u32 frame_id, u32 rig_id, f64 qvec[4], f64 tvec[3],
+u32 num_data_ids, (i32 type, u32 sensor_id, u64 data_id)[]``.
 
 The quaternion and translation map world to camera (``x_cam = R X + t``), the camera looks down
 +z and keypoints are pixels from the top-left image corner. A Scene read from COLMAP has one
 intrinsics row per COLMAP camera, one pose per image and one observation per track element,
 in track order (points3D order, then track order). ``extras`` keeps the rest (ids, names, sizes,
-colours, errors, untracked keypoints, the original quaternions), so an unchanged scene writes
-back the same model; text is written with ``repr`` floats, so text round trips are exact too.
-Supported models: SIMPLE_PINHOLE, PINHOLE, SIMPLE_RADIAL, RADIAL, OPENCV, one model per scene.
+colours, errors, untracked keypoints, the original quaternions, the rigs and frames), so an
+unchanged scene writes back the same model; text is written with ``repr`` floats, so text round
+trips are exact too. Supported models: SIMPLE_PINHOLE, PINHOLE, SIMPLE_RADIAL, RADIAL, OPENCV,
+one model per scene.
+
+Rigs and frames, as COLMAP ≥ 3.12 reads them: a model with no rig and no frame (the files absent
+or empty) is a legacy model, whose image poses are those of ``images``. Otherwise every image
+belongs to exactly one frame, and its pose is the frame's: ``cam_from_world = rig_from_world``
+for the rig's reference sensor, ``sensor_from_rig ∘ rig_from_world`` for another sensor; the
+pose in ``images`` is then ignored (as COLMAP ignores it; a warning says when they differ).
+Written back, each frame's ``rig_from_world`` is derived from its images' refined poses (the
+reference sensor's image, else ``sensor_from_rig⁻¹ ∘ cam_from_world``); the rigs are written as
+read (sbax does not refine ``sensor_from_rig``). sbax refines every image on its own, so where
+the images of one frame were refined apart (more than 1e-9 rad or 1e-9 relative in
+translation) no single rig pose holds them and the write is refused with one line naming the
+frame, rather than writing a model in which COLMAP would move some images back. A scene
+without rigs and frames (a legacy model, another format) is written as a legacy model, and a
+``rigs``/``frames`` file of the same format already in the folder is removed in the same
+all-or-nothing replacement: it would otherwise give COLMAP the old poses.
+
+The ``ERROR`` column is written as each point's mean reprojection error in pixels at the
+written values (COLMAP's definition, :func:`point_errors`); points without a track keep the
+error read (or -1).
 
 This module also holds the vectorised rotation conversions the other readers use.
 """
 
 from __future__ import annotations
 
+import logging
 import os
 import re
 import shutil
 import struct
 import tempfile
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from pathlib import Path
 
 import numpy as np
@@ -39,6 +73,8 @@ import numpy as np
 from sbax.errors import SbaxInputError
 from sbax.io._text import atomic_write_bytes, parse_numbers, quiet_floating, read_bytes, to_float, to_int
 from sbax.io.scene import NUM_INTRINSICS, CameraModel, Scene
+
+log = logging.getLogger(__name__)
 
 # --------------------------------------------------------------------------------------------
 # Rotations (vectorised over leading axes).
@@ -124,6 +160,42 @@ def rotation_matrix_error(R: np.ndarray) -> np.ndarray:
         err = np.abs(R @ np.swapaxes(R, -1, -2) - np.eye(3)).max(axis=(-1, -2))
         det = np.linalg.det(R) if R.size else np.ones(R.shape[:-2])
     return np.where(np.isfinite(err) & (det > 0), err, np.inf)
+
+
+def _unit(q: np.ndarray) -> np.ndarray:
+    return q / np.sqrt(np.sum(q * q, axis=-1))[..., None]
+
+
+def quaternion_product(a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    """Hamilton product ``a ⊗ b`` of quaternions ``[..., 4]`` (w, x, y, z): the rotation ``R(a) R(b)``."""
+    aw, ax, ay, az = np.moveaxis(np.asarray(a, dtype=np.float64), -1, 0)
+    bw, bx, by, bz = np.moveaxis(np.asarray(b, dtype=np.float64), -1, 0)
+    return np.stack([aw * bw - ax * bx - ay * by - az * bz,
+                     aw * bx + ax * bw + ay * bz - az * by,
+                     aw * by - ax * bz + ay * bw + az * bx,
+                     aw * bz + ax * by - ay * bx + az * bw], axis=-1)
+
+
+def compose_poses(qa: np.ndarray, ta: np.ndarray, qb: np.ndarray, tb: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """``a ∘ b`` of rigid transforms given as unit quaternions ``[..., 4]`` and translations
+    ``[..., 3]``: ``x -> R(a) (R(b) x + t_b) + t_a`` (COLMAP's ``Rigid3d`` product ``a * b``)."""
+    qa, qb = _unit(np.asarray(qa, dtype=np.float64)), _unit(np.asarray(qb, dtype=np.float64))
+    t = np.einsum("...ij,...j->...i", quaternion_to_rotation_matrix(qa), np.asarray(tb, dtype=np.float64)) + ta
+    return quaternion_product(qa, qb), t
+
+
+def invert_poses(q: np.ndarray, t: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """The inverse of rigid transforms ``(q, t)``: ``(q̄, -R(q)ᵀ t)``."""
+    q = _unit(np.asarray(q, dtype=np.float64))
+    conj = q * np.array([1.0, -1.0, -1.0, -1.0])
+    return conj, -np.einsum("...ji,...j->...i", quaternion_to_rotation_matrix(q), np.asarray(t, dtype=np.float64))
+
+
+def rotation_angle_between(qa: np.ndarray, qb: np.ndarray) -> np.ndarray:
+    """Angle in radians of ``R(a)ᵀ R(b)``, accurate for small angles (``2 atan2(|v|, |w|)``)."""
+    rel = quaternion_product(_unit(np.asarray(qa, dtype=np.float64)) * np.array([1.0, -1.0, -1.0, -1.0]),
+                             _unit(np.asarray(qb, dtype=np.float64)))
+    return 2.0 * np.arctan2(np.sqrt(np.sum(rel[..., 1:] ** 2, axis=-1)), np.abs(rel[..., 0]))
 
 
 # --------------------------------------------------------------------------------------------
@@ -305,6 +377,49 @@ class _Points(_Part):
     lengths: np.ndarray = field(default_factory=lambda: np.empty(0, np.int64))
     image_ids: np.ndarray = field(default_factory=lambda: np.empty(0, np.int64))
     point2d_idx: np.ndarray = field(default_factory=lambda: np.empty(0, np.int64))
+
+
+SENSOR_TYPES = {-1: "INVALID", 0: "CAMERA", 1: "IMU"}  # COLMAP's SensorType, as written in binary and text
+_SENSOR_CODES = {name: code for code, name in SENSOR_TYPES.items()}
+_U32, _U64 = 2**32, 2**64
+
+
+@dataclass(frozen=True)
+class ColmapRig:
+    """A rig of ``rigs.txt`` / ``rigs.bin``: the reference sensor ``(type, id)`` (None for a rig
+    without sensors) and the other sensors as ``(type, id, sensor_from_rig)``, the pose a tuple
+    ``(qw, qx, qy, qz, tx, ty, tz)`` or None where COLMAP does not know it (``HAS_POSE`` 0)."""
+
+    rig_id: int
+    ref_sensor: tuple[str, int] | None
+    sensors: tuple[tuple[str, int, tuple[float, ...] | None], ...] = ()
+
+    @property
+    def num_sensors(self) -> int:
+        return (self.ref_sensor is not None) + len(self.sensors)
+
+
+@dataclass(frozen=True)
+class ColmapFrame:
+    """A frame of ``frames.txt`` / ``frames.bin``: one capture of a rig, its ``rig_from_world``
+    pose ``qvec`` (w, x, y, z) and ``tvec``, and its data as ``(sensor type, sensor id, data id)``
+    (for a camera, the camera id and an image id)."""
+
+    frame_id: int
+    rig_id: int
+    qvec: tuple[float, float, float, float]
+    tvec: tuple[float, float, float]
+    data_ids: tuple[tuple[str, int, int], ...] = ()
+
+
+@dataclass
+class _Rigs(_Part):
+    records: list[ColmapRig] = field(default_factory=list)
+
+
+@dataclass
+class _Frames(_Part):
+    records: list[ColmapFrame] = field(default_factory=list)
 
 
 # --------------------------------------------------------------------------------------------
@@ -505,6 +620,102 @@ def _read_points_text(path: str) -> _Points:
     return out
 
 
+class _Tokens:
+    """The tokens of one text line, taken in order; running out is an error naming the line."""
+
+    def __init__(self, path: str, parts: list[bytes], line: int, expected: str):
+        self.path, self.parts, self.line, self.expected, self.pos = path, parts, line, expected, 0
+
+    def take(self) -> bytes:
+        if self.pos >= len(self.parts):
+            raise SbaxInputError(self.path, f"expected {self.expected} (the line ends after {len(self.parts)} values)",
+                                 line=self.line)
+        self.pos += 1
+        return self.parts[self.pos - 1]
+
+    def integer(self, what: str, low: int = 0, high: int = _U32) -> int:
+        return _to_int(self.path, self.take(), self.line, what, low, high)
+
+    def sensor_type(self, what: str) -> str:
+        token = self.take().decode("latin-1")
+        if token not in _SENSOR_CODES:
+            raise SbaxInputError(self.path, f"{what} must be one of {', '.join(_SENSOR_CODES)} (found {token[:40]!r})",
+                                 line=self.line)
+        return token
+
+    def pose(self, what: str) -> tuple[float, ...]:
+        values = tuple(_to_float(self.path, self.take(), self.line, what) for _ in range(7))
+        _check_pose(values, lambda message: SbaxInputError(self.path, message, line=self.line), what)
+        return values
+
+    def end(self, what: str) -> None:
+        if self.pos != len(self.parts):
+            raise SbaxInputError(self.path, f"{len(self.parts) - self.pos} unexpected values after {what}", line=self.line)
+
+
+def _check_pose(values, error, what: str) -> None:
+    q = np.asarray(values[:4], dtype=np.float64)
+    if not (np.all(np.isfinite(values)) and np.any(q != 0)):
+        raise error(f"{what}: the quaternion must be finite and non-zero and the translation finite")
+
+
+def _data_lines(data: bytes):
+    """``(1-based line, tokens)`` of every line that is not blank or a comment."""
+    for k, raw in enumerate(data.split(b"\n")):
+        line = raw.strip()
+        if line and not line.startswith(b"#"):
+            yield k + 1, line.split()
+
+
+_RIG_LINE = "'RIG_ID NUM_SENSORS REF_SENSOR_TYPE REF_SENSOR_ID SENSORS[]'"
+_FRAME_LINE = "'FRAME_ID RIG_ID QW QX QY QZ TX TY TZ NUM_DATA_IDS DATA_IDS[]'"
+
+
+def _read_rigs_text(path: str) -> _Rigs:
+    data = read_bytes(path)
+    out = _Rigs(path, np.empty(0, np.int64), binary=False)
+    where = []
+    for n, parts in _data_lines(data):  # one line per rig: a loop over rigs
+        tok = _Tokens(path, parts, n, _RIG_LINE)
+        rig_id = tok.integer("RIG_ID")
+        num = tok.integer("NUM_SENSORS")
+        ref, sensors = None, []
+        if num > 0:
+            ref = (tok.sensor_type("REF_SENSOR_TYPE"), tok.integer("REF_SENSOR_ID"))
+        for _ in range(num - 1):  # ends at the line's end on a corrupt count
+            kind, sid = tok.sensor_type("SENSOR_TYPE"), tok.integer("SENSOR_ID")
+            has_pose = tok.take()
+            if has_pose not in (b"0", b"1"):
+                raise SbaxInputError(path, f"HAS_POSE must be 0 or 1 (found {has_pose.decode('latin-1')[:40]!r})", line=n)
+            sensors.append((kind, sid, tok.pose(f"the sensor_from_rig of {kind} {sid}") if has_pose == b"1" else None))
+        tok.end(f"the rig's {num} sensors")
+        out.records.append(ColmapRig(rig_id, ref, tuple(sensors)))
+        where.append(n)
+    _header_count(path, data.split(b"\n"), rb"rigs", len(where), "rigs")
+    out.where = np.array(where, dtype=np.int64)
+    return out
+
+
+def _read_frames_text(path: str) -> _Frames:
+    data = read_bytes(path)
+    out = _Frames(path, np.empty(0, np.int64), binary=False)
+    where = []
+    for n, parts in _data_lines(data):  # one line per frame: a loop over frames
+        tok = _Tokens(path, parts, n, _FRAME_LINE)
+        frame_id, rig_id = tok.integer("FRAME_ID"), tok.integer("RIG_ID")
+        pose = tok.pose("rig_from_world")
+        num = tok.integer("NUM_DATA_IDS")
+        data_ids = []
+        for _ in range(num):
+            data_ids.append((tok.sensor_type("SENSOR_TYPE"), tok.integer("SENSOR_ID"), tok.integer("DATA_ID", 0, _U64)))
+        tok.end(f"the frame's {num} data ids")
+        out.records.append(ColmapFrame(frame_id, rig_id, pose[:4], pose[4:], tuple(data_ids)))
+        where.append(n)
+    _header_count(path, data.split(b"\n"), rb"frames", len(where), "frames")
+    out.where = np.array(where, dtype=np.int64)
+    return out
+
+
 # --------------------------------------------------------------------------------------------
 # Binary readers.
 # --------------------------------------------------------------------------------------------
@@ -655,6 +866,78 @@ def _read_points_bin(path: str) -> _Points:
     return out
 
 
+def _sensor_type_bin(b: _Bin, code: int, offset: int, what: str) -> str:
+    if code not in SENSOR_TYPES:
+        raise SbaxInputError(b.path, f"{what}: unknown sensor type {code} (known: -1 INVALID, 0 CAMERA, 1 IMU)", offset=offset)
+    return SENSOR_TYPES[code]
+
+
+def _pose_bin(b: _Bin, offset: int, what: str) -> tuple[float, ...]:
+    values = tuple(float(v) for v in b.unpack("<7d", offset, what))
+    _check_pose(values, lambda message: SbaxInputError(b.path, message, offset=offset), what)
+    return values
+
+
+def _read_rigs_bin(path: str) -> _Rigs:
+    b = _Bin(path)
+    n = b.count(8, "rigs")
+    out = _Rigs(path, np.empty(n, np.int64), binary=True)
+    off = 8
+    for i in range(n):  # a loop over rigs
+        out.where[i] = off
+        rig_id, num = b.unpack("<II", off, f"rig {i}")
+        off += 8
+        ref, sensors = None, []
+        if num > 0:
+            code, sid = b.unpack("<iI", off, f"the reference sensor of rig {rig_id}")
+            ref = (_sensor_type_bin(b, code, off, f"rig {rig_id}"), sid)
+            off += 8
+        if (num - 1) * 9 > b.size - off:
+            raise SbaxInputError(path, f"truncated: rig {rig_id} says {num} sensors, {b.size - off} bytes left",
+                                 offset=int(out.where[i]) + 4)
+        for _ in range(num - 1):
+            code, sid, has_pose = b.unpack("<iIB", off, f"a sensor of rig {rig_id}")
+            kind = _sensor_type_bin(b, code, off, f"rig {rig_id}")
+            if has_pose not in (0, 1):
+                raise SbaxInputError(path, f"rig {rig_id}: has_pose must be 0 or 1, found {has_pose}", offset=off + 8)
+            off += 9
+            pose = None
+            if has_pose:
+                pose = _pose_bin(b, off, f"the sensor_from_rig of {kind} {sid} in rig {rig_id}")
+                off += 56
+            sensors.append((kind, sid, pose))
+        out.records.append(ColmapRig(rig_id, ref, tuple(sensors)))
+    b.end(off, "rig")
+    return out
+
+
+_DATA_ID = np.dtype([("type", "<i4"), ("sensor", "<u4"), ("id", "<u8")])
+
+
+def _read_frames_bin(path: str) -> _Frames:
+    b = _Bin(path)
+    n = b.count(68, "frames")
+    out = _Frames(path, np.empty(n, np.int64), binary=True)
+    off = 8
+    for i in range(n):  # a loop over frames; the data ids are read as one array per frame
+        out.where[i] = off
+        frame_id, rig_id = b.unpack("<II", off, f"frame {i}")
+        pose = _pose_bin(b, off + 8, f"the rig_from_world of frame {frame_id}")
+        (k,) = b.unpack("<I", off + 64, f"the number of data ids of frame {frame_id}")
+        start = off + 68
+        if k > (b.size - start) // _DATA_ID.itemsize:
+            raise SbaxInputError(path, f"truncated: frame {frame_id} says {k} data ids (16 bytes each), "
+                                       f"{b.size - start} bytes left", offset=off + 64)
+        ids = np.frombuffer(b.buf, dtype=_DATA_ID, count=k, offset=start)
+        data_ids = []
+        for j, (code, sid, did) in enumerate(ids.tolist()):
+            data_ids.append((_sensor_type_bin(b, code, start + 16 * j, f"frame {frame_id}"), sid, did))
+        out.records.append(ColmapFrame(frame_id, rig_id, pose[:4], pose[4:], tuple(data_ids)))
+        off = start + _DATA_ID.itemsize * k
+    b.end(off, "frame")
+    return out
+
+
 # --------------------------------------------------------------------------------------------
 # Model -> Scene.
 # --------------------------------------------------------------------------------------------
@@ -677,7 +960,106 @@ def _check_unique(part: _Part, ids: np.ndarray, what: str) -> tuple[np.ndarray, 
     return sorted_ids, order
 
 
-def _assemble(cams: _Cameras, imgs: _Images, pts: _Points, source: str) -> Scene:
+class _LinkError(Exception):
+    """Rigs, frames and images that do not fit: ``part`` ("rig", "frame" or "image"), the record's index and why."""
+
+    def __init__(self, part: str, index: int, message: str):
+        super().__init__(message)
+        self.part, self.index, self.message = part, index, message
+
+
+@dataclass
+class _Links:
+    """How each image hangs off the rigs: its frame and its camera's ``sensor_from_rig``."""
+
+    frame_index: np.ndarray  # [m] index into the frames
+    is_ref: np.ndarray  # [m] the image's camera is its rig's reference sensor
+    sensor_q: np.ndarray  # [m, 4] sensor_from_rig (identity for the reference sensor)
+    sensor_t: np.ndarray  # [m, 3]
+
+
+def _link_images(rigs: list[ColmapRig], frames: list[ColmapFrame], image_ids: np.ndarray, camera_ids: np.ndarray) -> _Links:
+    """Checks the model as COLMAP ≥ 3.12 needs it (unique ids, each frame's rig and sensors known,
+    every image in exactly one frame, under its own camera) and links each image to its frame."""
+    rig_index: dict[int, int] = {}
+    sensors: list[dict] = []
+    for i, rig in enumerate(rigs):
+        if rig.rig_id in rig_index:
+            raise _LinkError("rig", i, f"duplicate RIG_ID {rig.rig_id}")
+        rig_index[rig.rig_id] = i
+        known = {(kind, sid): pose for kind, sid, pose in rig.sensors}
+        if rig.ref_sensor is not None:
+            known[tuple(rig.ref_sensor)] = "ref"
+        sensors.append(known)
+    frame_ids: set[int] = set()
+    image_frame: dict[int, tuple[int, int]] = {}
+    for i, frame in enumerate(frames):
+        if frame.frame_id in frame_ids:
+            raise _LinkError("frame", i, f"duplicate FRAME_ID {frame.frame_id}")
+        frame_ids.add(frame.frame_id)
+        r = rig_index.get(frame.rig_id)
+        if r is None:
+            raise _LinkError("frame", i, f"frame {frame.frame_id} belongs to rig {frame.rig_id}, which is not in the rigs")
+        for kind, sid, did in frame.data_ids:
+            if (kind, sid) not in sensors[r]:
+                raise _LinkError("frame", i, f"frame {frame.frame_id}: sensor {kind} {sid} is not in rig {frame.rig_id}")
+            if kind == "CAMERA":
+                if did in image_frame:
+                    raise _LinkError("frame", i, f"image {did} is in frame {frames[image_frame[did][0]].frame_id} "
+                                                 f"and in frame {frame.frame_id}")
+                image_frame[did] = (i, sid)
+    m = len(image_ids)
+    links = _Links(np.empty(m, np.int64), np.zeros(m, bool), np.tile([1.0, 0.0, 0.0, 0.0], (m, 1)), np.zeros((m, 3)))
+    for j, (image_id, camera_id) in enumerate(zip(np.asarray(image_ids).tolist(), np.asarray(camera_ids).tolist())):
+        hit = image_frame.get(image_id)
+        if hit is None:
+            raise _LinkError("image", j, f"image {image_id} is in no frame (COLMAP >= 3.12 takes every image's pose "
+                                         "from its frame)")
+        i, sid = hit
+        frame = frames[i]
+        if sid != camera_id:
+            raise _LinkError("image", j, f"image {image_id} uses camera {camera_id}, but frame {frame.frame_id} lists it "
+                                         f"under camera {sid}")
+        pose = sensors[rig_index[frame.rig_id]][("CAMERA", sid)]
+        links.frame_index[j] = i
+        if pose == "ref":
+            links.is_ref[j] = True
+        elif pose is None:
+            raise _LinkError("frame", i, f"image {image_id}: camera {sid} has no sensor_from_rig in rig {frame.rig_id} "
+                                         "(HAS_POSE 0), so the image has no pose")
+        else:
+            links.sensor_q[j], links.sensor_t[j] = pose[:4], pose[4:]
+    return links
+
+
+def _frame_image_poses(frames: list[ColmapFrame], links: _Links) -> tuple[np.ndarray, np.ndarray]:
+    """Each image's ``cam_from_world`` as COLMAP derives it from its frame: the frame's pose itself
+    (same bits) for the reference sensor, ``sensor_from_rig ∘ rig_from_world`` otherwise."""
+    fq = np.array([f.qvec for f in frames], dtype=np.float64).reshape(-1, 4)[links.frame_index]
+    ft = np.array([f.tvec for f in frames], dtype=np.float64).reshape(-1, 3)[links.frame_index]
+    other = ~links.is_ref
+    if other.any():
+        fq[other], ft[other] = compose_poses(links.sensor_q[other], links.sensor_t[other], fq[other], ft[other])
+    return fq, ft
+
+
+def _warn_if_images_differ(imgs: _Images, qvecs: np.ndarray, tvecs: np.ndarray, frames_path: str) -> None:
+    """A model whose images file disagrees with its frames (one written back by a tool that
+    ignores frames) is read as COLMAP reads it; the warning says so."""
+    if not imgs.ids.size:
+        return
+    angle = rotation_angle_between(imgs.qvecs, qvecs)
+    dist = np.linalg.norm(imgs.tvecs - tvecs, axis=1)
+    differ = (angle > 1e-6) | (dist > 1e-6 * (1 + np.linalg.norm(tvecs, axis=1)))
+    if differ.any():
+        log.warning("%s: %d of %d images have a pose in %s that differs from their frame's in %s (up to %.2g rad, %.2g "
+                    "in translation); COLMAP >= 3.12 uses the frame's, and so does sbax", Path(imgs.path).parent,
+                    int(differ.sum()), imgs.ids.size, Path(imgs.path).name, Path(frames_path).name,
+                    float(angle.max()), float(dist.max()))
+
+
+def _assemble(cams: _Cameras, imgs: _Images, pts: _Points, source: str,
+              rigs: _Rigs | None = None, frames: _Frames | None = None) -> Scene:
     k, m, n = cams.ids.size, imgs.ids.size, pts.ids.size
     if k == 0:
         raise SbaxInputError(cams.path, "no cameras")
@@ -696,6 +1078,18 @@ def _assemble(cams: _Cameras, imgs: _Images, pts: _Points, source: str) -> Scene
     bad = ~(np.isfinite(norms) & (norms > 0)) | ~np.all(np.isfinite(imgs.tvecs), axis=1)
     if bad.any():
         raise imgs.error(int(np.argmax(bad)), "the quaternion must be finite and non-zero and the translation finite")
+    rig_extras = {}
+    if (rigs is not None and rigs.records) or (frames is not None and frames.records):
+        rigs = rigs if rigs is not None else _Rigs("rigs", np.empty(0, np.int64), binary=imgs.binary)
+        frames = frames if frames is not None else _Frames("frames", np.empty(0, np.int64), binary=imgs.binary)
+        try:
+            links = _link_images(rigs.records, frames.records, imgs.ids, imgs.camera_ids)
+        except _LinkError as exc:
+            raise {"rig": rigs, "frame": frames, "image": imgs}[exc.part].error(exc.index, exc.message) from None
+        qvecs, tvecs = _frame_image_poses(frames.records, links)
+        _warn_if_images_differ(imgs, qvecs, tvecs, frames.path)
+        imgs.qvecs, imgs.tvecs = qvecs, tvecs
+        rig_extras = {"colmap_rigs": list(rigs.records), "colmap_frames": list(frames.records)}
     _check_unique(pts, pts.ids, "POINT3D_ID")
     # Tracks -> observations.
     point_of_elem = np.repeat(np.arange(n), pts.lengths)
@@ -743,6 +1137,7 @@ def _assemble(cams: _Cameras, imgs: _Images, pts: _Points, source: str) -> Scene
         "colmap_point_ids": pts.ids,
         "colmap_point_errors": pts.errors,
         "point_colors": pts.rgb,
+        **rig_extras,
     }
     return Scene(
         camera_model=CameraModel(cams.models[0]),
@@ -758,9 +1153,17 @@ def _assemble(cams: _Cameras, imgs: _Images, pts: _Points, source: str) -> Scene
     )
 
 
+def _optional(path: Path, reader, empty, *, binary: bool):
+    """``reader(path)``, or an empty part where the file does not exist (a legacy model)."""
+    if os.path.lexists(path):
+        return reader(str(path))
+    return empty(str(path), np.empty(0, np.int64), binary=binary)
+
+
 @quiet_floating
 def read_colmap(folder: str | os.PathLike) -> Scene:
-    """Reads a COLMAP sparse model folder: text if ``cameras.txt`` exists, else binary.
+    """Reads a COLMAP sparse model folder: text if ``cameras.txt`` exists, else binary, with
+    ``rigs`` and ``frames`` of the same format when present (poses then come from the frames).
     Raises :class:`SbaxInputError` naming the file and line (text) or byte offset (binary)."""
     folder = Path(folder)
     if not folder.is_dir():
@@ -769,12 +1172,16 @@ def read_colmap(folder: str | os.PathLike) -> Scene:
         cams = _read_cameras_text(str(folder / "cameras.txt"))
         imgs = _read_images_text(str(folder / "images.txt"))
         pts = _read_points_text(str(folder / "points3D.txt"))
-        return _assemble(cams, imgs, pts, "text")
+        rigs = _optional(folder / "rigs.txt", _read_rigs_text, _Rigs, binary=False)
+        frames = _optional(folder / "frames.txt", _read_frames_text, _Frames, binary=False)
+        return _assemble(cams, imgs, pts, "text", rigs, frames)
     if (folder / "cameras.bin").exists():
         cams = _read_cameras_bin(str(folder / "cameras.bin"))
         imgs = _read_images_bin(str(folder / "images.bin"))
         pts = _read_points_bin(str(folder / "points3D.bin"))
-        return _assemble(cams, imgs, pts, "binary")
+        rigs = _optional(folder / "rigs.bin", _read_rigs_bin, _Rigs, binary=True)
+        frames = _optional(folder / "frames.bin", _read_frames_bin, _Frames, binary=True)
+        return _assemble(cams, imgs, pts, "binary", rigs, frames)
     raise SbaxInputError(str(folder), "no cameras.txt or cameras.bin: not a COLMAP sparse model folder")
 
 
@@ -796,7 +1203,68 @@ def _principal_point(model: CameraModel, params: np.ndarray) -> np.ndarray:
     return params[:, cols]
 
 
-def _scene_to_model(scene: Scene) -> tuple[_Cameras, _Images, _Points]:
+_BEHIND_CAMERA = float(np.sqrt(np.finfo(np.float64).max))  # COLMAP: squared error DBL_MAX behind the camera
+
+
+def reprojection_errors(scene: Scene, chunk: int = 1 << 20) -> np.ndarray:
+    """Each observation's Euclidean reprojection error in pixels ``[q]``, as COLMAP computes it
+    (``CalculateSquaredReprojectionError``): a point less than machine epsilon in front of the
+    camera counts ``sqrt(DBL_MAX)``. COLMAP camera models only; numpy, a chunk at a time."""
+    model = CameraModel(scene.camera_model)
+    if model.value not in SUPPORTED_MODELS:
+        raise ValueError(f"COLMAP reprojection errors need a {', '.join(SUPPORTED_MODELS)} camera; this scene has {model.value}")
+    R = angle_axis_to_rotation_matrix(scene.rotations)
+    t = np.asarray(scene.translations, dtype=np.float64)
+    X = np.asarray(scene.points, dtype=np.float64)
+    obs = np.asarray(scene.observations, dtype=np.float64)
+    intr = np.asarray(scene.intrinsics, dtype=np.float64)
+    cam_intr = np.asarray(scene.camera_intrinsics_index, dtype=np.int64)
+    cam_idx, pt_idx = np.asarray(scene.camera_index, dtype=np.int64), np.asarray(scene.point_index, dtype=np.int64)
+    out = np.empty(cam_idx.size, dtype=np.float64)
+    eps = np.finfo(np.float64).eps
+    for s in range(0, cam_idx.size, chunk):
+        c, p = cam_idx[s : s + chunk], pt_idx[s : s + chunk]
+        P = np.einsum("nij,nj->ni", R[c], X[p]) + t[c]
+        front = P[:, 2] >= eps
+        z = np.where(front, P[:, 2], 1.0)
+        u, v = P[:, 0] / z, P[:, 1] / z
+        K = intr[cam_intr[c]]
+        if model in (CameraModel.SIMPLE_PINHOLE, CameraModel.SIMPLE_RADIAL, CameraModel.RADIAL):
+            fx = fy = K[:, 0]
+            cx, cy = K[:, 1], K[:, 2]
+        else:
+            fx, fy, cx, cy = K[:, 0], K[:, 1], K[:, 2], K[:, 3]
+        r2 = u * u + v * v
+        if model == CameraModel.SIMPLE_RADIAL:
+            radial = K[:, 3] * r2
+        elif model == CameraModel.RADIAL:
+            radial = K[:, 3] * r2 + K[:, 4] * r2 * r2
+        elif model == CameraModel.OPENCV:
+            radial = K[:, 4] * r2 + K[:, 5] * r2 * r2
+        else:
+            radial = np.zeros_like(r2)
+        du, dv = u * radial, v * radial
+        if model == CameraModel.OPENCV:
+            p1, p2 = K[:, 6], K[:, 7]
+            du = du + 2 * p1 * u * v + p2 * (r2 + 2 * u * u)
+            dv = dv + 2 * p2 * u * v + p1 * (r2 + 2 * v * v)
+        err = np.hypot(fx * (u + du) + cx - obs[s : s + chunk, 0], fy * (v + dv) + cy - obs[s : s + chunk, 1])
+        out[s : s + chunk] = np.where(front, err, _BEHIND_CAMERA)
+    return out
+
+
+def point_errors(scene: Scene) -> np.ndarray:
+    """Each point's mean reprojection error in pixels over its observations ``[n]`` (COLMAP's
+    ``ERROR``: the mean over the track of :func:`reprojection_errors`); -1 where a point has no
+    observation (COLMAP's "no error")."""
+    n = scene.num_points
+    pt_idx = np.asarray(scene.point_index, dtype=np.int64)
+    counts = np.bincount(pt_idx, minlength=n)
+    sums = np.bincount(pt_idx, weights=reprojection_errors(scene), minlength=n)
+    return np.where(counts > 0, sums / np.maximum(counts, 1), -1.0)
+
+
+def _scene_to_model(scene: Scene, recompute_errors: bool = True) -> tuple[_Cameras, _Images, _Points]:
     model = CameraModel(scene.camera_model)
     if model.value not in SUPPORTED_MODELS:
         raise ValueError(f"COLMAP stores {', '.join(SUPPORTED_MODELS)} cameras; this scene has {model.value}")
@@ -835,7 +1303,10 @@ def _scene_to_model(scene: Scene) -> tuple[_Cameras, _Images, _Points]:
     rgb = _extra(scene, "point_colors", n)
     pts.rgb = np.asarray(rgb, dtype=np.uint8) if rgb is not None else np.full((n, 3), 128, np.uint8)
     err = _extra(scene, "colmap_point_errors", n)
-    pts.errors = np.asarray(err, dtype=np.float64) if err is not None else np.full(n, -1.0)
+    pts.errors = np.array(err, dtype=np.float64) if err is not None else np.full(n, -1.0)
+    if recompute_errors and n:
+        computed = point_errors(scene)
+        pts.errors = np.where(computed >= 0, computed, pts.errors)
     pts.xyz = np.asarray(scene.points, dtype=np.float64)
 
     cam_idx = np.asarray(scene.camera_index, dtype=np.int64)
@@ -879,7 +1350,113 @@ def _check_int32(values: np.ndarray, what: str) -> None:
         raise ValueError(f"COLMAP stores {what} as 32-bit integers")
 
 
-def _text_files(cams: _Cameras, imgs: _Images, pts: _Points) -> list[tuple[str, object]]:
+# Where the images of one frame may differ when written back as one rig pose: far above the
+# round-off of composing two poses (about 1e-15), far below any refinement step.
+RIG_TOLERANCE = 1e-9  # radians, and relative to 1 + |t| in translation
+
+_RigModel = tuple[list[ColmapRig], list[ColmapFrame]]
+
+
+def _scene_frames(scene: Scene, imgs: _Images) -> _RigModel | None:
+    """The rigs and frames to write with ``scene``, each frame's ``rig_from_world`` derived from
+    its images' poses as written; None where the scene has none (a legacy model is written) or
+    they no longer fit its images (a warning says so). ValueError where the images of one frame
+    were refined apart (see the module docstring)."""
+    rigs, frames = scene.extras.get("colmap_rigs"), scene.extras.get("colmap_frames")
+    if not rigs and not frames:
+        return None
+    rigs, frames = list(rigs or []), list(frames or [])
+    m = imgs.ids.size
+    why = None
+    if _extra(scene, "colmap_image_ids", m) is None:
+        why = "the ids of its images were not kept"
+    else:
+        try:
+            links = _link_images(rigs, frames, imgs.ids, imgs.camera_ids)
+        except _LinkError as exc:
+            why = exc.message
+    if why is not None:
+        log.warning("the scene's COLMAP rigs and frames no longer fit its images (%s): writing a model without them, "
+                    "for which COLMAP makes one rig per camera and one frame per image", why)
+        return None
+    q_read, t_read = _frame_image_poses(frames, links)
+    rotations = np.asarray(scene.rotations, dtype=np.float64)
+    translations = np.asarray(scene.translations, dtype=np.float64)
+    unchanged = np.all(quaternion_to_angle_axis(q_read) == rotations, axis=1) & np.all(t_read == translations, axis=1)
+    changed = np.bincount(links.frame_index[~unchanged], minlength=len(frames)) > 0
+    if not changed.any():
+        return rigs, frames  # every frame as read, same bits
+    # Each image's candidate rig_from_world: its own pose for the reference sensor (the same
+    # bits as the images file), sensor_from_rig⁻¹ ∘ cam_from_world for another sensor.
+    cq, ct = np.array(imgs.qvecs, dtype=np.float64), translations.copy()
+    other = ~links.is_ref
+    if other.any():
+        iq, it = invert_poses(links.sensor_q[other], links.sensor_t[other])
+        cq[other], ct[other] = compose_poses(iq, it, cq[other], ct[other])
+    chosen = np.full(len(frames), -1, dtype=np.int64)  # the image that gives each frame its pose
+    js = np.arange(m)
+    chosen[links.frame_index[other]] = js[other]
+    chosen[links.frame_index[links.is_ref]] = js[links.is_ref]  # the reference sensor's image first
+    ref = chosen[links.frame_index]
+    angle = rotation_angle_between(cq[ref], cq)
+    dist = np.linalg.norm(ct - ct[ref], axis=1)
+    scale = 1 + np.linalg.norm(ct[ref], axis=1)
+    apart = changed[links.frame_index] & ((angle > RIG_TOLERANCE) | (dist > RIG_TOLERANCE * scale))
+    if apart.any():
+        j = int(np.argmax(apart))
+        frame = frames[links.frame_index[j]]
+        raise ValueError(f"frame {frame.frame_id} of rig {frame.rig_id}: images {imgs.ids[ref[j]]} and {imgs.ids[j]} were "
+                         f"refined apart ({angle[j]:.1e} rad, {dist[j]:.1e} in translation) but share one rig pose in COLMAP; "
+                         "sbax refines each image on its own and does not keep a rig rigid, so it cannot write them as one frame")
+    out = list(frames)
+    for i in np.flatnonzero(changed).tolist():
+        j = int(chosen[i])
+        out[i] = replace(frames[i], qvec=tuple(float(v) for v in cq[j]), tvec=tuple(float(v) for v in ct[j]))
+    return rigs, out
+
+
+def _check_rig_model(rig_model: _RigModel) -> None:
+    """The ids fit COLMAP's types (u32 rig, frame and sensor ids, u64 data ids) and the records are whole."""
+    rigs, frames = rig_model
+    for rig in rigs:
+        ids = [rig.rig_id] + ([rig.ref_sensor[1]] if rig.ref_sensor is not None else []) + [sid for _, sid, _ in rig.sensors]
+        if any(not 0 <= int(v) < _U32 for v in ids):
+            raise ValueError(f"rig {rig.rig_id}: COLMAP stores rig and sensor ids as unsigned 32-bit integers")
+        if rig.ref_sensor is None and rig.sensors:
+            raise ValueError(f"rig {rig.rig_id} has sensors but no reference sensor")
+        kinds = ([rig.ref_sensor[0]] if rig.ref_sensor is not None else []) + [kind for kind, _, _ in rig.sensors]
+        if any(kind not in _SENSOR_CODES for kind in kinds):
+            raise ValueError(f"rig {rig.rig_id}: sensor types are {', '.join(_SENSOR_CODES)}")
+        if any(pose is not None and len(pose) != 7 for _, _, pose in rig.sensors):
+            raise ValueError(f"rig {rig.rig_id}: a sensor_from_rig is 7 numbers (qw, qx, qy, qz, tx, ty, tz)")
+    for frame in frames:
+        if not (0 <= frame.frame_id < _U32 and 0 <= frame.rig_id < _U32):
+            raise ValueError(f"frame {frame.frame_id}: COLMAP stores frame and rig ids as unsigned 32-bit integers")
+        if len(frame.qvec) != 4 or len(frame.tvec) != 3:
+            raise ValueError(f"frame {frame.frame_id}: rig_from_world is a quaternion (4 numbers) and a translation (3)")
+        for kind, sid, did in frame.data_ids:
+            if kind not in _SENSOR_CODES or not 0 <= sid < _U32 or not 0 <= did < _U64:
+                raise ValueError(f"frame {frame.frame_id}: a data id is (sensor type, u32 sensor id, u64 data id)")
+
+
+def _rig_text_line(rig: ColmapRig) -> str:
+    parts = [str(rig.rig_id), str(rig.num_sensors)]
+    if rig.ref_sensor is not None:
+        parts += [rig.ref_sensor[0], str(rig.ref_sensor[1])]
+    for kind, sid, pose in rig.sensors:
+        parts += [kind, str(sid)] + (["1", *(repr(float(v)) for v in pose)] if pose is not None else ["0"])
+    return " ".join(parts) + "\n"
+
+
+def _frame_text_line(frame: ColmapFrame) -> str:
+    numbers = (repr(float(v)) for v in (*frame.qvec, *frame.tvec))
+    parts = [str(frame.frame_id), str(frame.rig_id), *numbers, str(len(frame.data_ids))]
+    for kind, sid, did in frame.data_ids:
+        parts += [kind, str(sid), str(did)]
+    return " ".join(parts) + "\n"
+
+
+def _text_files(cams: _Cameras, imgs: _Images, pts: _Points, rig_model: _RigModel | None = None) -> list[tuple[str, object]]:
     """The model's files as ``(name, writer)`` pairs; ``writer(binary_file)`` writes one."""
     if pts.ids.size and pts.ids.max() >= _MAX_EXACT:
         raise ValueError("point ids must be below 2**53 to be written as text")
@@ -914,10 +1491,28 @@ def _text_files(cams: _Cameras, imgs: _Images, pts: _Points) -> list[tuple[str, 
         write_ragged(f, "%d %r %r %r %d %d %d %r", head.reshape(n, 8), " %d %d",
                      np.column_stack([pts.image_ids, pts.point2d_idx]), pts.lengths)
 
-    return [("cameras.txt", cameras), ("images.txt", images), ("points3D.txt", points)]
+    files = [("cameras.txt", cameras), ("images.txt", images), ("points3D.txt", points)]
+    if rig_model is None:
+        return files
+    _check_rig_model(rig_model)
+    rigs, frames = rig_model
+
+    def rigs_txt(f):
+        f.write(b"# Rig calib list with one line of data per calib:\n#   RIG_ID, NUM_SENSORS, REF_SENSOR_TYPE, REF_SENSOR_ID, "
+                b"SENSORS[] as (SENSOR_TYPE, SENSOR_ID, HAS_POSE, [QW, QX, QY, QZ, TX, TY, TZ])\n")
+        f.write(f"# Number of rigs: {len(rigs)}\n".encode())
+        f.write("".join(_rig_text_line(rig) for rig in rigs).encode())
+
+    def frames_txt(f):
+        f.write(b"# Frame list with one line of data per frame:\n#   FRAME_ID, RIG_ID, RIG_FROM_WORLD[QW, QX, QY, QZ, TX, TY, TZ], "
+                b"NUM_DATA_IDS, DATA_IDS[] as (SENSOR_TYPE, SENSOR_ID, DATA_ID)\n")
+        f.write(f"# Number of frames: {len(frames)}\n".encode())
+        f.write("".join(_frame_text_line(frame) for frame in frames).encode())
+
+    return [("rigs.txt", rigs_txt), *files[:1], ("frames.txt", frames_txt), *files[1:]]
 
 
-def _binary_files(cams: _Cameras, imgs: _Images, pts: _Points) -> list[tuple[str, object]]:
+def _binary_files(cams: _Cameras, imgs: _Images, pts: _Points, rig_model: _RigModel | None = None) -> list[tuple[str, object]]:
     """The model's files as ``(name, writer)`` pairs, as :func:`_text_files`."""
     _check_int32(cams.ids, "camera ids")
     _check_int32(imgs.ids, "image ids")
@@ -952,23 +1547,57 @@ def _binary_files(cams: _Cameras, imgs: _Images, pts: _Points) -> list[tuple[str
         out[(pos[:, None] + np.arange(8)).ravel()] = track.view(np.uint8).ravel()
         f.write(out.tobytes())
 
-    return [("cameras.bin", cameras), ("images.bin", images), ("points3D.bin", points)]
+    files = [("cameras.bin", cameras), ("images.bin", images), ("points3D.bin", points)]
+    if rig_model is None:
+        return files
+    _check_rig_model(rig_model)
+    rigs, frames = rig_model
+
+    def rigs_bin(f):
+        f.write(struct.pack("<Q", len(rigs)))
+        for rig in rigs:
+            f.write(struct.pack("<II", rig.rig_id, rig.num_sensors))
+            if rig.ref_sensor is not None:
+                f.write(struct.pack("<iI", _SENSOR_CODES[rig.ref_sensor[0]], rig.ref_sensor[1]))
+            for kind, sid, pose in rig.sensors:
+                f.write(struct.pack("<iIB", _SENSOR_CODES[kind], sid, pose is not None))
+                if pose is not None:
+                    f.write(struct.pack("<7d", *pose))
+
+    def frames_bin(f):
+        f.write(struct.pack("<Q", len(frames)))
+        for frame in frames:
+            f.write(struct.pack("<II7dI", frame.frame_id, frame.rig_id, *frame.qvec, *frame.tvec, len(frame.data_ids)))
+            ids = np.empty(len(frame.data_ids), dtype=_DATA_ID)
+            for k, (kind, sid, did) in enumerate(frame.data_ids):
+                ids[k] = (_SENSOR_CODES[kind], sid, did)
+            f.write(ids.tobytes())
+
+    return [("rigs.bin", rigs_bin), *files[:1], ("frames.bin", frames_bin), *files[1:]]
 
 
-def _replace_model(folder: Path, files: list[tuple[str, object]]) -> None:
+def _replace_model(folder: Path, files: list[tuple[str, object]], remove: tuple[str, ...] = ()) -> None:
     """Replaces the model files of the existing ``folder`` all at once, as far as a process can:
     every new file is first written in full into a hidden staging folder inside ``folder`` (the
     same file system), then the old files are kept as hard links (copies where links fail) and
-    the new ones renamed over them. A failure before the renames changes nothing; one during
-    them (a rename refused) puts the old files back. Only the model's own files are touched:
-    whatever else the folder holds stays, and the staging folder is removed on any exit the
-    process can catch."""
+    the new ones renamed over them, and the files named in ``remove`` that exist (a stale
+    ``rigs``/``frames`` file) are moved into the staging folder. A failure before the renames
+    changes nothing; one during them (a rename refused) puts the old files back. Only the
+    model's own files are touched: whatever else the folder holds stays, and the staging folder
+    (with what was removed) is deleted on any exit the process can catch."""
+    stale = [name for name in remove if os.path.lexists(folder / name)]
+    for name in stale:
+        path = folder / name
+        if not (path.is_symlink() or path.is_file()):
+            raise ValueError(f"{path} is not a regular file; not replacing the model beside it")
     staging = Path(tempfile.mkdtemp(prefix=".sbax-model.", suffix=".tmp", dir=folder))
     try:
         for name, writer in files:
             atomic_write_bytes(staging / name, writer)
         old = staging / "old"
         old.mkdir()
+        removed = staging / "removed"
+        removed.mkdir()
         targets = [(name, Path(os.path.realpath(folder / name))) for name, _ in files]  # a link: its target
         kept = set()
         for name, target in targets:
@@ -983,9 +1612,14 @@ def _replace_model(folder: Path, files: list[tuple[str, object]]) -> None:
             for name, target in targets:
                 os.replace(staging / name, target)
                 done.append((name, target))
+            for name in stale:  # the link itself, not what it points at
+                os.rename(folder / name, removed / name)
+                done.append((name, None))
         except BaseException:
             for name, target in reversed(done):
-                if name in kept:
+                if target is None:
+                    os.rename(removed / name, folder / name)
+                elif name in kept:
                     os.replace(old / name, target)
                 else:
                     os.unlink(target)
@@ -994,18 +1628,41 @@ def _replace_model(folder: Path, files: list[tuple[str, object]]) -> None:
         shutil.rmtree(staging, ignore_errors=True)
 
 
-def write_colmap(folder: str | os.PathLike, scene: Scene, binary: bool = False) -> None:
+def model_file_names(binary: bool = False) -> tuple[str, ...]:
+    """The files :func:`write_colmap` may write in a model folder (``rigs``/``frames``: or remove)."""
+    ext = ".bin" if binary else ".txt"
+    return tuple(name + ext for name in ("rigs", "cameras", "frames", "images", "points3D"))
+
+
+def write_colmap(folder: str | os.PathLike, scene: Scene, binary: bool = False, *, recompute_errors: bool = True) -> None:
     """Writes ``scene`` as a COLMAP sparse model in ``folder`` (created if needed): the scene's
     poses, points and intrinsics, with ids, names and untracked keypoints from ``extras`` when
-    they still fit. Never a mix of an old and a new model: a new folder is written as a
-    temporary folder beside it and renamed; in an existing folder the model's three files are
-    replaced together (:func:`_replace_model`), and its other files are left alone."""
+    they still fit, and the rigs and frames read with it, each frame's pose derived from its
+    images' (see the module docstring). ``ERROR`` is each point's mean reprojection error at the
+    written values (:func:`point_errors`), or with ``recompute_errors=False`` the error read.
+
+    Never a mix of an old and a new model: a new folder is written as a temporary folder beside
+    it and renamed; in an existing folder the model's files are replaced together
+    (:func:`_replace_model`), a stale ``rigs``/``frames`` file of the same format is removed in
+    the same step when the scene has none (COLMAP would take the old poses from it), and the
+    folder's other files are left alone. A folder that holds a model of the other format is
+    refused (ValueError): COLMAP reads binary first and sbax text first, so one of them would
+    read the old model."""
     folder = Path(os.path.realpath(folder))
-    cams, imgs, pts = _scene_to_model(scene)
+    cams, imgs, pts = _scene_to_model(scene, recompute_errors)
     _check_int32(pts.image_ids, "image ids")
-    files = (_binary_files if binary else _text_files)(cams, imgs, pts)
+    rig_model = _scene_frames(scene, imgs)
+    files = (_binary_files if binary else _text_files)(cams, imgs, pts, rig_model)
+    ext = ".bin" if binary else ".txt"
     if folder.is_dir():
-        _replace_model(folder, files)
+        other = [n + (".txt" if binary else ".bin") for n in ("cameras", "images", "points3D")]
+        found = [n for n in other if os.path.lexists(folder / n)]
+        if found:
+            kind, mine = ("text", "binary") if binary else ("binary", "text")
+            raise ValueError(f"{folder} holds a COLMAP {kind} model ({found[0]}); a {mine} one beside it would leave two, "
+                             f"and COLMAP (which prefers binary) or sbax (text) would read the old one: write it as {kind} "
+                             "or into another folder")
+        _replace_model(folder, files, remove=() if rig_model is not None else ("rigs" + ext, "frames" + ext))
         return
     folder.parent.mkdir(parents=True, exist_ok=True)
     staging = Path(tempfile.mkdtemp(prefix=f".{folder.name}.", suffix=".tmp", dir=folder.parent))
