@@ -63,15 +63,7 @@ class Linearization:
 
     def _scatter_jt(self, out, idx, J, y, squared: bool) -> None:
         """out += Jᵀ y (or diag(JᵀJ) with ``squared``) for one argument's block column."""
-        if self._compiled(J, y, out):
-            from sbax.kernels.products import scatter_jt
-
-            chunks = max(1, min(torch.get_num_threads(), idx.shape[0] // 4096))
-            out += torch.from_numpy(scatter_jt(_host(J), _host(y), _host(idx), out.shape[0], squared, chunks))
-            return
-        for a, b in self._ranges(idx.shape[0]):
-            prod = torch.einsum("qrd,qrd->qd", J[a:b], J[a:b]) if squared else torch.einsum("qrd,qr->qd", J[a:b], y[a:b])
-            out.index_add_(0, idx[a:b], prod)
+        scatter_jt_into(out, idx, J, y, squared, compiled=self.use_compiled, chunk=self.CHUNK)
 
     def jt(self, ys: list[torch.Tensor]) -> dict[str, torch.Tensor]:
         """Jᵀ y for ``ys`` = one ``[q, r]`` per residual group."""
@@ -122,6 +114,21 @@ class Linearization:
                 for a, b in self._ranges(idx.shape[0]):
                     out[arg].index_add_(0, idx[a:b], J[a:b].transpose(1, 2) @ J[a:b])
         return out
+
+
+def scatter_jt_into(out, idx, J, y, squared: bool, *, compiled: bool = True, chunk: int = 1 << 18) -> None:
+    """out[idx[i]] += J_iᵀ y_i (or the squared column norms with ``squared``): the compiled kernel
+    for CPU tensors, else the torch reference (``einsum`` + ``index_add_``, ``chunk`` rows at a time)."""
+    if compiled and use_kernels(J, y, out) and all(t.dtype in (torch.float32, torch.float64) for t in (J, y, out)):
+        from sbax.kernels.products import scatter_jt
+
+        chunks = max(1, min(torch.get_num_threads(), idx.shape[0] // 4096))
+        out += torch.from_numpy(scatter_jt(_host(J), _host(y), _host(idx), out.shape[0], squared, chunks))
+        return
+    for a in range(0, idx.shape[0], chunk):
+        b = min(idx.shape[0], a + chunk)
+        prod = torch.einsum("qrd,qrd->qd", J[a:b], J[a:b]) if squared else torch.einsum("qrd,qr->qd", J[a:b], y[a:b])
+        out.index_add_(0, idx[a:b], prod)
 
 
 def _host(t: torch.Tensor):
@@ -195,10 +202,9 @@ class Evaluator:
                     plus_jac = group.manifold.plus_jacobian(values[arg])
                     if plus_jac is not None:
                         J = J @ plus_jac[idx[a:b]]
-                    g = torch.einsum("qrd,qr->qd", J, r)
                     if group.constant_mask is not None:
-                        g = g * (~group.constant_mask[idx[a:b]]).to(g.dtype)
-                    out[arg].index_add_(0, idx[a:b], g)
+                        J = J * (~group.constant_mask[idx[a:b]])[:, None, :].to(J.dtype)
+                    scatter_jt_into(out[arg], idx[a:b], J, r, False)
         return out
 
     def linearize(self, values: dict[str, torch.Tensor]) -> Linearization:
