@@ -145,7 +145,7 @@ def _add_solve_options(p: argparse.ArgumentParser) -> None:
     p.add_argument("--device", default="cpu", help="cpu | cuda | cuda:N")
     p.add_argument("--dtype", default="float64", choices=["float64", "float32"], help="floating-point type of the solve")
     p.add_argument("--threads", type=THREADS, default=2, help="threads of the compiled kernels, torch and CHOLMOD")
-    p.add_argument("--output", help="write the refined problem here (in the input's format unless the suffix says otherwise)")
+    p.add_argument("--output", help="write the refined problem here (in the input's format unless the suffix or an existing folder's model says otherwise; without a suffix, a folder: an existing one, or a new one when the input is a COLMAP model)")
     p.add_argument("--overwrite", action="store_true", help="allow --output to name the input (it is replaced atomically)")
     p.add_argument("--report-json", help="write the solver summary as JSON")
     p.add_argument("--log-csv", help="write the per-iteration table as CSV")
@@ -379,19 +379,33 @@ def require_observations(scene, path: str, what: str) -> None:
         raise SbaxInputError(str(path), f"the scene has no observations{why}: nothing to {what}")
 
 
-def _scene_output(flag: str, path: str, like_input: str | None = None):
-    """(OutputSpec, format) of a scene output; the format from the suffix, else the input's."""
+SCENE_OUTPUTS = ("a BAL file (.txt, .bz2, .gz), a Bundler .out, a .ply point cloud, or an existing folder "
+                 "for a COLMAP model")
+
+
+def _scene_output(flag: str, path: str, like_input: str | None = None, fmt: str | None = None):
+    """(OutputSpec, format) of a scene output: ``fmt`` when given, else an existing folder's model
+    format (an empty folder: the input's COLMAP format, else text), else the suffix's. A path
+    without a suffix that is no folder is refused, unless the input is a COLMAP model (then it is
+    a new folder in the input's format) or ``fmt`` names the format: it never silently becomes BAL."""
     from sbax.io.formats import save_format
     from sbax.io.outputs import OutputSpec
 
     if not path.strip():
         raise ValueError(f"{flag}: empty path")
     target = Path(path)
-    if target.is_dir():  # a model folder is replaced in its own format (else the old one shadows it), a new one in the input's
+    input_is_model = like_input is not None and Path(like_input).is_dir()
+    if fmt is not None:
+        like = fmt
+    elif target.is_dir():  # a model folder is replaced in its own format (else the old one shadows it), a new one in the input's
         holds_model = any((target / name).exists() for name in ("cameras.txt", "cameras.bin"))
-        like = str(target) if holds_model else (like_input if like_input is not None and Path(like_input).is_dir() else None)
+        like = str(target) if holds_model else (like_input if input_is_model else None)
+    elif not target.suffix:
+        if not input_is_model:
+            raise ValueError(f"{flag} {path}: no suffix and no such folder; name {SCENE_OUTPUTS}")
+        like = like_input
     else:
-        like = None if (like_input is None or target.suffix) else like_input
+        like = None
     try:
         fmt = save_format(path, like=like)
     except ValueError as exc:
@@ -664,6 +678,34 @@ def cmd_perturb(args) -> int:
     return 0
 
 
+def cmd_convert(args) -> int:
+    """Reads IN, changes the camera model where OUT's format needs it (exactly, or refused in one
+    line), and writes OUT under the output rule; what the conversion gives up in one warning line."""
+    from sbax.io.convert import convert_for_format
+    from sbax.io.formats import detect_format, load_scene, save_scene
+    from sbax.io.outputs import check_outputs
+
+    _require_input(args.input)
+    spec, fmt = _scene_output("OUT", args.output, args.input, None if args.format == "auto" else args.format)
+    check_outputs([spec], [args.input], replace_hint={"OUT": "convert never replaces its input; choose another path"})
+    existing = [p for p in spec.files() if p.exists()]
+    if existing and not args.overwrite:
+        shown = args.output if spec.kind == "file" else f"{args.output} (holds {existing[0].name})"
+        raise ValueError(f"OUT {shown} exists; pass --overwrite to replace it (atomically)")
+    source = detect_format(args.input)
+    scene = load_scene(args.input)
+    try:
+        converted, notes = convert_for_format(scene, fmt)
+    except ValueError as exc:
+        raise ValueError(f"cannot convert {args.input} ({source}) to {fmt}: {exc}") from None
+    if notes:
+        print(f"sbax: warning: {args.input} -> {args.output}: {'; '.join(notes)}", file=sys.stderr)
+    save_scene(args.output, converted, like=fmt)
+    print(f"{args.input} ({source}, {scene.camera_model}) -> {args.output} ({fmt}, {converted.camera_model}): "
+          f"{converted.num_cameras} cameras, {converted.num_points} points, {converted.num_observations} observations")
+    return 0
+
+
 def cmd_demo(args) -> int:
     """The embedded default: a seeded synthetic scene, perturbed, solved, and compared."""
     from sbax.io.outputs import OutputSpec, check_outputs
@@ -769,6 +811,14 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--seed", type=SEED, default=0, help="the noise's seed")
     p.add_argument("--output", required=True, help="the file to write (never the input)")
     p.set_defaults(func=cmd_perturb)
+
+    p = sub.add_parser("convert", help="convert a scene between BAL, Bundler, COLMAP (text or binary) and PLY")
+    p.add_argument("input", metavar="IN", help=_PATH_HELP)
+    p.add_argument("output", metavar="OUT", help=f"the scene to write: {SCENE_OUTPUTS} (or a new one with --format colmap)")
+    p.add_argument("--format", default="auto", choices=["auto", "bal", "bundler", "colmap", "colmap-binary", "ply"],
+                   help="OUT's format; auto: from OUT (an existing folder's model, else the suffix)")
+    p.add_argument("--overwrite", action="store_true", help="allow replacing an existing OUT (atomically; never IN)")
+    p.set_defaults(func=cmd_convert)
 
     p = sub.add_parser("demo", help="the embedded default: a synthetic scene, perturbed and solved")
     p.add_argument("--cameras", type=AT_LEAST_ONE, default=60, help="cameras of the synthetic scene")
