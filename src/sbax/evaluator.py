@@ -204,7 +204,12 @@ class Evaluator:
                         J = J @ plus_jac[idx[a:b]]
                     if group.constant_mask is not None:
                         J = J * (~group.constant_mask[idx[a:b]])[:, None, :].to(J.dtype)
-                    scatter_jt_into(out[arg], idx[a:b], J, r, False)
+                    if use_kernels(J, r, out[arg]) and J.dtype == r.dtype == out[arg].dtype:
+                        from sbax.kernels.products import scatter_jt_add
+
+                        scatter_jt_add(_host(J), _host(r), _host(idx[a:b]), out[arg].numpy())
+                    else:
+                        scatter_jt_into(out[arg], idx[a:b], J, r, False, compiled=False)
         return out
 
     def linearize(self, values: dict[str, torch.Tensor]) -> Linearization:

@@ -284,14 +284,14 @@ class DomainDecompositionMinimizer:
 
     # -- the loop -----------------------------------------------------------------------
     def _gradient_norm(self, values) -> float:
-        """The whole problem's gradient max norm (Ceres's), one chunk's Jacobian (2¹⁹ residuals:
-        about 100 MB for BA) alive at a time."""
+        """The whole problem's gradient max norm (Ceres's), one chunk's Jacobian (2¹⁷ residuals:
+        about 25 MB for BA) alive at a time."""
         from sbax.decomposition.acceleration import CHUNK
         from sbax.evaluator import Evaluator, EvaluatorOptions
         from sbax.minimizers.trust_region import gradient_max_norm
 
         with self.times.phase("gradient_evaluation"):
-            g = Evaluator(self.problem, EvaluatorOptions(chunk_size=8 * CHUNK)).gradient(values)
+            g = Evaluator(self.problem, EvaluatorOptions(chunk_size=2 * CHUNK)).gradient(values)
             return gradient_max_norm(self.problem, values, g)
 
     def _cost(self, values) -> float:

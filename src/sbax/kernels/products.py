@@ -15,6 +15,21 @@ import numpy as np
 from sbax.kernels.jit import njit
 
 
+@njit(fastmath={"contract", "reassoc"})
+def scatter_jt_add(J, y, idx, out):
+    """out[idx[i]] += J_iᵀ y_i in place, serially: for many small chunks of residuals (a chunked
+    gradient), where :func:`scatter_jt`'s per-call copies of the whole output would dominate."""
+    q = J.shape[0]
+    R = J.shape[1]
+    D = J.shape[2]
+    for i in range(q):
+        k = idx[i]
+        for rr in range(R):
+            yr = y[i, rr]
+            for d in range(D):
+                out[k, d] += J[i, rr, d] * yr
+
+
 @njit(parallel=True, fastmath={"contract", "reassoc"})
 def scatter_jt(J, y, idx, num_blocks, squared, num_chunks):
     """out[k] = Σ_{i: idx[i] = k} J_iᵀ y_i, or with ``squared`` Σ_i Σ_r J_i[r, :]² (diag(JᵀJ));
