@@ -102,7 +102,8 @@ def test_bal_to_a_new_binary_model_with_format(capsys, tmp_path):
 def test_bundler_to_bal_and_through_colmap_back_to_bundler(capsys, tmp_path):
     src = require(BUNDLER)
     bal = tmp_path / "kermit.txt"
-    assert converted(capsys, src, bal) == [], "same camera model: nothing is given up"
+    err = converted(capsys, src, bal)  # same camera model; only the two cameras with f = 0 have no place in BAL
+    assert len(err) == 1 and err[0].endswith("2 unregistered Bundler cameras (f = 0) are not kept"), err
     assert_same_cost(cost(src), cost(bal))
     model = tmp_path / "model"
     model.mkdir()
@@ -138,6 +139,9 @@ def test_colmap_cameras_bal_cannot_express_are_refused(capsys, tmp_path):
     src = tmp_path / "pinhole"
     write_colmap(src, scene)
     refused(capsys, [tmp_path], ["convert", src, tmp_path / "p.txt"], "PINHOLE camera 1 has fx")
+    astro = require(DATA / "colmap" / "astrovision_opnav_022")  # one PINHOLE camera, fx != fy, shared by every image
+    line = refused(capsys, [tmp_path, astro], ["convert", astro, tmp_path / "a.txt"], "cannot convert")
+    assert "PINHOLE camera 1 has fx 10714.9921875 != fy 10721.8828125 (1 of 1 cameras)" in line, line
     refused(capsys, [tmp_path], ["convert", require(LIBMV), tmp_path / "l.txt"],
             "LIBMV cameras cannot be expressed exactly as SNAVELY cameras")
     code, err, _ = run(capsys, "convert", src, tmp_path / "p.ply")  # a point cloud holds any scene

@@ -87,14 +87,14 @@ def _colmap_as_radial(scene: Scene) -> np.ndarray:
         uneven = np.flatnonzero(K[:, 0] != K[:, 1])
         if uneven.size:
             i = uneven[0]
-            raise ValueError(f"{model.value} camera {i + 1} has fx {K[i, 0]!r} != fy {K[i, 1]!r} "
+            raise ValueError(f"{model.value} camera {i + 1} has fx {float(K[i, 0])!r} != fy {float(K[i, 1])!r} "
                              f"({uneven.size} of {K.shape[0]} cameras): SNAVELY cameras have one focal length")
         if model == CameraModel.PINHOLE:
             return np.column_stack([K[:, 0], K[:, 2], K[:, 3], zero, zero])
         tangential = np.flatnonzero((K[:, 6] != 0) | (K[:, 7] != 0))
         if tangential.size:
             i = tangential[0]
-            raise ValueError(f"OPENCV camera {i + 1} has tangential distortion p1 {K[i, 6]!r}, p2 {K[i, 7]!r} "
+            raise ValueError(f"OPENCV camera {i + 1} has tangential distortion p1 {float(K[i, 6])!r}, p2 {float(K[i, 7])!r} "
                              f"({tangential.size} of {K.shape[0]} cameras): SNAVELY cameras have none")
         return np.column_stack([K[:, 0], K[:, 2], K[:, 3], K[:, 4], K[:, 5]])
     raise ValueError(f"{model.value} cameras cannot be expressed as SNAVELY cameras")
@@ -138,10 +138,17 @@ def convert_for_format(scene: Scene, fmt: str) -> tuple[Scene, list[str]]:
     what was given up; ValueError (one line) when that cannot be done exactly."""
     model = CameraModel(scene.camera_model)
     if fmt in ("bal", "bundler"):
-        return convert_camera_model(scene, CameraModel.SNAVELY)
-    if fmt in ("colmap", "colmap-binary") and model not in _COLMAP:
-        return convert_camera_model(scene, CameraModel.RADIAL)
-    return scene, []
+        converted, notes = convert_camera_model(scene, CameraModel.SNAVELY)
+    elif fmt in ("colmap", "colmap-binary") and model not in _COLMAP:
+        converted, notes = convert_camera_model(scene, CameraModel.RADIAL)
+    else:
+        converted, notes = scene, []
+    in_file = scene.extras.get("bundler_num_cameras_in_file")
+    if fmt != "bundler" and isinstance(in_file, int) and in_file > scene.num_cameras:
+        notes.append(f"{in_file - scene.num_cameras} unregistered Bundler cameras (f = 0) are not kept")
+    if fmt not in ("colmap", "colmap-binary") and (scene.extras.get("colmap_rigs") or scene.extras.get("colmap_frames")):
+        notes.append("COLMAP rigs and frames are not kept (each image keeps its own pose)")
+    return converted, notes
 
 
 __all__ = ["convert_camera_model", "convert_for_format"]
