@@ -184,3 +184,28 @@ def test_the_input_is_never_the_output(capsys, tmp_path):
     converted(capsys, src, model)
     refused(capsys, [tmp_path], ["convert", model, model, "--overwrite"], "is the input")
     refused(capsys, [tmp_path], ["convert", model, model / "x.txt"], "lies inside the input folder")
+
+
+
+def test_a_colmap_input_into_a_new_folder(capsys, tmp_path):
+    src = require(CRANE)
+    copy = tmp_path / "copy"  # no suffix, no folder, but the input is a COLMAP model: a new one in its format
+    assert converted(capsys, src, copy) == []
+    assert sorted(p.name for p in copy.iterdir()) == ["cameras.txt", "images.txt", "points3D.txt"]
+    assert_same_cost(cost(src), cost(copy))
+    binary = tmp_path / "binary"
+    converted(capsys, copy, binary, "--format", "colmap-binary")
+    assert sorted(p.name for p in binary.iterdir()) == ["cameras.bin", "images.bin", "points3D.bin"]
+    refused(capsys, [tmp_path], ["convert", copy, binary, "--format", "colmap", "--overwrite"],
+            "holds a COLMAP binary model (cameras.bin)")
+
+
+def test_a_rig_model_to_bal_says_the_rigs_are_not_kept(capsys, tmp_path):
+    from tests.io.test_colmap_rigs import trivial_rig_model
+
+    require(CRANE)
+    folder, _, _ = trivial_rig_model(DATA, tmp_path, CRANE.name)
+    out = tmp_path / "rig.txt"
+    err = converted(capsys, folder, out)
+    assert len(err) == 1 and err[0].endswith("COLMAP rigs and frames are not kept (each image keeps its own pose)"), err
+    assert_same_cost(cost(folder), cost(out))
