@@ -187,6 +187,17 @@ class Evaluator:
             total = total + 0.5 * rho.sum()
         return total
 
+    def _tangent(self, arg: str, values, idx: torch.Tensor, J: torch.Tensor) -> torch.Tensor:
+        """A chunk's Jacobian block for argument ``arg`` (rows ``idx``) in its group's tangent
+        space, with the constant entries' columns zeroed."""
+        group = self.problem.parameter_groups[arg]
+        plus_jac = group.manifold.plus_jacobian(values[arg])
+        if plus_jac is not None:
+            J = J @ plus_jac[idx]
+        if group.constant_mask is not None:
+            J = J * (~group.constant_mask[idx])[:, None, :].to(J.dtype)
+        return J
+
     def gradient(self, values: dict[str, torch.Tensor]) -> dict[str, torch.Tensor]:
         """g = Σ ρ'(s) Jᵀ r per parameter group, in each group's tangent space (constant entries 0),
         chunk by chunk: only one chunk's Jacobian is alive at a time. The same vector as
@@ -198,12 +209,7 @@ class Evaluator:
                 if not rg.loss.is_trivial:
                     r = rg.loss.evaluate((r * r).sum(1))[1][:, None] * r  # ∂(½ρ(‖r‖²))/∂r = ρ'(s) r
                 for arg, idx, J in zip(rg.arguments, rg.indices, Js):
-                    group = self.problem.parameter_groups[arg]
-                    plus_jac = group.manifold.plus_jacobian(values[arg])
-                    if plus_jac is not None:
-                        J = J @ plus_jac[idx[a:b]]
-                    if group.constant_mask is not None:
-                        J = J * (~group.constant_mask[idx[a:b]])[:, None, :].to(J.dtype)
+                    J = self._tangent(arg, values, idx[a:b], J)
                     if use_kernels(J, r, out[arg]) and J.dtype == r.dtype == out[arg].dtype:
                         from sbax.kernels.products import scatter_jt_add
 
@@ -229,13 +235,7 @@ class Evaluator:
                     Js = [sqrt_rho1[:, None, None] * (J - alpha_sq[:, None, None] * r[:, :, None] * torch.einsum("qr,qrd->qd", r, J)[:, None, :]) for J in Js]
                     r = scaling[:, None] * r
                 for k, (arg, idx, J) in enumerate(zip(rg.arguments, rg.indices, Js)):
-                    group = self.problem.parameter_groups[arg]
-                    plus_jac = group.manifold.plus_jacobian(values[arg])
-                    if plus_jac is not None:
-                        J = J @ plus_jac[idx[a:b]]
-                    if group.constant_mask is not None:
-                        J = J * (~group.constant_mask[idx[a:b]])[:, None, :].to(J.dtype)
-                    jac_parts[k].append(J)
+                    jac_parts[k].append(self._tangent(arg, values, idx[a:b], J))
                 res_parts.append(r)
             groups.append(GroupLinearization(rg, _cat(res_parts), [_cat(p) for p in jac_parts]))
         return Linearization(self.problem, groups, total)
