@@ -46,6 +46,40 @@ def _damp_virtual_point(C, g, damp_p, cn_p, g_p, p, correct):
         C[a, a] = cn + d
 
 
+@nb.njit(inline="always")
+def _cluster_pair_updates(S, W, Et, Ft, order, s0, t, cam, cam_base, cam_block, cam_ld, add_wtw):
+    """S_c −= F_i E_jᵀ for every pair of the (virtual) point's t observations, in its cluster's
+    matrix (the upper block triangle, row-major; see the module docstring); the diagonal blocks
+    also get W_iᵀW_i with ``add_wtw``."""
+    D = W.shape[2]
+    for k1 in range(t):
+        i = order[s0 + k1]
+        ci = cam[i]
+        mat = cam_base[ci]
+        N = cam_ld[ci]
+        bi = cam_block[ci]
+        f0v = Ft[k1, 0]
+        f1v = Ft[k1, 1]
+        f2v = Ft[k1, 2]
+        # diagonal block: W_iᵀW_i − F_i E_iᵀ, in full
+        _block_update(S, mat + bi * D * N + bi * D, N, f0v, f1v, f2v, Et[k1, 0], Et[k1, 1], Et[k1, 2], W, i, add_wtw)
+        for k2 in range(k1 + 1, t):
+            bj = cam_block[cam[order[s0 + k2]]]
+            if bj > bi:
+                # upper block (block row of camera i, block column of camera j) = −F_i E_jᵀ
+                _block_update(S, mat + bi * D * N + bj * D, N, f0v, f1v, f2v, Et[k2, 0], Et[k2, 1], Et[k2, 2], W, i, False)
+            else:
+                # bj < bi (observations not sorted by camera) or a repeated observation (bj == bi):
+                # the block (j, i) = −E_j F_iᵀ
+                blk = mat + bj * D * N + bi * D
+                for y in range(D):
+                    for x in range(D):
+                        val = Ft[k1, 0, x] * Et[k2, 0, y] + Ft[k1, 1, x] * Et[k2, 1, y] + Ft[k1, 2, x] * Et[k2, 2, y]
+                        S[blk + y * N + x] -= val
+                        if bj == bi:
+                            S[blk + x * N + y] -= val
+
+
 @njit(parallel=True, fastmath={"contract", "reassoc"})
 def cluster_schur_eliminate(W, V, r, order, vptr, vpoint, cam, damp_p, cn_p, g_p, correct,
                             cam_base, cam_block, cam_ld, rhs_base, chunk_ptr, zero_ptr, max_track, S, rhs):
@@ -80,33 +114,7 @@ def cluster_schur_eliminate(W, V, r, order, vptr, vpoint, cam, damp_p, cn_p, g_p
             if not _spd_inverse(C, L, Ci):
                 ok_parts[chunk] = False
             _eliminate_point(Et, Ci, g, order, s0, t, rhs_base, Ft, rhs)
-            for k1 in range(t):
-                i = order[s0 + k1]
-                ci = cam[i]
-                mat = cam_base[ci]
-                N = cam_ld[ci]
-                bi = cam_block[ci]
-                f0v = Ft[k1, 0]
-                f1v = Ft[k1, 1]
-                f2v = Ft[k1, 2]
-                # diagonal block: W_iᵀW_i − F_i E_iᵀ, in full
-                blk = mat + bi * D * N + bi * D
-                _block_update(S, blk, N, f0v, f1v, f2v, Et[k1, 0], Et[k1, 1], Et[k1, 2], W, i, True)
-                for k2 in range(k1 + 1, t):
-                    bj = cam_block[cam[order[s0 + k2]]]
-                    if bj > bi:
-                        # upper block (block row of camera i, block column of camera j) = −F_i E_jᵀ
-                        _block_update(S, mat + bi * D * N + bj * D, N, f0v, f1v, f2v, Et[k2, 0], Et[k2, 1], Et[k2, 2], W, i, False)
-                    else:
-                        # bj < bi (observations not sorted by camera) or a repeated observation (bj == bi):
-                        # the block (j, i) = −E_j F_iᵀ
-                        blk = mat + bj * D * N + bi * D
-                        for y in range(D):
-                            for x in range(D):
-                                val = Ft[k1, 0, x] * Et[k2, 0, y] + Ft[k1, 1, x] * Et[k2, 1, y] + Ft[k1, 2, x] * Et[k2, 2, y]
-                                S[blk + y * N + x] -= val
-                                if bj == bi:
-                                    S[blk + x * N + y] -= val
+            _cluster_pair_updates(S, W, Et, Ft, order, s0, t, cam, cam_base, cam_block, cam_ld, True)
     ok = True
     for chunk in range(num_chunks):
         ok = ok and ok_parts[chunk]
@@ -291,27 +299,7 @@ def cluster_exact_correction(W, V, r, order, vptr, vpoint, cam, vsplit, damp_p, 
                 for b in range(3):
                     Ci[a, b] -= Cvi[a, b]  # C_p⁻¹ − C_v⁻¹: the block update subtracts E (C_p⁻¹ − C_v⁻¹) Eᵀ
             _point_factors(Et, Ci, t, Ft)
-            for k1 in range(t):
-                i = order[s0 + k1]
-                ci = cam[i]
-                mat = cam_base[ci]
-                N = cam_ld[ci]
-                bi = cam_block[ci]
-                _block_update(S, mat + bi * D * N + bi * D, N, Ft[k1, 0], Ft[k1, 1], Ft[k1, 2], Et[k1, 0], Et[k1, 1], Et[k1, 2],
-                              W, i, False)
-                for k2 in range(k1 + 1, t):
-                    bj = cam_block[cam[order[s0 + k2]]]
-                    if bj > bi:
-                        _block_update(S, mat + bi * D * N + bj * D, N, Ft[k1, 0], Ft[k1, 1], Ft[k1, 2], Et[k2, 0], Et[k2, 1],
-                                      Et[k2, 2], W, i, False)
-                    else:  # see cluster_schur_eliminate
-                        blk = mat + bj * D * N + bi * D
-                        for y in range(D):
-                            for x in range(D):
-                                val = Ft[k1, 0, x] * Et[k2, 0, y] + Ft[k1, 1, x] * Et[k2, 1, y] + Ft[k1, 2, x] * Et[k2, 2, y]
-                                S[blk + y * N + x] -= val
-                                if bj == bi:
-                                    S[blk + x * N + y] -= val
+            _cluster_pair_updates(S, W, Et, Ft, order, s0, t, cam, cam_base, cam_block, cam_ld, False)
 
 
 @njit(parallel=True, fastmath={"contract", "reassoc"})
