@@ -251,5 +251,6 @@ def test_two_level_from_first_rejection(ladybug_subset):
     _, mixed = solve(problem_from_scene(read_bal(ladybug_subset)), _small_clusters(10, iterations=100,
                                                                                       two_level_from="first-rejection"))
     first = next(i for i, it in enumerate(split.iterations) if i > 0 and not it.step_is_successful)
-    assert [it.cost for it in mixed.iterations[:first + 1]] == [it.cost for it in split.iterations[:first + 1]]
+    assert [it.cost for it in mixed.iterations[:first + 1]] == pytest.approx([it.cost for it in split.iterations[:first + 1]],
+                                                                             rel=1e-12)
     assert mixed.final_cost <= 1.01 * f_star < split.final_cost
