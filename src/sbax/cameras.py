@@ -21,19 +21,10 @@ import torch
 
 from sbax import kernels
 from sbax.io.scene import NUM_INTRINSICS, CameraModel
+from sbax.projection import EXPANSION_ROWS as _EXPANSION_ROWS
+from sbax.projection import gen_to_model as _gen_to_model
+from sbax.projection import model_sign
 from sbax.rotation import rotate_point, rotate_point_jacobian, rotation_matrix
-
-# Rows: fx, fy, cx, cy, k1, k2, k3, p1, p2. Columns: the model's own intrinsics.
-_EXPANSION_ROWS = {
-    CameraModel.SNAVELY: [[0], [0], [], [], [1], [2], [], [], []],  # f, k1, k2
-    CameraModel.SIMPLE_PINHOLE: [[0], [0], [1], [2], [], [], [], [], []],  # f, cx, cy
-    CameraModel.PINHOLE: [[0], [1], [2], [3], [], [], [], [], []],  # fx, fy, cx, cy
-    CameraModel.SIMPLE_RADIAL: [[0], [0], [1], [2], [3], [], [], [], []],  # f, cx, cy, k
-    CameraModel.RADIAL: [[0], [0], [1], [2], [3], [4], [], [], []],  # f, cx, cy, k1, k2
-    CameraModel.OPENCV: [[0], [1], [2], [3], [4], [5], [], [6], [7]],  # fx, fy, cx, cy, k1, k2, p1, p2
-    CameraModel.LIBMV: [[0], [0], [1], [2], [3], [4], [5], [6], [7]],  # f, cx, cy, k1, k2, k3, p1, p2
-}
-
 
 def expansion_matrix(model: CameraModel, dtype=torch.float64, device=None) -> torch.Tensor:
     """The [9, p] 0/1 matrix mapping a model's intrinsics to the general nine."""
@@ -86,10 +77,6 @@ def distort_and_project(P: torch.Tensor, g: torch.Tensor, sign: float, jacobians
     dpx_dg = torch.stack([xd, zero, one, zero, fx * u * r2, fx * u * r4, fx * u * r4 * r2, fx * 2.0 * uv, fx * (r2 + 2.0 * uu)], -1)
     dpy_dg = torch.stack([zero, yd, zero, one, fy * v * r2, fy * v * r4, fy * v * r4 * r2, fy * (r2 + 2.0 * vv), fy * 2.0 * uv], -1)
     return pred, dpred_dP, torch.stack([dpx_dg, dpy_dg], 1)
-
-
-def model_sign(model: CameraModel) -> float:
-    return -1.0 if model == CameraModel.SNAVELY else 1.0
 
 
 class ReprojectionError:
@@ -202,13 +189,3 @@ class ReprojectionError:
         if not (kernels.use_kernels(*tables) and all(t.dtype == torch.float64 for t in tables)):
             return None
         return self._evaluate_compiled(tables, indices, data, jacobians)
-
-
-def _gen_to_model(model: CameraModel):
-    import numpy as np
-
-    out = np.full(9, -1, dtype=np.int64)
-    for row, cols in enumerate(_EXPANSION_ROWS[model]):
-        if cols:
-            out[row] = cols[0]
-    return out

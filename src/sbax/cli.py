@@ -536,17 +536,15 @@ def _scene_warnings(scene) -> list[str]:
 
 
 def scene_statistics(scene) -> dict:
-    import torch
-
-    from sbax.ba import problem_from_scene
-    from sbax.evaluator import Evaluator
+    """What ``sbax info`` reports: sizes, the cost at the given values, and the warnings. NumPy only
+    (:mod:`sbax.projection`): no torch import, no kernel compilation."""
+    from sbax.projection import scene_residuals
 
     tracks = np.bincount(scene.point_index, minlength=scene.num_points)
     per_cam = np.bincount(scene.camera_index, minlength=scene.num_cameras)
-    problem = problem_from_scene(scene)
-    r = Evaluator(problem).residuals(problem.values())[0]
+    r = scene_residuals(scene)
     sq = (r * r).sum(1)
-    finite = torch.isfinite(sq)
+    finite = np.isfinite(sq)
     cost = 0.5 * float(sq.sum())
     stats = {
         "camera_model": str(scene.camera_model),
@@ -557,13 +555,13 @@ def scene_statistics(scene) -> dict:
         "initial_cost": cost,
         "mean_squared_error": float(sq.sum()) / max(1, scene.num_observations),
         "rms_reprojection_error": math.sqrt(float(sq.sum()) / max(1, 2 * scene.num_observations)),
-        "median_reprojection_error": float(torch.sqrt(sq[finite]).median()) if bool(finite.any()) else float("nan"),
+        "median_reprojection_error": float(np.median(np.sqrt(sq[finite]))) if finite.any() else float("nan"),
         "track_length": {"min": int(tracks.min()), "median": float(np.median(tracks)), "mean": float(tracks.mean()), "max": int(tracks.max())} if scene.num_points else {},
         "observations_per_camera": {"min": int(per_cam.min()), "median": float(np.median(per_cam)), "mean": float(per_cam.mean()), "max": int(per_cam.max())} if scene.num_cameras else {},
     }
     from sbax.diagnostics import scene_diagnostics
 
-    found = scene_diagnostics(scene, torch.sqrt(sq).detach().cpu().numpy())
+    found = scene_diagnostics(scene, np.sqrt(sq))
     stats["warnings"] = [w.message for w in found]
     stats["warning_counts"] = {w.kind: w.count for w in found}
     return stats

@@ -2,7 +2,7 @@
 
 Cameras: ``x_cam = R(ω) X + t`` (see :mod:`sbax.io.scene`), so the centre is ``C = −Rᵀ t`` and
 the camera axes in world coordinates are the rows of ``R``; BAL/Bundler cameras look down
-``−z``, COLMAP/libmv cameras down ``+z`` (:func:`sbax.cameras.model_sign`). A frustum is the
+``−z``, COLMAP/libmv cameras down ``+z`` (:func:`sbax.projection.model_sign`). A frustum is the
 apex ``C`` and the four corners ``C + Rᵀ (±w, ±h, sign·d)``: eight segments per camera.
 
 Colours: the reprojection error of a point is the RMS of ``‖r‖`` over its observations,
@@ -106,14 +106,13 @@ def camera_poses(scene: Scene) -> tuple[np.ndarray, np.ndarray]:
 
 
 def observation_errors(scene: Scene) -> np.ndarray:
-    """‖r‖ per observation [q] (NaN where the residual is not finite), from the BA problem."""
+    """‖r‖ per observation [q] (NaN where the residual is not finite), the solver's camera model
+    evaluated in NumPy (:mod:`sbax.projection`; no torch)."""
     if scene.num_observations == 0:
         return np.zeros(0)
-    from sbax.ba import problem_from_scene
-    from sbax.evaluator import Evaluator
+    from sbax.projection import scene_residuals
 
-    problem = problem_from_scene(scene)
-    r = Evaluator(problem).residuals(problem.values())[0].detach().cpu().numpy()
+    r = scene_residuals(scene)
     e = np.sqrt((r * r).sum(1))
     e[~np.isfinite(e)] = np.nan
     return e
@@ -156,7 +155,7 @@ def camera_clusters(scene: Scene, spec: ClusteringSpec) -> np.ndarray:
 
 def scene_data(scene: Scene, name: str = "", *, clustering: ClusteringSpec | None = None) -> SceneData:
     """Everything a picture needs from ``scene``; clusters only when ``clustering`` is given."""
-    from sbax.cameras import model_sign
+    from sbax.projection import model_sign
 
     centres, axes = camera_poses(scene)
     errors = observation_errors(scene)
