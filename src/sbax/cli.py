@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import argparse
+import contextlib
 import csv
 import json
 import logging
@@ -258,20 +259,6 @@ def _write_csv(path: str, summary) -> None:
     atomic_write_bytes(path, payload)
 
 
-def peak_rss_mb() -> float:
-    """This process's own peak resident memory (VmHWM), in MiB."""
-    try:
-        with open("/proc/self/status") as f:
-            for line in f:
-                if line.startswith("VmHWM:"):
-                    return int(line.split()[1]) / 1024.0
-    except OSError:
-        pass
-    import resource
-
-    return resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0
-
-
 def _report(summary) -> dict:
     """The summary as JSON, with what ran it (version, commit, command line)."""
     from sbax.version import provenance
@@ -293,19 +280,25 @@ def _checkpoint_fingerprint(problem, options, args) -> dict[str, str]:
     return problem_fingerprint(problem, options.given(), extra)
 
 
-def run_solve(scene, args, *, input_path: str | None, progress=None):
-    """Solves a scene with the CLI options (checkpointing and resuming as they say).
+def run_solve(scene, args, *, input_path: str | None, progress=None, meter=None):
+    """Solves a scene with the CLI options (checkpointing and resuming as they say), its memory
+    by phase into ``meter`` (a :class:`sbax.memory.MemoryMeter`) when given.
     Returns (refined scene, summary)."""
     import torch
 
     from sbax.ba import problem_from_scene, scene_with_values
     from sbax.solver import solve
 
+    phase = meter.phase if meter is not None else (lambda name: contextlib.nullcontext())
+
     torch.manual_seed(args.seed)
     problem_options = _ba_options(args)
-    problem = problem_from_scene(scene, problem_options)
+    with phase("problem"):
+        problem = problem_from_scene(scene, problem_options)
     options = _solver_options(args)
     callbacks = _print_table_callback(args.verbose, progress)
+    if meter is not None:
+        callbacks.append(meter.mark)
     if progress is not None:
         callbacks.append(progress.iteration_callback())
     checkpoint_dir = getattr(args, "checkpoint", None) or getattr(args, "resume", None)
@@ -327,10 +320,12 @@ def run_solve(scene, args, *, input_path: str | None, progress=None):
         checkpointer = Checkpointer(checkpoint_dir, fingerprint, every=args.checkpoint_every)
     from sbax.warmup import warm_up_solve
 
-    warm_up_solve(options, problem_options)  # this solve's kernels compiled or loaded, before its clock
+    with phase("kernels"):
+        warm_up_solve(options, problem_options)  # this solve's kernels compiled or loaded, before its clock
     try:
-        values, summary = solve(problem, options, callbacks=callbacks,
-                                state_callbacks=[checkpointer] if checkpointer is not None else None, resume=resume)
+        with phase("solve"):
+            values, summary = solve(problem, options, callbacks=callbacks,
+                                    state_callbacks=[checkpointer] if checkpointer is not None else None, resume=resume)
     finally:
         if checkpointer is not None:
             checkpointer.close()  # the last state reached, also after Ctrl-C
@@ -480,14 +475,21 @@ def _write_outputs(writes) -> list[str]:
 
 def cmd_solve(args) -> int:
     from sbax.io.formats import load_scene, save_scene
+    from sbax.memory import MemoryMeter, give_back_freed_arrays
     from sbax.progress import Progress
     from sbax.summary import TerminationType
 
+    give_back_freed_arrays()
+    meter = MemoryMeter()
     _require_input(args.path)
-    _validate_solve_options(args)
+    with meter.phase("imports"):  # the solver's modules (torch, numba) and the options they check
+        import sbax.ba  # noqa: F401
+        import sbax.solver  # noqa: F401
+
+        _validate_solve_options(args)
     fmt = _check_outputs(args)
     with Progress(enabled=False if args.no_progress else None, max_num_iterations=args.max_iterations) as progress:
-        with progress.phase(f"loading {args.path}"):
+        with progress.phase(f"loading {args.path}"), meter.phase("load"):
             scene = load_scene(args.path)
         require_observations(scene, args.path, "solve")
         if args.output:
@@ -496,7 +498,7 @@ def cmd_solve(args) -> int:
             for warning in _scene_warnings(scene):
                 progress.print(f"sbax: warning: {warning}", sys.stderr)
         with progress.phase("solving"):
-            refined, summary = run_solve(scene, args, input_path=args.path, progress=progress)
+            refined, summary = run_solve(scene, args, input_path=args.path, progress=progress, meter=meter)
         if args.verbose >= 1:
             progress.print(summary.full_report())
         writes, code = [], 0
@@ -508,7 +510,8 @@ def cmd_solve(args) -> int:
                 code = 1
         if args.report_json:
             report = _report(summary)
-            report["peak_rss_mb"] = peak_rss_mb()
+            report["peak_rss_mb"] = meter.peak_mb  # the process's peak up to the report (its writing excluded)
+            report["memory"] = meter.to_dict()
             writes.append(("--report-json", args.report_json, lambda: _write_json(args.report_json, report)))
         if args.log_csv:
             writes.append(("--log-csv", args.log_csv, lambda: _write_csv(args.log_csv, summary)))
