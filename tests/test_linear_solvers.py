@@ -84,3 +84,65 @@ def test_symmetric_block_csc_matches_a_dense_assembly():
     perm, indices, indptr = symmetric_block_csc(row_ptr, col, d, nb)
     A = sp.csc_matrix((blocks.reshape(-1)[perm], indices, indptr), shape=dense.shape)
     assert np.array_equal(A.toarray(), dense)
+
+
+@pytest.mark.parametrize("num_threads", [1, 2])
+def test_scalar_csr_layout_is_the_block_layout_rearranged(ladybug_subset, num_threads):
+    """The CHOLMOD path's S (the kernel writing the scalar CSR of the upper block triangle, read
+    as the lower triangle) holds exactly the values of the block layout's full matrix, its
+    diagonal where ``diag_pos`` says, and no gathered copy."""
+    import numpy as np
+    import scipy.sparse as sp
+
+    from sbax.linear_solvers.schur import SchurStructure, eliminate
+
+    problem = problem_from_scene(read_bal(ladybug_subset))
+    lin = Evaluator(problem).linearize(problem.values())
+    damping = _damping(lin, 1e-2)
+    blocks, csr = SchurStructure(problem), SchurStructure(problem, scalar_csr=True)
+    assert csr.scalar_csr and not blocks.scalar_csr and not hasattr(csr, "csc_perm")
+    S_b, rhs_b, *_ = eliminate(blocks, lin, damping, num_threads)
+    S_c, rhs_c, *_ = eliminate(csr, lin, damping, num_threads)
+    assert S_c.size == S_b.size  # the same values, rearranged
+    np.testing.assert_array_equal(rhs_c, rhs_b)
+    full = blocks.matrix(S_b)
+    view = csr.matrix(S_c)
+    assert np.shares_memory(view.data, S_c)
+    # Equal but in the diagonal blocks' strict lower parts, which the block layout's full matrix reads
+    # from the block's upper half (the kernel computes the two halves separately: last bits differ)
+    np.testing.assert_allclose(sp.tril(view).toarray(), sp.tril(full).toarray(), rtol=1e-12, atol=0)
+    d = int(csr.block_dim[0])  # entries d or more below the diagonal lie outside the diagonal blocks: identical
+    np.testing.assert_array_equal(sp.tril(view, -d).toarray(), sp.tril(full, -d).toarray())
+    np.testing.assert_array_equal(S_c[csr.diag_pos], S_b[blocks.diag_pos])
+    np.testing.assert_array_equal(S_c[csr.diag_pos], full.diagonal())
+
+
+def test_upper_scalar_csr_against_a_dense_assembly():
+    import numpy as np
+    import scipy.sparse as sp
+
+    from sbax.linear_solvers.schur import lower_triangle_matrix, upper_scalar_csr
+
+    nb, d = 30, 4
+    U = sp.triu(sp.random(nb, nb, density=0.25, random_state=5) + sp.identity(nb), format="csr")
+    U.sort_indices()
+    row_ptr, col = U.indptr.astype(np.int64), U.indices.astype(np.int64)
+    rng = np.random.default_rng(1)
+    blocks = rng.normal(size=(col.size, d, d))
+    rows = np.repeat(np.arange(nb), np.diff(row_ptr))
+    blocks[rows == col] = blocks[rows == col] + blocks[rows == col].transpose(0, 2, 1)
+    dense = np.zeros((nb * d, nb * d))
+    for k, (i, j) in enumerate(zip(rows, col)):
+        dense[i * d:(i + 1) * d, j * d:(j + 1) * d] = blocks[k]
+        dense[j * d:(j + 1) * d, i * d:(i + 1) * d] = blocks[k].T
+    indptr, indices, diag_pos = upper_scalar_csr(row_ptr, col, d, nb)
+    values = np.empty(col.size * d * d)  # the layout, written block by block as the kernel does
+    for k, b in enumerate(rows):
+        start, ld = row_ptr[b] * d * d + (k - row_ptr[b]) * d, (row_ptr[b + 1] - row_ptr[b]) * d
+        for y in range(d):
+            values[start + y * ld : start + y * ld + d] = blocks[k, y]
+    A = lower_triangle_matrix(values, indptr, indices, nb * d)
+    assert np.array_equal(sp.tril(A).toarray(), np.tril(dense))
+    assert np.array_equal(values[diag_pos], np.diag(dense))
+    with pytest.raises(ValueError, match="diagonal block"):
+        upper_scalar_csr(row_ptr, np.roll(col, 1), d, nb)

@@ -318,11 +318,17 @@ def _block_update(S, blk, ld, f0v, f1v, f2v, e0v, e1v, e2v, W, i, add_wtw):
 
 @njit(parallel=True, fastmath={"contract", "reassoc"})
 def schur_eliminate_ba(W, V, r, ptr, order, row_ptr, col_idx, blk, damp_e, f_scalar, num_f_scalars, flat_size, num_chunks, max_track, point_order,
-                       ge_in, use_ge_in):
+                       ge_in, use_ge_in, scalar_csr=False):
     """The same as :func:`schur_eliminate` for one camera-side argument and 3-d points.
 
-    S is stored as the upper block triangle in block-CSR order (``row_ptr``, sorted ``col_idx``),
-    block k at offset k·D²; each pair's block is found by binary search in its row.
+    S is stored as the upper block triangle in block-CSR order (``row_ptr``, sorted ``col_idx``);
+    each pair's block is found by binary search in its row. Block k of block-row b is at offset
+    k·D², row-major (leading dimension D); with ``scalar_csr`` the same values are laid out as
+    the scalar CSR of those blocks instead: scalar row b·D + y holds the y-th rows of block-row
+    b's blocks one after the other, so block k starts at row_ptr[b]·D² + (k − row_ptr[b])·D with
+    leading dimension (row_ptr[b+1] − row_ptr[b])·D. Read as CSC, that array is a matrix whose
+    lower triangle is S's (the upper halves of the diagonal blocks come along), which is what a
+    Cholesky that reads one triangle takes as is: no gather, no second copy.
     Observations of each point must be ordered by camera (``order``), so that for k1 < k2
     block (cam_i, cam_j) is in the upper triangle and rows are written contiguously.
     With ``use_ge_in`` the point gradients ``ge_in [n, 3]`` replace Σ Vᵀr in the right-hand side
@@ -330,7 +336,8 @@ def schur_eliminate_ba(W, V, r, ptr, order, row_ptr, col_idx, blk, damp_e, f_sca
     """
     n = ptr.shape[0] - 1
     D = W.shape[2]
-    S_parts = np.zeros((num_chunks, flat_size))
+    S_out = np.zeros(flat_size)  # chunk 0's and the sum; the other chunks' copies are freed on return
+    S_rest = np.zeros((max(num_chunks - 1, 0), flat_size))
     rhs_parts = np.zeros((num_chunks, num_f_scalars))
     Cinv_all = np.zeros((n, 3, 3))
     ge_all = np.zeros((n, 3))
@@ -338,7 +345,7 @@ def schur_eliminate_ba(W, V, r, ptr, order, row_ptr, col_idx, blk, damp_e, f_sca
     for chunk in nb.prange(num_chunks):
         p0 = (n * chunk) // num_chunks
         p1 = (n * (chunk + 1)) // num_chunks
-        S = S_parts[chunk]
+        S = S_out if chunk == 0 else S_rest[chunk - 1]
         rhs = rhs_parts[chunk]
         Et = np.empty((max_track, 3, D))  # E_i transposed: [b, c]
         Ft = np.empty((max_track, 3, D))  # F_i transposed
@@ -374,11 +381,18 @@ def schur_eliminate_ba(W, V, r, ptr, order, row_ptr, col_idx, blk, damp_e, f_sca
                     j = order[s0 + k2]
                     row = blk[i, 0]
                     col = blk[j, 0]
-                    slot = _block_slot(row_ptr, col_idx, min(row, col), max(row, col)) * D * D
+                    b = min(row, col)
+                    k = _block_slot(row_ptr, col_idx, b, max(row, col))
+                    if scalar_csr:
+                        slot = row_ptr[b] * D * D + (k - row_ptr[b]) * D
+                        ld = (row_ptr[b + 1] - row_ptr[b]) * D
+                    else:
+                        slot = k * D * D
+                        ld = D
                     if k1 == k2:
-                        _block_update(S, slot, D, f0v, f1v, f2v, Et[k2, 0], Et[k2, 1], Et[k2, 2], W, i, True)
+                        _block_update(S, slot, ld, f0v, f1v, f2v, Et[k2, 0], Et[k2, 1], Et[k2, 2], W, i, True)
                     elif row < col:
-                        _block_update(S, slot, D, f0v, f1v, f2v, Et[k2, 0], Et[k2, 1], Et[k2, 2], W, i, False)
+                        _block_update(S, slot, ld, f0v, f1v, f2v, Et[k2, 0], Et[k2, 1], Et[k2, 2], W, i, False)
                     else:
                         # row > col (observations not ordered by camera) or a duplicate observation (row == col)
                         for x in range(D):
@@ -388,17 +402,17 @@ def schur_eliminate_ba(W, V, r, ptr, order, row_ptr, col_idx, blk, damp_e, f_sca
                             for y in range(D):
                                 v = f0 * Et[k2, 0, y] + f1 * Et[k2, 1, y] + f2 * Et[k2, 2, y]
                                 if row > col:
-                                    S[slot + y * D + x] -= v
+                                    S[slot + y * ld + x] -= v
                                 else:
-                                    S[slot + x * D + y] -= v
-                                    S[slot + y * D + x] -= v
+                                    S[slot + x * ld + y] -= v
+                                    S[slot + y * ld + x] -= v
     ok = True
     for chunk in range(num_chunks):
         ok = ok and ok_parts[chunk]
     for chunk in range(1, num_chunks):
-        S_parts[0] += S_parts[chunk]
+        S_out += S_rest[chunk - 1]
         rhs_parts[0] += rhs_parts[chunk]
-    return S_parts[0], rhs_parts[0], Cinv_all, ge_all, ok
+    return S_out, rhs_parts[0], Cinv_all, ge_all, ok
 
 
 @njit(parallel=True, fastmath={"contract", "reassoc"})

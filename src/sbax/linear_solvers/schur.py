@@ -143,10 +143,51 @@ def symmetric_block_csc(row_ptr, col, d, num_blocks):
     return perm, indices, indptr
 
 
-class SchurStructure:
-    """The symbolic part of the Schur complement of one problem (built once)."""
+def upper_scalar_csr(row_ptr, col, d, num_blocks):
+    """Structure of the scalar-CSR layout that ``schur_eliminate_ba(..., scalar_csr=True)`` writes:
+    uniform d × d blocks of the upper block triangle (diagonal blocks whole) in block-CSR order
+    (``row_ptr``, sorted ``col``). Returns (indptr, indices, diag_pos): the scalar row pointers
+    and column indices of that layout, and each scalar diagonal entry's position in it.
 
-    def __init__(self, problem):
+    Read as CSC (:func:`lower_triangle_matrix`), column j of the array lists the rows of S's
+    column j from the diagonal block down, so its lower triangle is S's: a factorisation that
+    reads the lower triangle (CHOLMOD) takes it with no gather and no second copy."""
+    row_ptr = np.asarray(row_ptr, dtype=np.int64)
+    nb = np.diff(row_ptr)  # blocks per block-row
+    y = np.arange(d, dtype=np.int64)
+    starts = (row_ptr[:-1] * d * d)[:, None] + y[None, :] * (nb * d)[:, None]  # [num_blocks, d]
+    total = int(row_ptr[-1]) * d * d
+    index_type = np.int32 if total < np.iinfo(np.int32).max else np.int64
+    indptr = np.concatenate([starts.ravel(), [total]]).astype(index_type)
+    # Entry (block k, y, x) holds column col[k]·d + x; a row repeats its blocks' columns for each y.
+    block_cols = (np.asarray(col, dtype=np.int64)[:, None] * d + y[None, :])  # [blocks, d]: the x run of block k
+    rows_of = np.repeat(np.arange(num_blocks, dtype=np.int64), nb)
+    indices = np.empty(total, dtype=np.int32 if num_blocks * d < np.iinfo(np.int32).max else np.int64)
+    for yy in range(d):  # d passes over the blocks, each a vectorised scatter
+        pos = starts[rows_of, yy][:, None] + (np.arange(col.size, dtype=np.int64) - row_ptr[rows_of])[:, None] * d + y[None, :]
+        indices[pos.ravel()] = block_cols.ravel()
+    if num_blocks and not np.array_equal(np.asarray(col)[row_ptr[:-1]], np.arange(num_blocks)):
+        raise ValueError("upper_scalar_csr: every block-row must start with its diagonal block")
+    diag_pos = starts.ravel() + np.tile(y, num_blocks)  # the diagonal block is its row's first
+    return indptr, indices, diag_pos
+
+
+def lower_triangle_matrix(values, indptr, indices, n) -> sp.csc_matrix:
+    """The scalar-CSR array of :func:`upper_scalar_csr` as an n × n CSC matrix whose lower
+    triangle is S (no copy of ``values``)."""
+    A = sp.csc_matrix((values, indices, indptr), shape=(n, n), copy=False)
+    A.has_sorted_indices = True
+    return A
+
+
+class SchurStructure:
+    """The symbolic part of the Schur complement of one problem (built once).
+
+    With ``scalar_csr`` (the CHOLMOD path) S is kept in the layout of :func:`upper_scalar_csr`
+    where the problem allows it (one camera-side argument, 3-d points) and :meth:`matrix` is a
+    view of the kernel's output; otherwise :meth:`matrix` gathers the full symmetric matrix."""
+
+    def __init__(self, problem, scalar_csr: bool = False):
         e_name = problem.eliminate
         if e_name is None:
             raise ValueError("Schur solvers need an eliminated parameter group (Problem.set_eliminated_group)")
@@ -239,20 +280,29 @@ class SchurStructure:
         self.num_pairs = P
         self.num_blocks_s = int(uniq.shape[0])
 
-        # Scalar CSC of the full symmetric S, as a gather from the flat block storage.
         nf = int(block_scalar[-1] + block_dim[-1]) if NB else 0
+        self.num_f_scalars = nf
+        self.scalar_csr = bool(scalar_csr and self.compact and NB)
+        if self.scalar_csr:  # the kernel writes S as the scalar CSR of its upper block triangle
+            self.csr_indptr, self.csr_indices, self.diag_pos = upper_scalar_csr(
+                self.block_row_ptr, self.block_col, int(block_dim[0]), NB)
+            return
+        # Scalar CSC of the full symmetric S, as a gather from the flat block storage.
         if self.compact and NB:
             self.csc_perm, self.csc_indices, self.csc_indptr = symmetric_block_csc(
                 self.block_row_ptr, self.block_col, int(block_dim[0]), NB)
         else:
             self.csc_perm, self.csc_indices, self.csc_indptr = _coo_gather(lo, hi, flat_off, block_dim, block_scalar, nf)
-        self.num_f_scalars = nf
         # Flat positions of the scalar diagonal, in the layout's scalar order.
         diag_slot = flat_off[:-1][np.searchsorted(uniq, diag_keys)]
         within = np.concatenate([np.arange(d) * (d + 1) for d in block_dim]) if NB else np.zeros(0, np.int64)
         self.diag_pos = np.repeat(diag_slot, block_dim) + within
 
     def matrix(self, flat: np.ndarray) -> sp.csc_matrix:
+        """S from the kernel's output: with ``scalar_csr`` a CSC view whose lower triangle is S (what
+        CHOLMOD reads), else the full symmetric matrix (a gather)."""
+        if self.scalar_csr:
+            return lower_triangle_matrix(flat, self.csr_indptr, self.csr_indices, self.num_f_scalars)
         return sp.csc_matrix((flat[self.csc_perm], self.csc_indices, self.csc_indptr), shape=(self.num_f_scalars,) * 2)
 
 
@@ -272,7 +322,7 @@ def eliminate(structure: SchurStructure, lin, damping, num_threads: int = 2):
         S, rhs, Cinv, ge, ok = schur_eliminate_ba(
             W, V, r, structure.ptr, structure.order, structure.block_row_ptr, structure.block_col, structure.blk,
             damp_e, structure.f_scalar, structure.num_f_scalars, structure.flat_size, chunks, structure.max_track,
-            structure.point_order, np.zeros((1, 3)), False,
+            structure.point_order, np.zeros((1, 3)), False, structure.scalar_csr,
         )
     else:
         S, rhs, Cinv, ge, ok = schur_eliminate(
@@ -302,11 +352,12 @@ class SparseSchurSolver(LinearSolver):
 
     def __init__(self, problem, options: LinearSolverOptions | None = None):
         self.options = options or LinearSolverOptions()
-        self.structure = SchurStructure(problem)
         self.factor = None
         self.used = "cholmod" if (HAVE_CHOLMOD and self.options.sparse_library == "cholmod") else "scipy"
         if self.options.sparse_library == "cholmod" and not HAVE_CHOLMOD:
             _warn_no_cholmod()
+        # CHOLMOD reads the lower triangle: it gets the kernel's output as is (no gathered copy)
+        self.structure = SchurStructure(problem, scalar_csr=self.used == "cholmod")
 
     def _factorize(self, A: sp.csc_matrix):
         if self.used == "cholmod":
