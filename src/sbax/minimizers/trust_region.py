@@ -327,6 +327,7 @@ class TrustRegionMinimizer:
                     x, cost = candidate, candidate_cost  # one store: an interrupt sees the old point or the new one
                     x_norm = _norm(x)
                     self.strategy.step_accepted(rho)
+                    lin = None  # the old Jacobian freed before the new one is built: one alive at a time
                     lin = self._linearize(x)
                     grad_norm = self._gradient_norm(x, lin)
                 else:
