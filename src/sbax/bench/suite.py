@@ -58,6 +58,7 @@ from dataclasses import asdict, dataclass, field
 from pathlib import Path
 
 from sbax.bench import ablation as _ablation
+from sbax.bench import memory_sweep as _memory
 
 __all__ = [
     "ProblemSpec", "SolverSpec", "SuiteSpec", "PROBLEMS", "SOLVERS", "SUITES", "RATIO_PAIRS",
@@ -193,6 +194,9 @@ for _p in (
                               "--seed", str(seed)),
                   point_sigma=_SIGMA_BAL, camera_sigma=_SIGMA_BAL, perturb_seed=seed + 1)
       for kind in ("community", "sequential") for seed in range(3)),
+    *(ProblemSpec(name, f"synthetic sequential, {cams} cameras / ~{cams / 1000:g}M observations, BAL-like start",
+                  synth_args=_memory.problem_args(cams), point_sigma=_SIGMA_BAL, camera_sigma=_SIGMA_BAL)
+      for name, cams in _memory.SWEEP),
 ):  # fmt: skip
     register_problem(_p)
 
@@ -307,6 +311,13 @@ SUITES: dict[str, SuiteSpec] = {
         problems=("sequential-3000-bal",), solvers=("sbax-lm-sparse-schur", "sbax-ddlm", "ceres-sparse-schur"),
         max_iterations=100, max_solver_time_s=600.0, timeout_s=900.0, quality_reference="sbax-lm-sparse-schur",
         speedups=(("sbax-ddlm", ("sbax-lm-sparse-schur",)),),
+    ),
+    "memory": SuiteSpec(
+        "memory", "peak memory against observations (0.1M to 3M, sequential scenes, and the 2000-camera community "
+        "scene): sbax LM (iterative and sparse Schur), STBA and ddlm against Ceres iterative_schur and sparse_schur, "
+        "5 iterations each",
+        problems=tuple(n for n, _ in _memory.SWEEP) + _memory.EXTRA, solvers=_memory.SOLVERS, max_iterations=5,
+        max_solver_time_s=600.0, timeout_s=900.0,
     ),
     "stba-ablation": SuiteSpec(
         "stba-ablation", "the STBA paper's ablations on a 158-camera community scene: final loss vs Γ per clustering "
@@ -1019,6 +1030,8 @@ def _write_reports(spec: SuiteSpec, out: Path, meta: dict, benchmarks_md: bool, 
         log(f"sbax bench: no results for suite {spec.name} in {out / 'results.jsonl'}")
     pngs = report.write_plots(records, out, meta)
     text = report.render_report(records, meta, [Path(p).name for p in pngs], RATIO_PAIRS)
+    if spec.name == "memory":
+        text += "\n" + _memory.render(records, [Path(p).name for p in _memory.plot(records, out)])
     _write_text(out / "report.md", text)
     log(f"wrote {out / 'report.md'}")
     if benchmarks_md:
@@ -1038,6 +1051,13 @@ def _write_reports(spec: SuiteSpec, out: Path, meta: dict, benchmarks_md: bool, 
                 _copy(p, dest)
                 figs.append(str(dest.relative_to(REPO_ROOT)))
             section += "\n" + _ablation.render(records, figs)
+        if spec.name == "memory":
+            figs = []
+            for p in _memory.plot(records, out):
+                dest = docs / f"{spec.name}-{Path(p).name}"
+                _copy(p, dest)
+                figs.append(str(dest.relative_to(REPO_ROOT)))
+            section += "\n" + _memory.render(records, figs)
         report.update_benchmarks_md(REPO_ROOT / "BENCHMARKS.md", spec.name, section)
         log(f"updated {REPO_ROOT / 'BENCHMARKS.md'} (section {spec.name}) and {docs}")
     return 0
