@@ -48,3 +48,17 @@ def test_the_suite_is_registered():
     assert set(spec.solvers) == set(mem.SOLVERS)
     for name, cams in mem.SWEEP:
         assert PROBLEMS[name].synth_args == mem.problem_args(cams)
+
+
+def test_process_costs_measure_real_commands(ladybug):
+    import os
+
+    from sbax.bench.suite import sbax_command
+
+    costs = mem.process_costs(sbax_command(), ladybug, dict(os.environ), runs=1)
+    by = {c["command"]: c for c in costs}
+    info = by["sbax info ladybug-49"]
+    assert info["ok"] and len(info["wall_s"]) == 1 and info["peak_rss_mb"] > 10
+    assert by["python -c 'import torch'"]["peak_rss_mb"] > info["peak_rss_mb"]  # info imports no torch
+    text = "\n".join(mem.render_process(costs))
+    assert "| `sbax info ladybug-49` |" in text and "failed" not in text

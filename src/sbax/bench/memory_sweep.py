@@ -30,6 +30,46 @@ BOUNDS = (("sbax-lm-iterative-schur", "ceres-iterative-schur", 1.1),
           ("sbax-stba", "sbax-lm-iterative-schur", 1.0))
 
 
+def process_costs(sbax: list[str], ladybug: Path, env: dict, runs: int = 5) -> list[dict]:
+    """Wall time (min / median / max of ``runs``, after one unmeasured warm run) and peak resident
+    memory (the child's ``ru_maxrss`` from ``wait4``) of commands that solve nothing, and of the
+    imports a solve pays for before any data."""
+    import os
+    import subprocess
+    import sys
+    import time
+
+    commands = [("sbax info ladybug-49", [*sbax, "info", str(ladybug)]), ("sbax --help", [*sbax, "--help"]),
+                ("python -c 'import torch'", [sys.executable, "-c", "import torch"]),
+                ("python -c 'import sbax.solver' (torch, numba, scipy)", [sys.executable, "-c", "import sbax.solver"])]
+    out = []
+    for label, cmd in commands:
+        walls, peaks, ok = [], [], True
+        for k in range(runs + 1):
+            t0 = time.perf_counter()
+            proc = subprocess.Popen(cmd, env=env, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+            _, status, usage = os.wait4(proc.pid, 0)
+            wall = time.perf_counter() - t0
+            ok = ok and os.waitstatus_to_exitcode(status) == 0
+            if k:  # the first run warms the page cache
+                walls.append(wall)
+                peaks.append(usage.ru_maxrss / 1024.0)
+        out.append({"command": label, "ok": ok, "wall_s": sorted(walls), "peak_rss_mb": max(peaks)})
+    return out
+
+
+def render_process(costs: Sequence[Mapping] | None) -> list[str]:
+    if not costs:
+        return []
+    lines = ["**Process costs** (no solve; wall min / median / max of the runs after a warm one, peak RSS):", "",
+             "| command | wall (s) | peak RSS (MB) | exit |", "|:---|---:|---:|:---|"]
+    for c in costs:
+        w = c["wall_s"]
+        lines.append(f"| `{c['command']}` | {w[0]:.2f} / {w[len(w) // 2]:.2f} / {w[-1]:.2f} | {c['peak_rss_mb']:.0f} | "
+                     f"{'0' if c['ok'] else 'failed'} |")
+    return lines + [""]
+
+
 def problem_args(cameras: int) -> tuple[str, ...]:
     return ("--kind", "sequential", "--cameras", str(cameras), "--points", str(225 * cameras), "--seed", "3")
 
@@ -68,7 +108,8 @@ def fit(records: Sequence[Mapping], solver: str) -> tuple[float, float, int]:
     return float(slope) * 2**20, float(intercept), len(xs)
 
 
-def render(records: Sequence[Mapping], figure_paths: Sequence[str] = ()) -> str:
+def render(records: Sequence[Mapping], figure_paths: Sequence[str] = (),
+           process: Sequence[Mapping] | None = None) -> str:
     idx = _by(records)
     solvers = [s for s in SOLVERS if any(r["solver"] == s for r in records)]
     problems = [n for n, _ in SWEEP] + list(EXTRA)
@@ -97,7 +138,8 @@ def render(records: Sequence[Mapping], figure_paths: Sequence[str] = ()) -> str:
             ok = math.isfinite(x) and math.isfinite(y)
             cells.append((f"{x / y:.2f}" + (" ✓" if x / y <= bound else "")) if ok else "–")
         lines.append(f"| `{a}` / `{b}` | ≤ {bound:g} | " + " | ".join(cells) + " |")
-    lines += [""] + [f"![{Path(f).name}]({f})" for f in figure_paths] + [""]
+    lines += [""] + render_process(process)
+    lines += [f"![{Path(f).name}]({f})" for f in figure_paths] + [""]
     return "\n".join(lines)
 
 

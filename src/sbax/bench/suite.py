@@ -968,6 +968,9 @@ def _run_suite_body(spec, suite, out, results, meta_path, run_id, started, t_sta
     problem_info, skipped = prepare_problems(chosen_problems, PROBLEMS, out / "data", log)
     if problem_info and any(SOLVERS[s].backend != "ceres" for s in chosen_solvers):
         warm_up_kernels(env, log)
+    process = None
+    if suite == "memory":  # the commands that solve nothing, measured before the runs
+        process = _memory.process_costs(sbax_command(), data_root() / str(PROBLEMS["ladybug-49"].bal_path), env)
     n_records = 0
     for name, info in problem_info.items():
         for solver in chosen_solvers:
@@ -987,7 +990,7 @@ def _run_suite_body(spec, suite, out, results, meta_path, run_id, started, t_sta
         "quality_reference": spec.quality_reference, "speedups": [[t, list(peers)] for t, peers in spec.speedups],
         "started": started.isoformat(timespec="seconds"), "elapsed_s": elapsed, "settings": settings,
         "repeats": n_repeats, "problems": list(chosen_problems), "solvers": list(chosen_solvers),
-        "skipped_problems": skipped, "problem_info": problem_info, "machine": machine, "git": git,
+        "skipped_problems": skipped, "problem_info": problem_info, "machine": machine, "git": git, "process": process,
         "ceres_build_time_s": ceres_state.get("build_time_s"), "ceres_unavailable": ceres_state.get("unavailable"),
         "load_average_end": _loadavg(),
     }  # fmt: skip
@@ -1031,7 +1034,7 @@ def _write_reports(spec: SuiteSpec, out: Path, meta: dict, benchmarks_md: bool, 
     pngs = report.write_plots(records, out, meta)
     text = report.render_report(records, meta, [Path(p).name for p in pngs], RATIO_PAIRS)
     if spec.name == "memory":
-        text += "\n" + _memory.render(records, [Path(p).name for p in _memory.plot(records, out)])
+        text += "\n" + _memory.render(records, [Path(p).name for p in _memory.plot(records, out)], meta.get("process"))
     _write_text(out / "report.md", text)
     log(f"wrote {out / 'report.md'}")
     if benchmarks_md:
@@ -1057,7 +1060,7 @@ def _write_reports(spec: SuiteSpec, out: Path, meta: dict, benchmarks_md: bool, 
                 dest = docs / f"{spec.name}-{Path(p).name}"
                 _copy(p, dest)
                 figs.append(str(dest.relative_to(REPO_ROOT)))
-            section += "\n" + _memory.render(records, figs)
+            section += "\n" + _memory.render(records, figs, meta.get("process"))
         report.update_benchmarks_md(REPO_ROOT / "BENCHMARKS.md", spec.name, section)
         log(f"updated {REPO_ROOT / 'BENCHMARKS.md'} (section {spec.name}) and {docs}")
     return 0
