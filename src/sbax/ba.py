@@ -76,6 +76,9 @@ def problem_from_scene(scene: Scene, options: BundleAdjustmentOptions | None = N
             imask[:] = True
         elif not options.refine_principal_point:
             imask[:, principal_point_columns(scene.camera_model)] = True
+        fixed = scene.extras.get("intrinsics_fixed")  # columns a camera's own model lacks (several COLMAP models)
+        if fixed is not None and np.shape(fixed) == tuple(imask.shape):
+            imask |= torch.as_tensor(np.asarray(fixed, dtype=bool), device=dev)
         problem.add_parameter_group("intrinsics", tensor(scene.intrinsics), constant_mask=imask if imask.any() else None)
     problem.add_parameter_group(
         "points", tensor(scene.points),

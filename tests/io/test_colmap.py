@@ -433,16 +433,18 @@ def test_unknown_model_and_wrong_parameter_count(crane):
     assert_located(_raises(crane), path, line=4)
 
 
-def test_two_camera_models_are_refused(crane):
+def test_a_second_camera_model_that_no_shared_model_holds_is_refused(crane):
+    """PINHOLE with fx != fy beside SIMPLE_RADIAL (tests/io/test_colmap_camera_models.py has the
+    models that mix)."""
     path = crane / "cameras.txt"
     def two(lines):
-        lines.insert(4, "2 PINHOLE 4056 3040 2332 2332 2028 1520")
+        lines.insert(4, "2 PINHOLE 4056 3040 2332 2340 2028 1520")
         lines[2] = "# Number of cameras: 2"
 
     _edit(path, two)
     exc = _raises(crane)
     assert_located(exc, path, line=5)
-    assert "one camera model" in str(exc)
+    assert "camera 2 is PINHOLE with fx 2332.0 != fy 2340.0" in str(exc) and "one camera model per scene" in str(exc)
 
 
 @pytest.fixture

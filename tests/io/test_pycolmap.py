@@ -88,7 +88,7 @@ def write(rec: pycolmap.Reconstruction, folder, binary: bool) -> None:
     (rec.write_binary if binary else rec.write_text)(str(folder))
 
 
-@pytest.mark.parametrize("models", [ONE_MODEL], ids=["one-model"])
+@pytest.mark.parametrize("models", [ONE_MODEL, MIXED_MODELS], ids=["one-model", "mixed-models"])
 @pytest.mark.parametrize("binary", [False, True], ids=["text", "binary"])
 def test_a_pycolmap_model_solved_in_place_reads_back_in_pycolmap(tmp_path, binary, models):
     rec = build_reconstruction(models)

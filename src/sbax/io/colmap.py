@@ -32,8 +32,15 @@ intrinsics row per COLMAP camera, one pose per image and one observation per tra
 in track order (points3D order, then track order). ``extras`` keeps the rest (ids, names, sizes,
 colours, errors, untracked keypoints, the original quaternions, the rigs and frames), so an
 unchanged scene writes back the same model; text is written with ``repr`` floats, so text round
-trips are exact too. Supported models: SIMPLE_PINHOLE, PINHOLE, SIMPLE_RADIAL, RADIAL, OPENCV,
-one model per scene.
+trips are exact too. Supported models: SIMPLE_PINHOLE, PINHOLE, SIMPLE_RADIAL, RADIAL, OPENCV.
+
+Several models in one scene: sbax refines one camera parameterisation per scene, so the cameras
+share the smallest of their models that holds each exactly (SIMPLE_PINHOLE ⊂ SIMPLE_RADIAL ⊂
+RADIAL with PINHOLE cameras whose ``fx == fy`` beside them, or PINHOLE ⊂ OPENCV), the columns a
+camera's own model lacks held at 0 (``extras["intrinsics_fixed"]``), and each camera is written
+back in its own model (``extras["colmap_camera_models"]``). What no shared model holds exactly
+(PINHOLE with ``fx != fy`` or OPENCV beside a one-focal-length model) is refused with one line
+naming the camera, its file and line.
 
 Rigs and frames, as COLMAP ≥ 3.12 reads them: a model with no rig and no frame (the files absent
 or empty) is a legacy model, whose image poses are those of ``images``. Otherwise every image
@@ -1058,17 +1065,116 @@ def _warn_if_images_differ(imgs: _Images, qvecs: np.ndarray, tvecs: np.ndarray, 
                     float(angle.max()), float(dist.max()))
 
 
+# --------------------------------------------------------------------------------------------
+# Several camera models in one scene.
+# --------------------------------------------------------------------------------------------
+
+_RADIAL_TERMS = {"SIMPLE_PINHOLE": 0, "SIMPLE_RADIAL": 1, "RADIAL": 2}  # the one-focal-length models, nested
+_BY_TERMS = {terms: name for name, terms in _RADIAL_TERMS.items()}
+
+
+def _embed(name: str, params: np.ndarray, target: str) -> tuple[np.ndarray, np.ndarray]:
+    """A camera's parameters in the model ``target`` that holds it exactly, and the mask of the
+    target's columns the camera does not have (held at 0; PINHOLE's fx = fy share one f)."""
+    p = NUM_INTRINSICS[CameraModel(target)]
+    if name == target:
+        return params.copy(), np.zeros(p, dtype=bool)
+    if target == "OPENCV":  # PINHOLE: fx, fy, cx, cy, then no distortion
+        own = params
+    elif name == "PINHOLE":  # fx == fy: f, cx, cy
+        own = params[[0, 2, 3]]
+    else:
+        own = params
+    out = np.zeros(p)
+    out[: own.size] = own
+    mask = np.ones(p, dtype=bool)
+    mask[: own.size] = False
+    return out, mask
+
+
+def _common_model(cams: _Cameras) -> tuple[CameraModel, np.ndarray, np.ndarray | None]:
+    """The one model sbax refines a scene in, its intrinsics ``[k, p]``, and which of them are
+    held constant because a camera's own model lacks them (None when every camera has the
+    scene's model). The solver has one camera parameterisation per scene, so cameras of
+    different COLMAP models share the smallest model that holds each of them exactly:
+
+    * SIMPLE_PINHOLE ⊂ SIMPLE_RADIAL ⊂ RADIAL (the missing radial terms held at 0), and PINHOLE
+      with ``fx == fy`` beside them (refined with ``fx = fy``, as SIMPLE_PINHOLE);
+    * PINHOLE ⊂ OPENCV (no distortion held at 0).
+
+    Anything else (PINHOLE with ``fx != fy`` or OPENCV beside a one-focal-length model) raises
+    the error of the first such camera, naming its file and line."""
+    models = list(cams.models)
+    params = [np.asarray(p, dtype=np.float64) for p in cams.params]
+    if all(name == models[0] for name in models):
+        return CameraModel(models[0]), np.stack(params).astype(np.float64), None
+    single = [i for i, name in enumerate(models) if name in _RADIAL_TERMS]
+    if single:
+        first = single[0]
+        beside = f"{models[first]} cameras (camera {cams.ids[first]})"
+        for i, name in enumerate(models):
+            if name == "OPENCV":
+                raise cams.error(i, f"camera {cams.ids[i]} is OPENCV, which cannot share a scene with {beside}: sbax "
+                                    "refines one camera model per scene, and OPENCV's fx, fy and p1, p2 have no place in "
+                                    "SIMPLE_PINHOLE/SIMPLE_RADIAL/RADIAL (OPENCV mixes with PINHOLE only)")
+            if name == "PINHOLE" and params[i][0] != params[i][1]:
+                raise cams.error(i, f"camera {cams.ids[i]} is PINHOLE with fx {float(params[i][0])!r} != fy "
+                                    f"{float(params[i][1])!r}, which cannot share a scene with {beside}: sbax refines one "
+                                    "camera model per scene, and these have one focal length (PINHOLE joins them only "
+                                    "with fx == fy)")
+        target = _BY_TERMS[max(_RADIAL_TERMS[models[i]] for i in single)]
+        pinhole = [int(cams.ids[i]) for i, name in enumerate(models) if name == "PINHOLE"]
+        if pinhole:
+            log.warning("%s: PINHOLE camera%s %s (fx == fy) refined with fx = fy held equal, beside %s", cams.path,
+                        "s" if len(pinhole) > 1 else "", ", ".join(map(str, pinhole[:5])) + (", ..." if len(pinhole) > 5 else ""),
+                        beside)
+    else:  # PINHOLE and OPENCV
+        target = "OPENCV"
+    rows = [_embed(name, p, target) for name, p in zip(models, params)]
+    return CameraModel(target), np.stack([r[0] for r in rows]), np.stack([r[1] for r in rows])
+
+
+def _own_model_params(scene: Scene, model: CameraModel) -> tuple[list[str], list[np.ndarray]]:
+    """Each camera's COLMAP model and parameters as written: its own model where the scene was
+    read with several (``colmap_camera_models``), taken back from the scene's model exactly;
+    ValueError where a column the camera lacks is no longer 0 (or fx != fy for PINHOLE)."""
+    K = np.asarray(scene.intrinsics, dtype=np.float64)
+    k = K.shape[0]
+    own = _extra(scene, "colmap_camera_models", k)
+    fits = own is not None and all(
+        name == model.value or (model.value == "OPENCV" and name == "PINHOLE")
+        or (model.value in _RADIAL_TERMS and name in ("PINHOLE", *_RADIAL_TERMS) and _RADIAL_TERMS.get(name, 0) <= _RADIAL_TERMS[model.value])
+        for name in own)
+    if not fits:
+        return [model.value] * k, list(K)
+    names, out = [], []
+    ids = _extra(scene, "colmap_camera_ids", k)
+    for i, name in enumerate(own):
+        row = K[i]
+        if name == model.value:
+            names.append(name)
+            out.append(row.copy())
+            continue
+        values, lacks = _embed(name, np.zeros(NUM_INTRINSICS[CameraModel(name)]), model.value)
+        if np.any(row[lacks] != 0):
+            camera = ids[i] if ids is not None else i + 1
+            raise ValueError(f"camera {camera} is {name}, but its {model.value} values {row.tolist()} have a parameter "
+                             f"{name} lacks that is not 0: it cannot be written as {name}")
+        if model.value == "OPENCV" or name != "PINHOLE":
+            out.append(row[: NUM_INTRINSICS[CameraModel(name)]].copy())
+        else:  # PINHOLE from f, cx, cy
+            out.append(np.array([row[0], row[0], row[1], row[2]]))
+        names.append(name)
+    return names, out
+
+
 def _assemble(cams: _Cameras, imgs: _Images, pts: _Points, source: str,
               rigs: _Rigs | None = None, frames: _Frames | None = None) -> Scene:
     k, m, n = cams.ids.size, imgs.ids.size, pts.ids.size
     if k == 0:
         raise SbaxInputError(cams.path, "no cameras")
     cam_sorted, cam_order = _check_unique(cams, cams.ids, "CAMERA_ID")
-    other = [i for i, name in enumerate(cams.models) if name != cams.models[0]]
-    if other:
-        i = other[0]
-        raise cams.error(i, f"camera {cams.ids[i]} uses {cams.models[i]} but camera {cams.ids[0]} uses "
-                            f"{cams.models[0]}: a sbax scene has one camera model")
+    scene_model, intrinsics, fixed = _common_model(cams)
     img_sorted, img_order = _check_unique(imgs, imgs.ids, "IMAGE_ID")
     cam_index, found = _lookup(cam_sorted, cam_order, imgs.camera_ids)
     if not found.all():
@@ -1139,11 +1245,14 @@ def _assemble(cams: _Cameras, imgs: _Images, pts: _Points, source: str,
         "point_colors": pts.rgb,
         **rig_extras,
     }
+    if fixed is not None:  # several models: each camera's own, and the columns it does not have
+        extras["colmap_camera_models"] = list(cams.models)
+        extras["intrinsics_fixed"] = fixed
     return Scene(
-        camera_model=CameraModel(cams.models[0]),
+        camera_model=scene_model,
         rotations=quaternion_to_angle_axis(imgs.qvecs),
         translations=np.ascontiguousarray(imgs.tvecs, dtype=np.float64),
-        intrinsics=np.stack(cams.params).astype(np.float64),
+        intrinsics=intrinsics,
         camera_intrinsics_index=cam_index.astype(np.int64),
         points=np.ascontiguousarray(pts.xyz, dtype=np.float64),
         observations=np.ascontiguousarray(imgs.xy[g]),
@@ -1274,12 +1383,11 @@ def _scene_to_model(scene: Scene, recompute_errors: bool = True) -> tuple[_Camer
     cams = _Cameras("", np.zeros(k, np.int64), binary=False)
     ids = _extra(scene, "colmap_camera_ids", k)
     cams.ids = np.asarray(ids, dtype=np.int64) if ids is not None else np.arange(1, k + 1, dtype=np.int64)
-    cams.models = [model.value] * k
+    cams.models, cams.params = _own_model_params(scene, model)
     pp = _principal_point(model, scene.intrinsics)
     w, h = _extra(scene, "colmap_widths", k), _extra(scene, "colmap_heights", k)
     cams.widths = np.asarray(w, np.int64) if w is not None else np.maximum(np.round(2 * pp[:, 0]), 1).astype(np.int64)
     cams.heights = np.asarray(h, np.int64) if h is not None else np.maximum(np.round(2 * pp[:, 1]), 1).astype(np.int64)
-    cams.params = list(np.asarray(scene.intrinsics, dtype=np.float64))
 
     imgs = _Images("", np.zeros(m, np.int64), binary=False)
     ids = _extra(scene, "colmap_image_ids", m)

@@ -12,6 +12,9 @@ A Scene is plain NumPy arrays in one convention, whatever file it came from:
   ``camera_index [q]`` and ``point_index [q]``.
 * ``extras``: what a writer needs to write the file back as it was read (COLMAP ids, image
   names, camera sizes, point colours and errors, 2D keypoints that are not part of a track).
+  ``extras["intrinsics_fixed"]`` (``[k, p]`` bool), where present, marks intrinsics that stay
+  constant whatever is refined: the columns a camera's own model lacks when a COLMAP scene with
+  several camera models is held in the smallest model that holds them all.
 """
 
 from __future__ import annotations
