@@ -478,6 +478,36 @@ def _write_outputs(writes) -> list[str]:
     return failures
 
 
+def _solve_errors(scene, refined, fmt: str | None) -> dict:
+    """The error measure before and after a solve (``initial_`` keys and plain ones), and for a
+    COLMAP output COLMAP's mean reprojection error of the model written."""
+    from sbax.error_measures import colmap_mean_error, scene_error_measure
+
+    out = {**scene_error_measure(scene).to_dict("initial_"), **scene_error_measure(refined).to_dict()}
+    if fmt in ("colmap", "colmap-binary"):
+        try:
+            out["colmap_mean_reprojection_error_px"] = colmap_mean_error(refined, as_written=True)
+        except ValueError:  # a model COLMAP cannot hold: the write says why
+            pass
+    return out
+
+
+def _solve_error_text(errors: dict, num_observations: int) -> str:
+    from sbax.error_measures import ErrorMeasure, colmap_mean_line
+
+    before = ErrorMeasure.from_dict(errors, num_observations, "initial_")
+    after = ErrorMeasure.from_dict(errors, num_observations)
+    rows = [f"{'Reprojection error (px):':<26} {'initial':>12} {'final':>12}"]
+    for name, a, b in (("mean (of ‖r‖)", before.mean_px, after.mean_px), ("RMS per observation", before.rms_px, after.rms_px),
+                       ("median", before.median_px, after.median_px)):
+        rows.append(f"  {name:<24} {a:>12.6g} {b:>12.6g}")
+    if after.num_nonfinite:
+        rows.append(f"  ({after.num_nonfinite:,} non-finite errors left out)")
+    if "colmap_mean_reprojection_error_px" in errors:
+        rows.append("  " + colmap_mean_line(errors["colmap_mean_reprojection_error_px"], "the ERROR column written"))
+    return "\n".join(rows)
+
+
 def cmd_solve(args) -> int:
     from sbax.io.formats import load_scene, save_scene
     from sbax.progress import Progress
@@ -497,8 +527,11 @@ def cmd_solve(args) -> int:
                 progress.print(f"sbax: warning: {warning}", sys.stderr)
         with progress.phase("solving"):
             refined, summary = run_solve(scene, args, input_path=args.path, progress=progress)
+        errors = _solve_errors(scene, refined, fmt) if (args.verbose >= 1 or args.report_json) and summary.usable else {}
         if args.verbose >= 1:
             progress.print(summary.full_report())
+            if errors:
+                progress.print(_solve_error_text(errors, scene.num_observations))
         writes, code = [], 0
         if args.output:  # the refined solution first: a failing report never costs it
             if summary.usable:
@@ -508,6 +541,7 @@ def cmd_solve(args) -> int:
                 code = 1
         if args.report_json:
             report = _report(summary)
+            report.update(errors)
             report["peak_rss_mb"] = peak_rss_mb()
             writes.append(("--report-json", args.report_json, lambda: _write_json(args.report_json, report)))
         if args.log_csv:
@@ -539,6 +573,7 @@ def scene_statistics(scene) -> dict:
     import torch
 
     from sbax.ba import problem_from_scene
+    from sbax.error_measures import colmap_mean_error, error_measure
     from sbax.evaluator import Evaluator
 
     tracks = np.bincount(scene.point_index, minlength=scene.num_points)
@@ -546,8 +581,8 @@ def scene_statistics(scene) -> dict:
     problem = problem_from_scene(scene)
     r = Evaluator(problem).residuals(problem.values())[0]
     sq = (r * r).sum(1)
-    finite = torch.isfinite(sq)
     cost = 0.5 * float(sq.sum())
+    measure = error_measure(torch.sqrt(sq).detach().cpu().numpy())
     stats = {
         "camera_model": str(scene.camera_model),
         "num_cameras": scene.num_cameras,
@@ -556,17 +591,32 @@ def scene_statistics(scene) -> dict:
         "num_intrinsics_groups": int(scene.intrinsics.shape[0]),
         "initial_cost": cost,
         "mean_squared_error": float(sq.sum()) / max(1, scene.num_observations),
-        "rms_reprojection_error": math.sqrt(float(sq.sum()) / max(1, 2 * scene.num_observations)),
-        "median_reprojection_error": float(torch.sqrt(sq[finite]).median()) if bool(finite.any()) else float("nan"),
+        **measure.to_dict(),
         "track_length": {"min": int(tracks.min()), "median": float(np.median(tracks)), "mean": float(tracks.mean()), "max": int(tracks.max())} if scene.num_points else {},
         "observations_per_camera": {"min": int(per_cam.min()), "median": float(np.median(per_cam)), "mean": float(per_cam.mean()), "max": int(per_cam.max())} if scene.num_cameras else {},
     }
+    colmap_mean = colmap_mean_error(scene)
+    if colmap_mean is not None:
+        stats["colmap_mean_reprojection_error_px"] = colmap_mean
+    models = scene.extras.get("colmap_camera_models")
+    if models is not None:
+        stats["colmap_camera_models"] = {name: models.count(name) for name in dict.fromkeys(models)}
     from sbax.diagnostics import scene_diagnostics
 
     found = scene_diagnostics(scene, torch.sqrt(sq).detach().cpu().numpy())
     stats["warnings"] = [w.message for w in found]
     stats["warning_counts"] = {w.kind: w.count for w in found}
     return stats
+
+
+def _error_lines(stats: dict, colmap_what: str = "the ERROR column as read") -> list[str]:
+    """The error measure of ``stats`` (keys of :meth:`sbax.error_measures.ErrorMeasure.to_dict`) as lines."""
+    from sbax.error_measures import ErrorMeasure, colmap_mean_line
+
+    lines = ErrorMeasure.from_dict(stats, stats["num_observations"]).lines()
+    if "colmap_mean_reprojection_error_px" in stats:
+        lines.append(colmap_mean_line(stats["colmap_mean_reprojection_error_px"], colmap_what))
+    return lines
 
 
 def cmd_info(args) -> int:
@@ -580,7 +630,9 @@ def cmd_info(args) -> int:
         print(json.dumps(stats, indent=1))
         return 0
     print(f"{args.path}")
-    print(f"  camera model        {stats['camera_model']} ({stats['num_intrinsics_groups']} intrinsics groups)")
+    models = stats.get("colmap_camera_models")
+    held = f"; COLMAP models {', '.join(f'{n} {k}' for k, n in models.items())}" if models else ""
+    print(f"  camera model        {stats['camera_model']} ({stats['num_intrinsics_groups']} intrinsics groups{held})")
     print(f"  cameras             {stats['num_cameras']}")
     print(f"  points              {stats['num_points']}")
     print(f"  observations        {stats['num_observations']}")
@@ -590,8 +642,8 @@ def cmd_info(args) -> int:
     if c:
         print(f"  obs per camera      min {c['min']}  median {c['median']:g}  mean {c['mean']:.1f}  max {c['max']}")
     print(f"  initial cost        {stats['initial_cost']:.9e}")
-    print(f"  MSE                 {stats['mean_squared_error']:.6e}  (sum |r|^2 / observations)")
-    print(f"  RMS reprojection    {stats['rms_reprojection_error']:.6e}")
+    for line in _error_lines(stats):
+        print(f"  {line}")
     for w in stats["warnings"]:
         print(f"  warning: {w}")
     return 0

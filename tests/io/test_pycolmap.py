@@ -30,7 +30,8 @@ MIXED_MODELS = (("SIMPLE_RADIAL", [500.0, 320.0, 240.0, 0.02]), ("RADIAL", [520.
 
 def build_reconstruction(models, *, num_images: int = 8, num_points: int = 60, seed: int = 0) -> pycolmap.Reconstruction:
     """Cameras (each with its trivial rig), images (each with its frame and a pose), points seen
-    by every image, with keypoints at their projections plus half a pixel of noise."""
+    by every image or all but a quarter of them, with keypoints at their projections plus half a
+    pixel of noise (one per point in every image, some of them in no track)."""
     rng = np.random.default_rng(seed)
     rec = pycolmap.Reconstruction()
     for camera_id, (name, params) in enumerate(models, 1):
@@ -48,7 +49,8 @@ def build_reconstruction(models, *, num_images: int = 8, num_points: int = 60, s
     for j in range(num_points):
         track = pycolmap.Track()
         for image_id in range(1, num_images + 1):
-            track.add_element(image_id, j)
+            if j % 2 == 0 or image_id % 4 != j % 4:  # tracks of two lengths; the keypoints left out stay untracked
+                track.add_element(image_id, j)
         rec.add_point3D(X[j], track, np.array([200, 100, 50], dtype=np.uint8))
     return rec
 
@@ -128,5 +130,11 @@ def test_a_pycolmap_model_solved_in_place_reads_back_in_pycolmap(tmp_path, binar
     scene = read_colmap(folder)
     errors = dict(zip(scene.extras["colmap_point_ids"].tolist(), point_errors(scene).tolist()))
     assert all(after.points3D[i].error == pytest.approx(errors[i], rel=1e-9) for i in errors)
-    mean_error = float(np.mean(np.concatenate([np.linalg.norm(r, axis=1) for r in residuals.values()])))
-    assert after.compute_mean_reprojection_error() == pytest.approx(mean_error, rel=1e-9)
+    # The report's measures: the mean over observations, and COLMAP's own (the mean over points of ERROR).
+    norms = np.concatenate([np.linalg.norm(r, axis=1) for r in residuals.values()])
+    assert report["mean_reprojection_error_px"] == pytest.approx(float(np.mean(norms)), rel=1e-9)
+    assert report["rms_reprojection_error_px"] == pytest.approx(float(np.sqrt(np.mean(norms**2))), rel=1e-9)
+    assert report["median_reprojection_error_px"] == pytest.approx(float(np.median(norms)), rel=1e-9)
+    assert report["colmap_mean_reprojection_error_px"] == pytest.approx(after.compute_mean_reprojection_error(), rel=1e-9)
+    per_point = [float(np.mean(np.linalg.norm(r, axis=1))) for r in residuals.values()]
+    assert after.compute_mean_reprojection_error() == pytest.approx(float(np.mean(per_point)), rel=1e-9)

@@ -18,7 +18,7 @@ from sbax.viz.scene_data import (
     Colouring,
     frustum_segments,
     majority_labels,
-    point_rms_errors,
+    point_mean_errors,
     polyline_with_gaps,
     scene_data,
 )
@@ -110,7 +110,7 @@ def test_before_after_share_axes_view_and_colour_scale(scenes):
     assert fig.layout.scene.camera == fig.layout.scene2.camera
     assert [t.scene for t in fig.data] == ["scene"] * 3 + ["scene2"] * 3
     assert fig.data[0].marker.coloraxis == fig.data[3].marker.coloraxis == "coloraxis"
-    # colour = log10 of the RMS error per point; the perturbed scene is the worse one
+    # colour = log10 of the mean reprojection error per point; the perturbed scene is the worse one
     assert np.median(fig.data[0].marker.color) > np.median(fig.data[3].marker.color) + 0.5
 
 
@@ -164,11 +164,11 @@ def test_point_errors_and_majority_clusters_against_loops():
     err = rng.random(400)
     err[rng.random(400) < 0.1] = np.nan
     labels = rng.integers(0, 4, 12)
-    rms = point_rms_errors(pt, err, 32)
+    mean = point_mean_errors(pt, err, 32)
     maj = majority_labels(pt, cam, labels, 32)
     for p in range(32):
         e = err[(pt == p) & np.isfinite(err)]
-        assert (np.isnan(rms[p]) if e.size == 0 else np.isclose(rms[p], np.sqrt(np.mean(e**2))))
+        assert (np.isnan(mean[p]) if e.size == 0 else np.isclose(mean[p], np.mean(e)))
         votes = np.bincount(labels[cam[pt == p]], minlength=4)
         assert maj[p] == (votes.argmax() if votes.sum() else -1)
 

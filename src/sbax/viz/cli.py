@@ -114,7 +114,7 @@ def _add_scene_arguments(p: argparse.ArgumentParser, max_points: int) -> None:
     p.add_argument("--compare", metavar="OTHER", help="a second scene drawn beside the first (before/after)")
     p.add_argument("--names", nargs="+", help="titles of the scenes (default: the file name, or before/after)")
     p.add_argument("--color", default="error", choices=COLOURINGS,
-                   help="points coloured by RMS reprojection error, track length, or camera cluster")
+                   help="points coloured by mean reprojection error (px), track length, or camera cluster")
     p.add_argument("--max-points", type=COUNT, default=max_points, help="decimate larger scenes to this many points (0: all)")
     p.add_argument("--seed", type=SEED, default=0, help="seed of the decimation sample")
     p.add_argument("--max-cluster-size", type=COUNT, default=100, help="--color cluster: Γ, as in sbax solve (0: one cluster)")

@@ -24,6 +24,7 @@ import os
 
 import numpy as np
 
+from sbax.error_measures import error_measure
 from sbax.io.scene import Scene
 from sbax.viz.palette import CAMERA_COLOUR, ERROR_COLOURSCALE, NO_VALUE_COLOUR, cluster_colour_index, cluster_palette
 from sbax.viz.scene_data import (
@@ -59,9 +60,6 @@ def _fmt(n: int) -> str:
     return f"{n:,}"
 
 
-def _rms(errors: np.ndarray) -> float:
-    e = errors[np.isfinite(errors)]
-    return float(np.sqrt(np.mean(e * e))) if e.size else math.nan
 
 
 def _error_norm(datas: list[SceneData]):
@@ -140,13 +138,14 @@ def scene_views_figure(datas: list[SceneData], *, colouring: Colouring | str = C
             ax.set_xlabel(f"PC{h + 1}", fontsize=8)
             ax.set_ylabel(f"{view}: PC{v + 1}" + (f" (×{stretch[row]:.2g})" if stretch[row] > 1 else ""), fontsize=8)
             if row == 0:
-                stats = f"RMS error {_rms(d.observation_errors):.3g} px" if d.num_observations else "no observations"
+                stats = (f"mean reprojection error {error_measure(d.observation_errors).mean_px:.3g} px" if d.num_observations
+                         else "no observations")
                 ax.set_title(f"{d.name or 'scene'} — {_fmt(d.num_cameras)} cameras, {_fmt(d.num_points)} points, {stats}", fontsize=9)
         missing = int((~finite).sum()) + int((~np.isfinite(d.centres).all(1)).sum())
         if missing:
             notes.append(f"{label}{missing} points/cameras with non-finite coordinates not drawn")
     if mappable is not None:
-        what = "RMS reprojection error per point [px]" if colouring == Colouring.ERROR else "track length"
+        what = "mean reprojection error per point [px]" if colouring == Colouring.ERROR else "track length"
         fig.colorbar(mappable, ax=fig.axes, shrink=0.8, label=what)
     fig.suptitle("top and side views on the principal axes PC1–PC3 of the scene (×k: vertical stretch)" + ("\n" + "; ".join(notes) if notes else ""), fontsize=10)
     return fig
@@ -170,8 +169,9 @@ def error_histogram_figure(datas: list[SceneData], *, bins: int = 60, width: flo
     colours = cluster_palette()
     for i, (d, e) in enumerate(zip(datas, finite)):
         bad = d.num_observations - e.size
-        med = float(np.median(e)) if e.size else math.nan
-        text = (f"{d.name or f'scene {i + 1}'}: RMS {_rms(e):.3g} px, median {med:.3g} px, "
+        measure = error_measure(e)
+        med = measure.median_px
+        text = (f"{d.name or f'scene {i + 1}'}: {measure.short()}, "
                 f"{_fmt(d.num_observations)} observations" + (f" ({_fmt(bad)} non-finite)" if bad else ""))
         ax.hist(np.clip(e, lo, hi), bins=edges, histtype="step", linewidth=1.6, color=colours[i % len(colours)], label=text)
         if e.size:

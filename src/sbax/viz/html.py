@@ -67,7 +67,7 @@ _SYNC_SCRIPT = """
 """
 
 _COLOUR_TITLES = {
-    Colouring.ERROR: "RMS reprojection error per point",
+    Colouring.ERROR: "mean reprojection error per point (px)",
     Colouring.TRACK_LENGTH: "track length (observations per point)",
     Colouring.CLUSTER: "camera cluster",
 }
@@ -175,7 +175,7 @@ def _traces(d: SceneData, axis: _ColourAxis, options: ViewOptions, point_idx, ca
         why = {Colouring.ERROR: "no observation or a non-finite error", Colouring.TRACK_LENGTH: "no observation",
                Colouring.CLUSTER: "no observation"}[options.colouring]
         notes.append(f"{label}{_fmt(int(no_value.sum()))} points in grey: {why}")
-    value_name = {Colouring.ERROR: "RMS error %{customdata[1]:.4g} px", Colouring.TRACK_LENGTH: "track length %{customdata[1]:.0f}",
+    value_name = {Colouring.ERROR: "mean reprojection error %{customdata[1]:.4g} px", Colouring.TRACK_LENGTH: "track length %{customdata[1]:.0f}",
                   Colouring.CLUSTER: "cluster %{customdata[1]:.0f}"}[options.colouring]
     v = idx[has_value]
     custom = np.stack([v, raw[has_value], d.track_lengths[v]], axis=1) if v.size else np.zeros((0, 3))

@@ -5,8 +5,9 @@ the camera axes in world coordinates are the rows of ``R``; BAL/Bundler cameras 
 ``−z``, COLMAP/libmv cameras down ``+z`` (:func:`sbax.cameras.model_sign`). A frustum is the
 apex ``C`` and the four corners ``C + Rᵀ (±w, ±h, sign·d)``: eight segments per camera.
 
-Colours: the reprojection error of a point is the RMS of ``‖r‖`` over its observations,
-``sqrt(mean_j ‖r_j‖²)`` in the model's image units (pixels); its track length is its number
+Colours: the reprojection error of a point is the mean of ``‖r‖`` over its observations,
+``mean_j ‖r_j‖`` in the model's image units (pixels), COLMAP's ``ERROR`` (the measure is
+:mod:`sbax.error_measures`'); its track length is its number
 of observations; its cluster is the cluster of most of the cameras that observe it, for the
 stochastic graph clustering of the camera graph that STBA draws at its first iteration with
 the same seed and Γ (:class:`sbax.clustering.Clusterer`). A value that cannot be computed
@@ -28,7 +29,7 @@ from sbax.io.scene import Scene
 
 
 class Colouring(StrEnum):
-    ERROR = "error"  # RMS reprojection error of the point's observations
+    ERROR = "error"  # mean reprojection error of the point's observations (COLMAP's ERROR)
     TRACK_LENGTH = "track-length"  # number of observations of the point
     CLUSTER = "cluster"  # stochastic clustering of the camera graph
 
@@ -52,7 +53,7 @@ class SceneData:
     view_sign: float  # -1: the camera looks down -z (BAL), +1: down +z (COLMAP)
     points: np.ndarray  # [n, 3]
     observation_errors: np.ndarray  # [q] ‖r‖ per observation, NaN where not finite
-    point_errors: np.ndarray  # [n] RMS of ‖r‖ over the point's finite observations, NaN if none
+    point_errors: np.ndarray  # [n] mean of ‖r‖ over the point's finite observations, NaN if none
     track_lengths: np.ndarray  # [n] int
     camera_labels: np.ndarray | None  # [m] cluster per camera (CLUSTER only)
     point_labels: np.ndarray | None  # [n] majority cluster of the observing cameras, -1 if none
@@ -119,13 +120,13 @@ def observation_errors(scene: Scene) -> np.ndarray:
     return e
 
 
-def point_rms_errors(point_index: np.ndarray, errors: np.ndarray, num_points: int) -> np.ndarray:
-    """RMS of the finite ``errors`` of each point [num_points]; NaN for a point with none."""
+def point_mean_errors(point_index: np.ndarray, errors: np.ndarray, num_points: int) -> np.ndarray:
+    """Mean of the finite ``errors`` of each point [num_points] (COLMAP's ``ERROR``); NaN for a point with none."""
     finite = np.isfinite(errors)
     count = np.bincount(point_index[finite], minlength=num_points)
-    total = np.bincount(point_index[finite], weights=errors[finite] ** 2, minlength=num_points)
+    total = np.bincount(point_index[finite], weights=errors[finite], minlength=num_points)
     with np.errstate(invalid="ignore", divide="ignore"):
-        return np.where(count > 0, np.sqrt(total / np.maximum(count, 1)), np.nan)
+        return np.where(count > 0, total / np.maximum(count, 1), np.nan)
 
 
 def majority_labels(point_index: np.ndarray, camera_index: np.ndarray, camera_labels: np.ndarray,
@@ -174,7 +175,7 @@ def scene_data(scene: Scene, name: str = "", *, clustering: ClusteringSpec | Non
         view_sign=model_sign(scene.camera_model),
         points=np.asarray(scene.points, dtype=np.float64),
         observation_errors=errors,
-        point_errors=point_rms_errors(pt, errors, n),
+        point_errors=point_mean_errors(pt, errors, n),
         track_lengths=np.bincount(pt, minlength=n),
         camera_labels=camera_labels,
         point_labels=point_labels,
