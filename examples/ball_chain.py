@@ -28,6 +28,7 @@ clustering instead of explicit cuts. ``python examples/ball_chain.py`` prints th
 """
 
 import argparse
+from pathlib import Path
 
 import numpy as np
 import torch
@@ -168,15 +169,35 @@ def plot(path, num_epochs: int = 12, num_balls: int = NUM_BALLS, seed: int = 0) 
     return data
 
 
+COMPARED_EPOCH = 7  # the README's comparison: the cost after seven epochs
+
+
+def lower_than_fixed(data: dict[str, list[float]], epoch: int = COMPARED_EPOCH) -> dict[str, float]:
+    """How many times lower than the fixed middle cut's each variant's cost is after ``epoch`` epochs."""
+    fixed = data[VARIANTS[0][0]][epoch]
+    return {label: fixed / data[label][epoch] for label, _, _, _ in VARIANTS[1:3]}
+
+
+def comparison(data: dict[str, list[float]], epoch: int = COMPARED_EPOCH) -> str:
+    """The line the README quotes: ``after 7 epochs, lower than the fixed middle cut: ... 97×, ...``."""
+    ratios = lower_than_fixed(data, epoch)
+    return f"after {epoch} epochs, lower than the fixed middle cut: " + ", ".join(
+        f"{label} {float(f'{r:.2g}'):g}×" for label, r in ratios.items())
+
+
 def main(argv=None) -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--plot", metavar="PNG", help="draw Fig. 9(c-f) into this PNG")
     parser.add_argument("--epochs", type=int, default=12)
     parser.add_argument("--seed", type=int, default=0)
     args = parser.parse_args(argv)
+    if args.plot:
+        Path(args.plot).parent.mkdir(parents=True, exist_ok=True)
     data = plot(args.plot, args.epochs, seed=args.seed) if args.plot else curves(args.epochs, seed=args.seed)
     for label, costs in data.items():
         print(f"{label:>28s}: " + " ".join(f"{c:.1e}" for c in costs))
+    if args.epochs >= COMPARED_EPOCH:
+        print(comparison(data))
     if args.plot:
         print(f"wrote {args.plot}")
 

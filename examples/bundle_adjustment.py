@@ -1,7 +1,8 @@
 """Bundle adjustment through sbax's general NLLS API: the BAL camera model written in torch,
-Jacobians by the backward Jacobian network. ``python examples/bundle_adjustment.py FILE``."""
+Jacobians by the backward Jacobian network. ``python examples/bundle_adjustment.py FILE``, FILE a
+BAL problem (``.txt``, ``.bz2``, ``.gz``; e.g. ``problem-49-7776-pre.txt`` of the BAL dataset)."""
 
-import sys
+import argparse
 
 import torch
 
@@ -28,6 +29,14 @@ def build_problem(scene) -> sbax.Problem:
     return problem
 
 
-if __name__ == "__main__":
-    values, summary = sbax.solve(build_problem(sbax.load_scene(sys.argv[1])))
+def main(argv=None) -> int:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0].rstrip(":,"))
+    parser.add_argument("file", metavar="FILE", help="a BAL problem, e.g. problem-49-7776-pre.txt")
+    args = parser.parse_args(argv)  # no FILE: the usage and exit status 2
+    values, summary = sbax.solve(build_problem(sbax.load_scene(args.file)))
     print(summary.brief_report())
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())

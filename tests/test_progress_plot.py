@@ -90,6 +90,18 @@ def test_plot_draws_two_runs_into_a_png(tmp_path):
     assert "ladybug.txt lm" in read_curve(a).label
 
 
+def test_the_legend_names_the_linear_solver_used(tmp_path):
+    used = _report(tmp_path / "u.json", [1e5, 3e3], input="p.txt",
+                   options_given={"method": "lm", "linear_solver": "iterative-schur"},
+                   options_used={"method": "lm", "linear_solver": "sparse-schur"})
+    assert read_curve(used).label == "p.txt lm sparse-schur (given iterative-schur) (u.json)"
+    same = _report(tmp_path / "s.json", [1e5, 3e3], input="p.txt", options_given={"method": "stba", "linear_solver": "dense"},
+                   options_used={"method": "stba", "linear_solver": "dense"})
+    assert read_curve(same).label == "p.txt stba dense (s.json)"
+    old = _report(tmp_path / "o.json", [1e5, 3e3], input="p.txt", options_given={"method": "lm", "linear_solver": "cg"})
+    assert read_curve(old).label == "p.txt lm cg (o.json)"  # a report without options_used: the given ones
+
+
 def test_plot_of_a_real_report(tmp_path):
     path = require(DATA / "tiny" / "dubrovnik-3-7-pre.txt")
     report = tmp_path / "r.json"

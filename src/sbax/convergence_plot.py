@@ -44,6 +44,22 @@ def _number(value) -> float:
     raise TypeError(f"expected a number, found {type(value).__name__}")
 
 
+def _default_label(report: dict, path: str) -> str:
+    """``input method linear-solver (file)``, the method and linear solver the solve *used*
+    (``options_used``; a fallback or an automatic choice differs from the one given, which is
+    then named too), the given ones for a report without ``options_used``."""
+    given = report.get("options_given") if isinstance(report.get("options_given"), dict) else {}
+    used = report.get("options_used") if isinstance(report.get("options_used"), dict) else {}
+    source = Path(str(report.get("input", ""))).name or Path(path).stem
+    parts = [source]
+    for key in ("method", "linear_solver"):
+        value, asked = str(used.get(key) or given.get(key) or ""), str(given.get(key) or "")
+        if value and value != "-":
+            parts.append(value if not asked or asked in (value, "-") else f"{value} (given {asked})")
+    label = " ".join(p for p in parts if p) or Path(path).stem
+    return f"{label} ({Path(path).name})"
+
+
 def read_curve(path: str | os.PathLike, label: str | None = None) -> Curve:
     """The iterations of a report; :class:`SbaxInputError` when it is not a usable report."""
     path = str(path)
@@ -72,12 +88,7 @@ def read_curve(path: str | os.PathLike, label: str | None = None) -> Curve:
     if not costs:
         raise SbaxInputError(path, "no iteration with a finite, positive cost to plot")
     if label is None:
-        given = report.get("options_given") or {}
-        source = Path(str(report.get("input", ""))).name or Path(path).stem
-        method = given.get("method", "")
-        solver = given.get("linear_solver", "")
-        label = " ".join(p for p in (source, method, solver) if p) or Path(path).stem
-        label = f"{label} ({Path(path).name})"
+        label = _default_label(report, path)
     return Curve(label, iterations, times, costs)
 
 
