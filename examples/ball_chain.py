@@ -179,7 +179,7 @@ def lower_than_fixed(data: dict[str, list[float]], epoch: int = COMPARED_EPOCH) 
 
 
 def comparison(data: dict[str, list[float]], epoch: int = COMPARED_EPOCH) -> str:
-    """The line the README quotes: ``after 7 epochs, lower than the fixed middle cut: ... 97×, ...``."""
+    """The line the README quotes: ``after 7 epochs, lower than the fixed middle cut: ... 99×, ...``."""
     ratios = lower_than_fixed(data, epoch)
     return f"after {epoch} epochs, lower than the fixed middle cut: " + ", ".join(
         f"{label} {float(f'{r:.2g}'):g}×" for label, r in ratios.items())

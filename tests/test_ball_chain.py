@@ -39,8 +39,8 @@ def test_cuts_follow_the_papers_schedule_and_partition_the_chain(problem):
 
 
 def test_moving_cuts_converge_faster_than_the_fixed_middle_cut(problem):
-    """After 7 epochs, measured: fixed 2.8e-13; schedule 2.9e-15 (97× lower); random cuts
-    5.1e-16 to 1.4e-15 over seeds 0–3 (200× to 550× lower)."""
+    """After 7 epochs, measured: fixed 2.8e-13; schedule 2.9e-15 (99× lower); random cuts
+    5.1e-16 to 1.4e-15 over seeds 0–3 (200× to 560× lower; test_readme.py holds the README to them)."""
     fixed = _costs(problem, "fixed")
     assert fixed[-1] < 1e-10 * fixed[0], "the fixed cut converges too, only more slowly"
     assert _costs(problem, "schedule")[-1] < 0.05 * fixed[-1]
