@@ -138,3 +138,32 @@ def test_a_pycolmap_model_solved_in_place_reads_back_in_pycolmap(tmp_path, binar
     assert report["colmap_mean_reprojection_error_px"] == pytest.approx(after.compute_mean_reprojection_error(), rel=1e-9)
     per_point = [float(np.mean(np.linalg.norm(r, axis=1))) for r in residuals.values()]
     assert after.compute_mean_reprojection_error() == pytest.approx(float(np.mean(per_point)), rel=1e-9)
+
+
+@pytest.mark.parametrize("binary", [False, True], ids=["text", "binary"])
+def test_a_failed_write_into_a_new_folder_leaves_no_folder(tmp_path, monkeypatch, capsys, binary):
+    """``sbax solve MODEL --output NEWDIR``: the model (rigs and frames too) is written into a
+    temporary folder beside NEWDIR and renamed, so a failure at the fourth file leaves nothing."""
+    import sbax.io.colmap as colmap
+    from sbax.cli import main
+
+    folder = tmp_path / "model"
+    write(build_reconstruction(ONE_MODEL, num_images=4, num_points=20), folder, binary)
+    real, calls = colmap.atomic_write_bytes, []
+
+    def fail_at_the_fourth(path, writer):
+        calls.append(path)
+        if len(calls) == 4:
+            raise OSError(28, "No space left on device")
+        real(path, writer)
+
+    monkeypatch.setattr(colmap, "atomic_write_bytes", fail_at_the_fourth)
+    args = ["solve", str(folder), "--output", str(tmp_path / "new"), "--max-iterations", "2", "--verbose", "0"]
+    assert main(args) == 2
+    assert "No space left on device" in capsys.readouterr().err
+    assert len(calls) == 4 and sorted(p.name for p in tmp_path.iterdir()) == ["model"], "no folder, no temporary"
+    monkeypatch.setattr(colmap, "atomic_write_bytes", real)
+    assert main(args) == 0
+    ext = ".bin" if binary else ".txt"
+    assert {p.name for p in (tmp_path / "new").iterdir()} == {n + ext for n in ("cameras", "images", "points3D", "rigs", "frames")}
+    assert pycolmap.Reconstruction(str(tmp_path / "new")).num_frames() == 4
