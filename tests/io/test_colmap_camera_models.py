@@ -149,3 +149,16 @@ def test_binary_refusal_names_the_byte_offset(data_dir, tmp_path):
     with pytest.raises(SbaxInputError) as info:
         read_colmap(tmp_path / "binary")
     assert info.value.offset == first and "camera 2 is PINHOLE with fx" in str(info.value)
+
+
+def test_several_models_convert_to_bal_with_the_same_cost(data_dir, tmp_path):
+    from sbax.io.convert import convert_for_format
+
+    folder = crane_with_cameras(data_dir, tmp_path, ["SIMPLE_RADIAL", "RADIAL", "SIMPLE_PINHOLE", "PINHOLE"])
+    scene = read_colmap(folder)
+    bal, notes = convert_for_format(scene, "bal")
+    assert bal.camera_model == CameraModel.SNAVELY and "intrinsics_fixed" not in bal.extras
+    assert notes[0].startswith("SIMPLE_RADIAL/RADIAL/SIMPLE_PINHOLE/PINHOLE cameras written as SNAVELY")
+    assert sbax_cost(bal) == pytest.approx(pycolmap_cost(folder), rel=1e-9)
+    with pytest.raises(ValueError, match="fx"):
+        convert_for_format(read_colmap(crane_with_cameras(data_dir, tmp_path / "b", ["PINHOLE_XY", "OPENCV"])), "bal")

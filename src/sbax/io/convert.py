@@ -122,7 +122,9 @@ def convert_camera_model(scene: Scene, target: CameraModel | str) -> tuple[Scene
                                            "at the centre of an image that holds every observation)"]
     if source in _COLMAP and target == CameraModel.SNAVELY:
         converted = _colmap_to_snavely(scene)
-        notes = [f"{source.value} cameras written as SNAVELY (principal points folded into the observations)"]
+        own = scene.extras.get("colmap_camera_models")  # several COLMAP models, held as one
+        models = "/".join(dict.fromkeys(own)) if own and len(own) == scene.intrinsics.shape[0] else source.value
+        notes = [f"{models} cameras written as SNAVELY (principal points folded into the observations)"]
         if scene.intrinsics.shape[0] != scene.num_cameras:
             notes.append(f"{scene.num_cameras} images sharing {scene.intrinsics.shape[0]} COLMAP cameras get one camera "
                          "each (refined apart from now on)")
