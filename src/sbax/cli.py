@@ -478,37 +478,8 @@ def _write_outputs(writes) -> list[str]:
     return failures
 
 
-def _solve_errors(scene, refined, fmt: str | None) -> dict:
-    """The error measure before and after a solve (``initial_`` keys and plain ones), and for a
-    COLMAP output COLMAP's mean reprojection error of the model written."""
-    from sbax.error_measures import colmap_mean_error, scene_error_measure
-
-    out = {**scene_error_measure(scene).to_dict("initial_"), **scene_error_measure(refined).to_dict()}
-    if fmt in ("colmap", "colmap-binary"):
-        try:
-            out["colmap_mean_reprojection_error_px"] = colmap_mean_error(refined, as_written=True)
-        except ValueError:  # a model COLMAP cannot hold: the write says why
-            pass
-    return out
-
-
-def _solve_error_text(errors: dict, num_observations: int) -> str:
-    from sbax.error_measures import ErrorMeasure, colmap_mean_line
-
-    before = ErrorMeasure.from_dict(errors, num_observations, "initial_")
-    after = ErrorMeasure.from_dict(errors, num_observations)
-    rows = [f"{'Reprojection error (px):':<26} {'initial':>12} {'final':>12}"]
-    for name, a, b in (("mean (of ‖r‖)", before.mean_px, after.mean_px), ("RMS per observation", before.rms_px, after.rms_px),
-                       ("median", before.median_px, after.median_px)):
-        rows.append(f"  {name:<24} {a:>12.6g} {b:>12.6g}")
-    if after.num_nonfinite:
-        rows.append(f"  ({after.num_nonfinite:,} non-finite errors left out)")
-    if "colmap_mean_reprojection_error_px" in errors:
-        rows.append("  " + colmap_mean_line(errors["colmap_mean_reprojection_error_px"], "the ERROR column written"))
-    return "\n".join(rows)
-
-
 def cmd_solve(args) -> int:
+    from sbax.error_measures import solve_error_table, solve_errors
     from sbax.io.formats import load_scene, save_scene
     from sbax.progress import Progress
     from sbax.summary import TerminationType
@@ -527,11 +498,11 @@ def cmd_solve(args) -> int:
                 progress.print(f"sbax: warning: {warning}", sys.stderr)
         with progress.phase("solving"):
             refined, summary = run_solve(scene, args, input_path=args.path, progress=progress)
-        errors = _solve_errors(scene, refined, fmt) if (args.verbose >= 1 or args.report_json) and summary.usable else {}
+        errors = solve_errors(scene, refined, fmt) if (args.verbose >= 1 or args.report_json) and summary.usable else {}
         if args.verbose >= 1:
             progress.print(summary.full_report())
             if errors:
-                progress.print(_solve_error_text(errors, scene.num_observations))
+                progress.print(solve_error_table(errors, scene.num_observations))
         writes, code = [], 0
         if args.output:  # the refined solution first: a failing report never costs it
             if summary.usable:
@@ -609,17 +580,8 @@ def scene_statistics(scene) -> dict:
     return stats
 
 
-def _error_lines(stats: dict, colmap_what: str = "the ERROR column as read") -> list[str]:
-    """The error measure of ``stats`` (keys of :meth:`sbax.error_measures.ErrorMeasure.to_dict`) as lines."""
-    from sbax.error_measures import ErrorMeasure, colmap_mean_line
-
-    lines = ErrorMeasure.from_dict(stats, stats["num_observations"]).lines()
-    if "colmap_mean_reprojection_error_px" in stats:
-        lines.append(colmap_mean_line(stats["colmap_mean_reprojection_error_px"], colmap_what))
-    return lines
-
-
 def cmd_info(args) -> int:
+    from sbax.error_measures import info_error_lines
     from sbax.io.formats import load_scene
 
     _require_input(args.path)
@@ -642,7 +604,7 @@ def cmd_info(args) -> int:
     if c:
         print(f"  obs per camera      min {c['min']}  median {c['median']:g}  mean {c['mean']:.1f}  max {c['max']}")
     print(f"  initial cost        {stats['initial_cost']:.9e}")
-    for line in _error_lines(stats):
+    for line in info_error_lines(stats):
         print(f"  {line}")
     for w in stats["warnings"]:
         print(f"  warning: {w}")

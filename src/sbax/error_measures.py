@@ -121,5 +121,42 @@ def colmap_mean_line(value: float, what: str = "the ERROR column as read") -> st
     return f"{COLMAP_MEAN} {value:.6g} px  (COLMAP's: the mean over points of {what})"
 
 
+def info_error_lines(stats: dict) -> list[str]:
+    """``sbax info``'s lines for the measure in ``stats`` (the keys of :meth:`ErrorMeasure.to_dict`,
+    ``num_observations`` and, for a COLMAP model, ``colmap_mean_reprojection_error_px``)."""
+    lines = ErrorMeasure.from_dict(stats, stats["num_observations"]).lines()
+    if "colmap_mean_reprojection_error_px" in stats:
+        lines.append(colmap_mean_line(stats["colmap_mean_reprojection_error_px"]))
+    return lines
+
+
+def solve_errors(scene, refined, fmt: str | None) -> dict:
+    """The measure before and after a solve (``initial_`` keys and plain ones) and, for a COLMAP
+    output (``fmt`` "colmap" or "colmap-binary"), COLMAP's mean reprojection error of the model
+    written (``colmap_mean_reprojection_error_px``)."""
+    out = {**scene_error_measure(scene).to_dict("initial_"), **scene_error_measure(refined).to_dict()}
+    if fmt in ("colmap", "colmap-binary"):
+        try:
+            out["colmap_mean_reprojection_error_px"] = colmap_mean_error(refined, as_written=True)
+        except ValueError:  # cameras COLMAP cannot hold: the write says why
+            pass
+    return out
+
+
+def solve_error_table(errors: dict, num_observations: int) -> str:
+    """``sbax solve``'s lines after the full report: the measure before and after, in pixels."""
+    before = ErrorMeasure.from_dict(errors, num_observations, "initial_")
+    after = ErrorMeasure.from_dict(errors, num_observations)
+    rows = [f"{'Reprojection error (px):':<26} {'initial':>12} {'final':>12}"]
+    for name, a, b in (("mean (of ‖r‖)", before.mean_px, after.mean_px), ("RMS per observation", before.rms_px, after.rms_px),
+                       ("median", before.median_px, after.median_px)):
+        rows.append(f"  {name:<24} {a:>12.6g} {b:>12.6g}")
+    if after.num_nonfinite:
+        rows.append(f"  ({after.num_nonfinite:,} non-finite errors left out)")
+    if "colmap_mean_reprojection_error_px" in errors:
+        rows.append("  " + colmap_mean_line(errors["colmap_mean_reprojection_error_px"], "the ERROR column written"))
+    return "\n".join(rows)
+
+
 __all__ = ["COLMAP_MEAN", "MEAN", "MEDIAN", "RMS", "ErrorMeasure", "colmap_mean_error", "colmap_mean_line", "error_measure",
-           "observation_errors", "scene_error_measure"]
+           "info_error_lines", "observation_errors", "scene_error_measure", "solve_error_table", "solve_errors"]
