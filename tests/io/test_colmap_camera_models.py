@@ -162,3 +162,12 @@ def test_several_models_convert_to_bal_with_the_same_cost(data_dir, tmp_path):
     assert sbax_cost(bal) == pytest.approx(pycolmap_cost(folder), rel=1e-9)
     with pytest.raises(ValueError, match="fx"):
         convert_for_format(read_colmap(crane_with_cameras(data_dir, tmp_path / "b", ["PINHOLE_XY", "OPENCV"])), "bal")
+
+
+def test_a_camera_whose_missing_parameter_moved_is_not_written_in_its_model(data_dir, tmp_path):
+    folder = crane_with_cameras(data_dir, tmp_path, ["SIMPLE_RADIAL", "SIMPLE_PINHOLE"])
+    scene = read_colmap(folder)
+    scene.intrinsics[1, 3] = 1e-3  # SIMPLE_PINHOLE has no k: refined with the mask ignored
+    with pytest.raises(ValueError, match=r"camera 2 is SIMPLE_PINHOLE, but its values as SIMPLE_RADIAL"):
+        write_colmap(tmp_path / "out", scene)
+    assert not (tmp_path / "out").exists()

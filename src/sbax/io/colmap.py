@@ -1079,12 +1079,8 @@ def _embed(name: str, params: np.ndarray, target: str) -> tuple[np.ndarray, np.n
     p = NUM_INTRINSICS[CameraModel(target)]
     if name == target:
         return params.copy(), np.zeros(p, dtype=bool)
-    if target == "OPENCV":  # PINHOLE: fx, fy, cx, cy, then no distortion
-        own = params
-    elif name == "PINHOLE":  # fx == fy: f, cx, cy
-        own = params[[0, 2, 3]]
-    else:
-        own = params
+    # PINHOLE in a one-focal-length model (fx == fy): f, cx, cy; otherwise the parameters lead.
+    own = params[[0, 2, 3]] if name == "PINHOLE" and target != "OPENCV" else params
     out = np.zeros(p)
     out[: own.size] = own
     mask = np.ones(p, dtype=bool)
@@ -1155,11 +1151,12 @@ def _own_model_params(scene: Scene, model: CameraModel) -> tuple[list[str], list
             names.append(name)
             out.append(row.copy())
             continue
-        values, lacks = _embed(name, np.zeros(NUM_INTRINSICS[CameraModel(name)]), model.value)
+        _, lacks = _embed(name, np.zeros(NUM_INTRINSICS[CameraModel(name)]), model.value)
         if np.any(row[lacks] != 0):
             camera = ids[i] if ids is not None else i + 1
-            raise ValueError(f"camera {camera} is {name}, but its {model.value} values {row.tolist()} have a parameter "
-                             f"{name} lacks that is not 0: it cannot be written as {name}")
+            raise ValueError(f"camera {camera} is {name}, but its values as {model.value}, {row.tolist()}, are not 0 where "
+                             f"{name} has no parameter (extras['intrinsics_fixed'] not honoured?): it cannot be written "
+                             f"as {name}")
         if model.value == "OPENCV" or name != "PINHOLE":
             out.append(row[: NUM_INTRINSICS[CameraModel(name)]].copy())
         else:  # PINHOLE from f, cx, cy
