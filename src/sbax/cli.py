@@ -474,6 +474,7 @@ def _write_outputs(writes) -> list[str]:
 
 
 def cmd_solve(args) -> int:
+    from sbax.error_measures import solve_error_table, solve_errors
     from sbax.io.formats import load_scene, save_scene
     from sbax.memory import MemoryMeter, give_back_freed_arrays
     from sbax.progress import Progress
@@ -499,8 +500,11 @@ def cmd_solve(args) -> int:
                 progress.print(f"sbax: warning: {warning}", sys.stderr)
         with progress.phase("solving"):
             refined, summary = run_solve(scene, args, input_path=args.path, progress=progress, meter=meter)
+        errors = solve_errors(scene, refined, fmt) if (args.verbose >= 1 or args.report_json) and summary.usable else {}
         if args.verbose >= 1:
             progress.print(summary.full_report())
+            if errors:
+                progress.print(solve_error_table(errors, scene.num_observations))
         writes, code = [], 0
         if args.output:  # the refined solution first: a failing report never costs it
             if summary.usable:
@@ -510,6 +514,7 @@ def cmd_solve(args) -> int:
                 code = 1
         if args.report_json:
             report = _report(summary)
+            report.update(errors)
             report["peak_rss_mb"] = meter.peak_mb  # the process's peak up to the report (its writing excluded)
             report["memory"] = meter.to_dict()
             writes.append(("--report-json", args.report_json, lambda: _write_json(args.report_json, report)))
@@ -539,16 +544,17 @@ def _scene_warnings(scene) -> list[str]:
 
 
 def scene_statistics(scene) -> dict:
-    """What ``sbax info`` reports: sizes, the cost at the given values, and the warnings. NumPy only
-    (:mod:`sbax.projection`): no torch import, no kernel compilation."""
+    """What ``sbax info`` reports: sizes, the cost at the given values, the error measure and the
+    warnings. NumPy only (:mod:`sbax.projection`): no torch import, no kernel compilation."""
+    from sbax.error_measures import colmap_mean_error, error_measure
     from sbax.projection import scene_residuals
 
     tracks = np.bincount(scene.point_index, minlength=scene.num_points)
     per_cam = np.bincount(scene.camera_index, minlength=scene.num_cameras)
     r = scene_residuals(scene)
     sq = (r * r).sum(1)
-    finite = np.isfinite(sq)
     cost = 0.5 * float(sq.sum())
+    measure = error_measure(np.sqrt(sq))
     stats = {
         "camera_model": str(scene.camera_model),
         "num_cameras": scene.num_cameras,
@@ -557,11 +563,16 @@ def scene_statistics(scene) -> dict:
         "num_intrinsics_groups": int(scene.intrinsics.shape[0]),
         "initial_cost": cost,
         "mean_squared_error": float(sq.sum()) / max(1, scene.num_observations),
-        "rms_reprojection_error": math.sqrt(float(sq.sum()) / max(1, 2 * scene.num_observations)),
-        "median_reprojection_error": float(np.median(np.sqrt(sq[finite]))) if finite.any() else float("nan"),
+        **measure.to_dict(),
         "track_length": {"min": int(tracks.min()), "median": float(np.median(tracks)), "mean": float(tracks.mean()), "max": int(tracks.max())} if scene.num_points else {},
         "observations_per_camera": {"min": int(per_cam.min()), "median": float(np.median(per_cam)), "mean": float(per_cam.mean()), "max": int(per_cam.max())} if scene.num_cameras else {},
     }
+    colmap_mean = colmap_mean_error(scene)
+    if colmap_mean is not None:
+        stats["colmap_mean_reprojection_error_px"] = colmap_mean
+    models = scene.extras.get("colmap_camera_models")
+    if models is not None:
+        stats["colmap_camera_models"] = {name: models.count(name) for name in dict.fromkeys(models)}
     from sbax.diagnostics import scene_diagnostics
 
     found = scene_diagnostics(scene, np.sqrt(sq))
@@ -571,6 +582,7 @@ def scene_statistics(scene) -> dict:
 
 
 def cmd_info(args) -> int:
+    from sbax.error_measures import info_error_lines
     from sbax.io.formats import load_scene
 
     _require_input(args.path)
@@ -581,7 +593,9 @@ def cmd_info(args) -> int:
         print(json.dumps(stats, indent=1))
         return 0
     print(f"{args.path}")
-    print(f"  camera model        {stats['camera_model']} ({stats['num_intrinsics_groups']} intrinsics groups)")
+    models = stats.get("colmap_camera_models")
+    held = f"; COLMAP models {', '.join(f'{n} {k}' for k, n in models.items())}" if models else ""
+    print(f"  camera model        {stats['camera_model']} ({stats['num_intrinsics_groups']} intrinsics groups{held})")
     print(f"  cameras             {stats['num_cameras']}")
     print(f"  points              {stats['num_points']}")
     print(f"  observations        {stats['num_observations']}")
@@ -591,8 +605,8 @@ def cmd_info(args) -> int:
     if c:
         print(f"  obs per camera      min {c['min']}  median {c['median']:g}  mean {c['mean']:.1f}  max {c['max']}")
     print(f"  initial cost        {stats['initial_cost']:.9e}")
-    print(f"  MSE                 {stats['mean_squared_error']:.6e}  (sum |r|^2 / observations)")
-    print(f"  RMS reprojection    {stats['rms_reprojection_error']:.6e}")
+    for line in info_error_lines(stats):
+        print(f"  {line}")
     for w in stats["warnings"]:
         print(f"  warning: {w}")
     return 0
