@@ -7,7 +7,7 @@
 #                                            runtime dependencies
 #   scripts/bootstrap.sh test   (make test)  the above, plus what the tests need: Ceres, cmake and
 #                                            g++ (the benchmark peer), Chromium (the browser test of
-#                                            `sbax view`), Ray, pytest
+#                                            `sbax view`), GNU time (the memory benchmark), Ray, pytest
 #
 # Both end with `sbax warm-up`, which compiles every CPU kernel into numba's cache for this CPU and
 # prints how long it took, so that no solve compiles inside its clock.
@@ -19,7 +19,7 @@ profile=${1:-demo}
 case "$profile" in
   demo) PACKAGES=(libsuitesparse-dev libopenblas0-pthread gcc python3-venv python3-dev); EXTRAS="cholmod" ;;
   test) PACKAGES=(libsuitesparse-dev libopenblas0-pthread gcc python3-venv python3-dev
-                  libopenblas-pthread-dev libceres-dev cmake g++ pkg-config chromium); EXTRAS="test,cholmod,ray" ;;
+                  libopenblas-pthread-dev libceres-dev cmake g++ pkg-config chromium time); EXTRAS="test,cholmod,ray" ;;
   *) echo "usage: $0 [demo|test]" >&2; exit 2 ;;
 esac
 

@@ -58,7 +58,9 @@ def test_process_costs_measure_real_commands(ladybug):
     costs = mem.process_costs(sbax_command(), ladybug, dict(os.environ), runs=1)
     by = {c["command"]: c for c in costs}
     info = by["sbax info ladybug-49"]
-    assert info["ok"] and len(info["wall_s"]) == 1 and info["peak_rss_mb"] > 10
-    assert by["python -c 'import torch'"]["peak_rss_mb"] > info["peak_rss_mb"]  # info imports no torch
+    assert info["ok"] and len(info["wall_s"]) == 1 and info["peak_rss_mb"] > 10  # GNU time: the test set-up installs it
+    # each command's own peak, not this (large) test process's resident size inherited through fork
+    assert by["python -c 'import torch'"]["peak_rss_mb"] > 3 * info["peak_rss_mb"]  # info imports no torch
+    assert by["sbax --help"]["peak_rss_mb"] < info["peak_rss_mb"] + 50
     text = "\n".join(mem.render_process(costs))
     assert "| `sbax info ladybug-49` |" in text and "failed" not in text

@@ -32,29 +32,38 @@ BOUNDS = (("sbax-lm-iterative-schur", "ceres-iterative-schur", 1.1),
 
 def process_costs(sbax: list[str], ladybug: Path, env: dict, runs: int = 5) -> list[dict]:
     """Wall time (min / median / max of ``runs``, after one unmeasured warm run) and peak resident
-    memory (the child's ``ru_maxrss`` from ``wait4``) of commands that solve nothing, and of the
-    imports a solve pays for before any data."""
-    import os
+    memory of commands that solve nothing, and of the imports a solve pays for before any data.
+
+    The peak is GNU time's ``%M`` (the command's ``ru_maxrss``, GNU time itself a few MB): the
+    ``ru_maxrss`` of a child forked straight from this process would start at this process's own
+    resident size, which fork copies and exec keeps as the child's high-water mark. Without
+    ``/usr/bin/time`` the peak is not measured (None)."""
+    import shutil
     import subprocess
     import sys
+    import tempfile
     import time
 
+    gnu_time = shutil.which("time", path="/usr/bin:/bin")
     commands = [("sbax info ladybug-49", [*sbax, "info", str(ladybug)]), ("sbax --help", [*sbax, "--help"]),
                 ("python -c 'import torch'", [sys.executable, "-c", "import torch"]),
                 ("python -c 'import sbax.solver' (torch, numba, scipy)", [sys.executable, "-c", "import sbax.solver"])]
     out = []
-    for label, cmd in commands:
-        walls, peaks, ok = [], [], True
-        for k in range(runs + 1):
-            t0 = time.perf_counter()
-            proc = subprocess.Popen(cmd, env=env, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
-            _, status, usage = os.wait4(proc.pid, 0)
-            wall = time.perf_counter() - t0
-            ok = ok and os.waitstatus_to_exitcode(status) == 0
-            if k:  # the first run warms the page cache
-                walls.append(wall)
-                peaks.append(usage.ru_maxrss / 1024.0)
-        out.append({"command": label, "ok": ok, "wall_s": sorted(walls), "peak_rss_mb": max(peaks)})
+    with tempfile.TemporaryDirectory(prefix="sbax-process-") as tmp:
+        peak_file = Path(tmp) / "peak"
+        for label, cmd in commands:
+            walls, peaks, ok = [], [], True
+            for k in range(runs + 1):
+                full = [gnu_time, "-f", "%M", "-o", str(peak_file), *cmd] if gnu_time else cmd
+                t0 = time.perf_counter()
+                done = subprocess.run(full, env=env, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+                wall = time.perf_counter() - t0
+                ok = ok and done.returncode == 0
+                if k:  # the first run warms the page cache
+                    walls.append(wall)
+                    if gnu_time:
+                        peaks.append(int(peak_file.read_text().split()[-1]) / 1024.0)
+            out.append({"command": label, "ok": ok, "wall_s": sorted(walls), "peak_rss_mb": max(peaks) if peaks else None})
     return out
 
 
@@ -65,7 +74,8 @@ def render_process(costs: Sequence[Mapping] | None) -> list[str]:
              "| command | wall (s) | peak RSS (MB) | exit |", "|:---|---:|---:|:---|"]
     for c in costs:
         w = c["wall_s"]
-        lines.append(f"| `{c['command']}` | {w[0]:.2f} / {w[len(w) // 2]:.2f} / {w[-1]:.2f} | {c['peak_rss_mb']:.0f} | "
+        peak = "not measured (no /usr/bin/time)" if c["peak_rss_mb"] is None else f"{c['peak_rss_mb']:.0f}"
+        lines.append(f"| `{c['command']}` | {w[0]:.2f} / {w[len(w) // 2]:.2f} / {w[-1]:.2f} | {peak} | "
                      f"{'0' if c['ok'] else 'failed'} |")
     return lines + [""]
 
