@@ -25,7 +25,8 @@ from sbax.decomposition import (
 from sbax.decomposition.acceleration import chunked_cost, secant_extrapolation
 from sbax.decomposition.descriptors import DESCRIPTOR_GROUP, TransformedReprojection
 from sbax.evaluator import Evaluator
-from sbax.execution import LocalExecutor, make_executor
+from sbax.execution import LocalExecutor
+from sbax.plans import make_executor
 from sbax.io.formats import load_scene
 from sbax.losses import parse_loss
 from sbax.problem import Problem

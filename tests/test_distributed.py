@@ -87,7 +87,7 @@ def test_core_never_imports_ray():
 
 
 def test_missing_ray_is_a_clear_error_only_when_asked(monkeypatch):
-    from sbax.execution import make_executor
+    from sbax.plans import make_executor
 
     monkeypatch.setitem(sys.modules, "ray", None)  # import ray -> ImportError
     make_executor("local", num_workers=2).close()  # no ray needed

@@ -21,10 +21,12 @@ observations.
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass
 
 import numpy as np
 
+from sbax.errors import SbaxInputError
 from sbax.io.colmap import angle_axis_to_rotation_matrix
 from sbax.io.scene import CameraModel, Scene
 
@@ -84,3 +86,50 @@ def scene_diagnostics(scene: Scene, residual_norms: np.ndarray | None = None, *,
             add("outliers", big, f"{big} observations have a residual above {limit:.3g} ({outlier_factor:g} x the median "
                                  f"{median:.3g}): likely outliers, consider --loss cauchy:S or huber:S")
     return out
+
+
+def require_observations(scene, path: str, what: str) -> None:
+    """One line naming the file where a scene has nothing to work on."""
+    if scene.num_observations == 0:
+        dropped = scene.extras.get("bundler_dropped_observations") if isinstance(scene.extras, dict) else None
+        why = ""
+        if scene.num_cameras == 0 and dropped is not None:
+            why = f" (no camera is registered: every camera has f = 0; {dropped} observations dropped with them)"
+        elif scene.num_cameras == 0:
+            why = " (no cameras)"
+        raise SbaxInputError(str(path), f"the scene has no observations{why}: nothing to {what}")
+
+
+def scene_statistics(scene) -> dict:
+    """What ``sbax info`` reports: sizes, the initial cost and reprojection errors, track lengths, warnings."""
+    import torch
+
+    from sbax.ba import problem_from_scene
+    from sbax.evaluator import Evaluator
+
+    tracks = np.bincount(scene.point_index, minlength=scene.num_points)
+    per_cam = np.bincount(scene.camera_index, minlength=scene.num_cameras)
+    problem = problem_from_scene(scene)
+    r = Evaluator(problem).residuals(problem.values())[0]
+    sq = (r * r).sum(1)
+    finite = torch.isfinite(sq)
+    cost = 0.5 * float(sq.sum())
+    stats = {
+        "camera_model": str(scene.camera_model),
+        "num_cameras": scene.num_cameras,
+        "num_points": scene.num_points,
+        "num_observations": scene.num_observations,
+        "num_intrinsics_groups": int(scene.intrinsics.shape[0]),
+        "initial_cost": cost,
+        "mean_squared_error": float(sq.sum()) / max(1, scene.num_observations),
+        "rms_reprojection_error": math.sqrt(float(sq.sum()) / max(1, 2 * scene.num_observations)),
+        "median_reprojection_error": float(torch.sqrt(sq[finite]).median()) if bool(finite.any()) else float("nan"),
+        "track_length": {"min": int(tracks.min()), "median": float(np.median(tracks)), "mean": float(tracks.mean()), "max": int(tracks.max())} if scene.num_points else {},
+        "observations_per_camera": {"min": int(per_cam.min()), "median": float(np.median(per_cam)), "mean": float(per_cam.mean()), "max": int(per_cam.max())} if scene.num_cameras else {},
+    }
+    from sbax.diagnostics import scene_diagnostics
+
+    found = scene_diagnostics(scene, torch.sqrt(sq).detach().cpu().numpy())
+    stats["warnings"] = [w.message for w in found]
+    stats["warning_counts"] = {w.kind: w.count for w in found}
+    return stats

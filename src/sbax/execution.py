@@ -7,8 +7,8 @@ each task when asked); the executor returns the results in the order of the task
 the GIL in their kernels), and takes a task from the iterable only when a worker is free: with
 a generator of sub-problems, at most ``num_workers`` of them (and their Jacobians) are alive at
 once, each dropped when its result is back. The Ray executor lives
-in :mod:`sbax.distributed`; the core never imports ray, and asking for it without ray
-installed is a clear error.
+in :mod:`sbax.distributed`, above this module; :func:`sbax.plans.make_executor` picks one of
+the two, so the core never imports ray, and asking for it without ray installed is a clear error.
 
 >>> with LocalExecutor(num_workers=2) as ex:
 ...     ex.map(abs, [-1, 2, -3])
@@ -81,19 +81,3 @@ class LocalExecutor:
 
     def __exit__(self, *exc):
         self.close()
-
-
-def make_executor(kind: ExecutorType | str = ExecutorType.LOCAL, *, num_workers: int = 1, address: str | None = None,
-                  start_timeout_s: float = DEFAULT_START_TIMEOUT_S,
-                  task_timeout_s: float | None = DEFAULT_TASK_TIMEOUT_S) -> Executor:
-    """The executor of that kind; ``ray`` needs the ``ray`` package (imported only here). The
-    timeouts bound Ray's start and its waits for results (see :mod:`sbax.distributed.runtime`)."""
-    kind = ExecutorType(kind)
-    if kind == ExecutorType.LOCAL:
-        return LocalExecutor(num_workers)
-    try:
-        from sbax.distributed import RayExecutor
-    except ImportError as exc:  # ray missing, or the distributed module not importable
-        raise RuntimeError(f"--executor ray needs the 'ray' package (pip install 'ray[default]'): {exc}") from exc
-    return RayExecutor(num_workers=num_workers, address=address, start_timeout_s=start_timeout_s,
-                       task_timeout_s=task_timeout_s)

@@ -18,7 +18,8 @@ import torch
 from sbax.clustering import ClusteringOptions
 from sbax.decomposition import DecompositionOptions, DomainDecompositionMinimizer
 from sbax.evaluator import Evaluator, EvaluatorOptions
-from sbax.execution import DEFAULT_START_TIMEOUT_S, DEFAULT_TASK_TIMEOUT_S, ExecutorType, make_executor
+from sbax.execution import DEFAULT_START_TIMEOUT_S, DEFAULT_TASK_TIMEOUT_S, ExecutorType
+from sbax.plans import make_executor
 from sbax.linear_solvers import LinearSolverOptions, LinearSolverType, make_linear_solver, options_for
 from sbax.minimizers import TrustRegionMinimizer, TrustRegionOptions, TrustRegionStrategyType
 from sbax.minimizers.state import TrustRegionState

@@ -37,3 +37,17 @@ class PhaseTimes:
 
     def to_dict(self) -> dict[str, dict[str, float]]:
         return {k: {"time_s": self.times[k], "calls": self.calls[k]} for k in self.times}
+
+
+def peak_rss_mb() -> float:
+    """This process's own peak resident memory (VmHWM), in MiB."""
+    try:
+        with open("/proc/self/status") as f:
+            for line in f:
+                if line.startswith("VmHWM:"):
+                    return int(line.split()[1]) / 1024.0
+    except OSError:
+        pass
+    import resource
+
+    return resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0

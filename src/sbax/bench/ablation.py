@@ -108,9 +108,9 @@ def render(records: Sequence[Mapping], figure_paths: Sequence[str] = ()) -> str:
 def plot(records: Sequence[Mapping], out_dir: str | Path) -> list[str]:
     """Fig. 9a (normalised final loss vs Γ) and Fig. 8 (cost per iteration, λ ≥ 0.1) per problem."""
     from sbax.bench.metrics import current_costs
-    from sbax.bench.report import _pyplot, _safe
+    from sbax.bench.report import pyplot, safe_name
 
-    plt = _pyplot()
+    plt = pyplot()
     idx = _by(records)
     out = []
     for p in dict.fromkeys(r["problem"] for r in records):
@@ -138,7 +138,7 @@ def plot(records: Sequence[Mapping], out_dir: str | Path) -> list[str]:
         b.set_title(f"{p}: λ ≥ 0.1 (Fig. 8), STBA vs STBA-fixed")
         b.legend(fontsize=8)
         fig.tight_layout()
-        path = Path(out_dir) / f"ablation-{_safe(p)}.png"
+        path = Path(out_dir) / f"ablation-{safe_name(p)}.png"
         try:
             with atomic_output(path, make_parents=False) as tmp:  # a temporary .png beside it, renamed
                 fig.savefig(tmp, dpi=110, format="png")

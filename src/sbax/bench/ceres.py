@@ -26,6 +26,7 @@ import fcntl
 import gzip
 import json
 import os
+import re
 import shutil
 import signal
 import subprocess
@@ -33,6 +34,7 @@ import tempfile
 import time
 from pathlib import Path
 
+from sbax.bench.paths import project_root
 from sbax.errors import SbaxInputError
 
 __all__ = ["build_ceres_driver", "run_ceres", "ceres_available", "source_dir"]
@@ -48,18 +50,17 @@ _CHOICES = {
     "dogleg": ("traditional", "subspace"),
     "sparse_library": ("suite_sparse", "eigen_sparse"),
 }
-_REPO_ROOT = Path(__file__).resolve().parents[3]  # src/sbax/bench/ceres.py -> repo
 
 
 def source_dir() -> Path:
     """The folder holding ``ceres_bal_driver.cc`` and its ``CMakeLists.txt``."""
-    return _REPO_ROOT / "bench" / "ceres"
+    return project_root() / "bench" / "ceres"
 
 
 def _default_build_dir() -> Path:
     # Editable install / source checkout: <repo>/build/ceres (git-ignored); otherwise a cache.
-    if (source_dir() / "ceres_bal_driver.cc").is_file() and (_REPO_ROOT / "pyproject.toml").is_file():
-        return _REPO_ROOT / "build" / "ceres"
+    if (source_dir() / "ceres_bal_driver.cc").is_file() and (project_root() / "pyproject.toml").is_file():
+        return project_root() / "build" / "ceres"
     return Path.home() / ".cache" / "sbax" / "ceres"
 
 
@@ -242,3 +243,13 @@ def run_ceres(
     result["brief_report"] = stdout.splitlines()[-1] if stdout else ""
     result["command"] = cmd
     return result
+
+
+def ceres_evaluations(full_report: str) -> dict:
+    """The residual and Jacobian evaluation counts of a Ceres full report."""
+    out = {}
+    for key, label in (("num_residual_evaluations", r"Residual only evaluation"), ("num_jacobian_evaluations", r"Jacobian & residual evaluation")):
+        m = re.search(label + r"\s+[\d.eE+-]+\s+\((\d+)\)", full_report or "")
+        if m:
+            out[key] = int(m.group(1))
+    return out

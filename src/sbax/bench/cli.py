@@ -28,11 +28,12 @@ def _names(text: str | None) -> list[str] | None:
 
 
 def add_bench_parser(sub) -> None:
-    from sbax.cli import AT_LEAST_ONE, POSITIVE
+    from sbax.arguments import AT_LEAST_ONE, POSITIVE
 
     p = sub.add_parser("bench", help="the benchmark suite (sbax against Ceres, side by side)")
     p.add_argument("--suite", default="quick", help="tiny | quick | full | evals (see sbax.bench.suite.SUITES)")
     p.add_argument("--output-dir", default="bench-results", help="where the runs' results, logs and reports go")
+    p.add_argument("--data-dir", help="the real BAL files (default: $SBAX_BAL_DATA, else ../shared/data/bal beside the project)")
     p.add_argument("--problems", help="comma-separated problem names (default: the suite's)")
     p.add_argument("--solvers", help="comma-separated solver names (default: the suite's)")
     p.add_argument("--repeats", type=AT_LEAST_ONE, help="runs per (problem, solver) (evals: timing repeats)")
@@ -79,7 +80,9 @@ def check_bench_outputs(output_dir: str, suite: str, *, report_only: bool = Fals
     specs = [OutputSpec("--output-dir", output_dir, kind="folder", writes=(*BENCH_FILES, f"suite-{suite}.json"))]
     if benchmarks_md:
         if repo_root is None:
-            from sbax.bench.suite import REPO_ROOT as repo_root
+            from sbax.bench.records import project_root
+
+            repo_root = project_root()
         why = " (--no-benchmarks-md leaves it alone)"
         specs += [OutputSpec("BENCHMARKS.md" + why, str(repo_root / "BENCHMARKS.md")),
                   OutputSpec("docs/bench" + why, str(repo_root / "docs" / "bench"), kind="folder")]
@@ -106,11 +109,11 @@ def cmd_bench(args) -> int:
     if args.list:
         return _list()
     check_bench_outputs(args.output_dir, args.suite, report_only=args.report_only, benchmarks_md=not args.no_benchmarks_md)
-    from sbax.bench.suite import _display
+    from sbax.bench.records import display
 
-    command = _display(list(sys.argv)) if sys.argv[1:2] == ["bench"] else None
+    command = display(list(sys.argv)) if sys.argv[1:2] == ["bench"] else None
     return run_suite(
         args.suite, args.output_dir, problems=_names(args.problems), solvers=_names(args.solvers), repeats=args.repeats,
         timeout_s=args.timeout, max_iterations=args.max_iterations, report_only=args.report_only,
-        benchmarks_md=not args.no_benchmarks_md, command=command,
+        benchmarks_md=not args.no_benchmarks_md, command=command, data_dir=args.data_dir,
     )  # fmt: skip

@@ -86,7 +86,7 @@ def _worker(path: str, variant: str, repeats: int, threads: int) -> dict:
         t0 = time.perf_counter()
         ev.residuals(values)
         res_times.append(time.perf_counter() - t0)
-    from sbax.cli import peak_rss_mb
+    from sbax.timing import peak_rss_mb
 
     return {
         "num_observations": scene.num_observations, "num_cameras": scene.num_cameras, "num_points": scene.num_points,
@@ -124,8 +124,7 @@ def _run_worker(path: str, variant: str, repeats: int, threads: int, timeout_s: 
 
 
 def _run_ceres_eval(path: str, threads: int, timeout_s: float) -> dict:
-    from sbax.bench.ceres import ceres_available, run_ceres
-    from sbax.bench.suite import _ceres_evaluations
+    from sbax.bench.ceres import ceres_available, ceres_evaluations, run_ceres
 
     if not ceres_available():
         return {"status": "unavailable", "error": "needs cmake, a C++ compiler and libceres-dev"}
@@ -135,7 +134,7 @@ def _run_ceres_eval(path: str, threads: int, timeout_s: float) -> dict:
         return {"status": "timeout", "error": str(exc)}
     except Exception as exc:  # noqa: BLE001 - reported, not raised
         return {"status": "failed", "error": str(exc)[-1500:]}
-    counts = _ceres_evaluations(r.get("full_report", ""))
+    counts = ceres_evaluations(r.get("full_report", ""))
     nj = counts.get("num_jacobian_evaluations") or r.get("num_successful_steps")
     nr = counts.get("num_residual_evaluations")
     n = r["num_observations"]
@@ -159,11 +158,22 @@ def _write_text(path: Path, text: str) -> None:
 
 
 def run_evals(out: Path, *, benchmarks_md: bool = True, command: str | None = None, report_only: bool = False,
-              log=print, repeats: int | None = None, problems=PROBLEMS, threads: int = 2, timeout_s: float = 900.0) -> int:  # fmt: skip
+              log=print, repeats: int | None = None, problems=PROBLEMS, threads: int = 2, timeout_s: float = 900.0,
+              data_dir=None) -> int:  # fmt: skip
     from sbax.bench import report as rep
-    from sbax.bench.suite import PROBLEMS as SPECS
-    from sbax.bench.suite import REPO_ROOT, _append_jsonl, _clean, git_info, load_results, machine_info, prepare_problems, thread_env
-    from sbax.bench.suite import _loadavg
+    from sbax.bench.paths import data_root
+    from sbax.bench.records import (
+        append_jsonl,
+        clean,
+        git_info,
+        load_results,
+        loadavg,
+        machine_info,
+        project_root,
+        thread_env,
+    )
+    from sbax.bench.specs import PROBLEMS as SPECS
+    from sbax.bench.specs import prepare_problems
 
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
@@ -186,7 +196,7 @@ def run_evals(out: Path, *, benchmarks_md: bool = True, command: str | None = No
             log(f"Ceres driver unavailable: {exc}")
         with thread_env(threads):
             machine, git = machine_info(ceres_bin), git_info()
-        ready, skipped = prepare_problems(problems, SPECS, out / "data", log)
+        ready, skipped = prepare_problems(problems, SPECS, out / "data", log, bal_dir=data_root(data_dir))
         for name, info in ready.items():
             for variant in (*VARIANTS, "ceres"):
                 if variant == "ceres":
@@ -196,31 +206,31 @@ def run_evals(out: Path, *, benchmarks_md: bool = True, command: str | None = No
                     res = _run_worker(info["path"], variant, n_rep, threads, timeout_s)
                 rec = {"suite": "evals", "run_id": run_id, "problem": name, "variant": variant, "repeats": n_rep,
                        "threads": threads, **res, "machine": machine, "git": git}  # fmt: skip
-                _append_jsonl(results, rec)
+                append_jsonl(results, rec)
                 if res.get("status") == "ok":
                     log(f"  {variant:<15s} {res['ms_per_evaluation']:9.2f} ms / evaluation  {res['observations_per_s'] / 1e6:7.2f} M obs/s")
                 else:
                     log(f"  {variant:<15s} {res.get('status')}: {res.get('error')}")
         meta = {"suite": "evals", "run_id": run_id, "command": command, "started": started.isoformat(timespec="seconds"),
                 "elapsed_s": time.perf_counter() - t_start, "timing_repeats": n_rep, "threads": threads, "skipped_problems": skipped,
-                "machine": machine, "git": git, "load_average_end": _loadavg()}  # fmt: skip
-        _write_text(meta_path, json.dumps(_clean(meta), indent=1))
+                "machine": machine, "git": git, "load_average_end": loadavg()}  # fmt: skip
+        _write_text(meta_path, json.dumps(clean(meta), indent=1))
     recs = [r for r in load_results(results) if r.get("run_id") == meta.get("run_id")] or load_results(results)
     text = render_evals(recs, meta)
     _write_text(out / "evals.md", text)
     log(f"wrote {out / 'evals.md'}")
     if benchmarks_md:
-        rep.update_benchmarks_md(REPO_ROOT / "BENCHMARKS.md", "evals", render_evals(recs, meta, heading_level=2))
-        log(f"updated {REPO_ROOT / 'BENCHMARKS.md'} (section evals)")
+        rep.update_benchmarks_md(project_root() / "BENCHMARKS.md", "evals", render_evals(recs, meta, heading_level=2))
+        log(f"updated {project_root() / 'BENCHMARKS.md'} (section evals)")
     return 0
 
 
 def render_evals(records, meta, heading_level: int = 1) -> str:
-    from sbax.bench.report import _fmt, _header_lines, _table
+    from sbax.bench.report import fmt, header_lines, table
 
     h = "#" * heading_level
     lines = [f"{h} Evaluation micro-benchmark (`evals`): residual + Jacobian evaluations per second", ""]
-    lines += _header_lines(meta, records)
+    lines += header_lines(meta, records)
     lines.append(f"* Timing: median of {meta.get('timing_repeats', '?')} evaluations after one warm-up, {meta.get('threads', 2)} threads, "
                  "each path in a fresh process")  # fmt: skip
     lines.append("")
@@ -240,11 +250,11 @@ def render_evals(records, meta, heading_level: int = 1) -> str:
                 continue
             rel = (r["ms_per_evaluation"] / base["ms_per_evaluation"]) if base.get("status") == "ok" else math.nan
             rows.append([
-                p, f"`{v}`", _DESCRIPTIONS[v], r.get("num_observations"), _fmt(r["ms_per_evaluation"], 4),
-                _fmt(r["observations_per_s"] / 1e6, 4), _fmt(rel, 3) + "×" if math.isfinite(rel) else "–",
-                _fmt(r.get("residual_ms_per_evaluation", math.nan), 4), _fmt(r.get("peak_rss_mb", math.nan), 4),
+                p, f"`{v}`", _DESCRIPTIONS[v], r.get("num_observations"), fmt(r["ms_per_evaluation"], 4),
+                fmt(r["observations_per_s"] / 1e6, 4), fmt(rel, 3) + "×" if math.isfinite(rel) else "–",
+                fmt(r.get("residual_ms_per_evaluation", math.nan), 4), fmt(r.get("peak_rss_mb", math.nan), 4),
             ])  # fmt: skip
-    lines.append(_table(["problem", "path", "what", "observations", "ms / residual+Jacobian evaluation", "M observations / s",
+    lines.append(table(["problem", "path", "what", "observations", "ms / residual+Jacobian evaluation", "M observations / s",
                          "time vs numba", "ms / residual-only evaluation", "peak MB"], rows, left=3))  # fmt: skip
     lines.append("")
     lines.append(

@@ -23,7 +23,14 @@ import statistics
 from collections.abc import Mapping, Sequence
 from pathlib import Path
 
-from sbax.bench.metrics import TAUS, as_float, current_costs, finite, performance_profile, problem_metrics
+from sbax.bench.metrics import (
+    TAUS,
+    as_float,
+    current_costs,
+    finite,
+    performance_profile,
+    problem_metrics,
+)
 from sbax.io._text import atomic_output
 
 __all__ = [
@@ -93,7 +100,7 @@ def solver_columns(records: Sequence[Mapping]) -> tuple[list[str], dict[str, str
 # Cells
 
 
-def _fmt(x: float, digits: int = 4) -> str:
+def fmt(x: float, digits: int = 4) -> str:
     if x is None or not isinstance(x, (int, float)) or math.isnan(x):
         return "–"
     if math.isinf(x):
@@ -122,16 +129,16 @@ def cell(record: Mapping | None, value: float | None, digits: int = 4, *, show_l
         return "–"
     status = record.get("status")
     if status == "ok":
-        text = _fmt(value, digits) + unit
+        text = fmt(value, digits) + unit
         return text + (_limit_mark(record) if show_limit else "")
     if status == "diverged":
-        return f"**diverged** ({_fmt(value, digits)}{unit})" if value is not None and not (isinstance(value, float) and math.isnan(value)) else "**diverged**"
+        return f"**diverged** ({fmt(value, digits)}{unit})" if value is not None and not (isinstance(value, float) and math.isnan(value)) else "**diverged**"
     if status == "failed" and value is not None and isinstance(value, float) and math.isfinite(value):
-        return f"**failed** ({_fmt(value, digits)}{unit})"
+        return f"**failed** ({fmt(value, digits)}{unit})"
     return f"**{status}**"
 
 
-def _table(header: Sequence[str], rows: Sequence[Sequence[str]], left: int = 1) -> str:
+def table(header: Sequence[str], rows: Sequence[Sequence[str]], left: int = 1) -> str:
     """A Markdown table; the first ``left`` columns are left-aligned, the rest right-aligned."""
     lines = ["| " + " | ".join(header) + " |"]
     lines.append("|" + "|".join([":---" if i < left else "---:" for i in range(len(header))]) + "|")
@@ -176,7 +183,7 @@ def render_report(
     out: list[str] = []
     out.append(f"{h} Benchmark suite `{suite}`" + (f": {meta['description']}" if meta.get("description") else ""))
     out.append("")
-    out.extend(_header_lines(meta, records))
+    out.extend(header_lines(meta, records))
     out.append("")
 
     # Problems
@@ -193,10 +200,10 @@ def render_report(
         rows.append([
             p, info.get("description", info.get("source", "")), rep.get("num_cameras") or info.get("num_cameras") or "–",
             rep.get("num_points") or info.get("num_points") or "–", n or "–",
-            _fmt(2 * f0 / n) if n else "–", _fmt(as_float(info.get("truth_mse"))) if info.get("truth_mse") is not None else "–",
-            _fmt(2 * ref["fstar"] / n) if (ref and n) else "–", f"`{ref['solver']}`" if ref else "**none finished**",
+            fmt(2 * f0 / n) if n else "–", fmt(as_float(info.get("truth_mse"))) if info.get("truth_mse") is not None else "–",
+            fmt(2 * ref["fstar"] / n) if (ref and n) else "–", f"`{ref['solver']}`" if ref else "**none finished**",
         ])  # fmt: skip
-    out.append(_table(["problem", "what", "cameras", "points", "observations", "initial MSE", "ground-truth MSE",
+    out.append(table(["problem", "what", "cameras", "points", "observations", "initial MSE", "ground-truth MSE",
                        "best MSE (F*)", "reference solver for F*"], rows, left=2))  # fmt: skip
     skipped = meta.get("skipped_problems") or {}
     if skipped:
@@ -227,7 +234,7 @@ def render_report(
                 m = metrics.get((p, s))
                 row.append(cell(r, value_of(m, p) if m else None, digits, show_limit=show_limit, unit=unit) if r else "–")
             rows.append(row)
-        out.append(_table(["problem", *[f"`{s}`" for s in solvers]], rows))
+        out.append(table(["problem", *[f"`{s}`" for s in solvers]], rows))
         out.append("")
         if note:
             out.append(note)
@@ -259,9 +266,9 @@ def render_report(
             vals = [metrics[(p, s)]["final_cost"] / metrics[(p, qref)]["final_cost"] for p in problems
                     if (p, s) in metrics and (p, qref) in metrics and finite(metrics[(p, s)]["final_cost"])
                     and finite(metrics[(p, qref)]["final_cost"]) and metrics[(p, qref)]["final_cost"] > 0]
-            medians.append(_fmt(statistics.median(vals), 5) if vals else "–")
+            medians.append(fmt(statistics.median(vals), 5) if vals else "–")
         rows.append(medians)
-        out.append(_table(["problem", *[f"`{s}`" for s in solvers]], rows))
+        out.append(table(["problem", *[f"`{s}`" for s in solvers]], rows))
         out.append("")
     for target, peers in meta.get("speedups") or ():
         out.append(f"{hh} `{target}` against the fastest of " + ", ".join(f"`{q}`" for q in peers))
@@ -274,9 +281,9 @@ def render_report(
                 best = min(peer_t, key=peer_t.get) if peer_t else None
                 tt = mt["time_to_tau"][tau] if mt else math.inf
                 bt = peer_t[best] if best else math.inf
-                rows.append([p, f"τ = {tau:g}", _fmt(tt, 3), f"`{best}`" if best else "–", _fmt(bt, 3),
-                             _fmt(bt / tt, 3) + "×" if (finite(tt) and finite(bt) and tt > 0) else "–"])
-        out.append(_table(["problem", "τ", f"`{target}` (s)", "fastest peer", "its time (s)", "speed-up"], rows, left=2))
+                rows.append([p, f"τ = {tau:g}", fmt(tt, 3), f"`{best}`" if best else "–", fmt(bt, 3),
+                             fmt(bt / tt, 3) + "×" if (finite(tt) and finite(bt) and tt > 0) else "–"])
+        out.append(table(["problem", "τ", f"`{target}` (s)", "fastest peer", "its time (s)", "speed-up"], rows, left=2))
         out.append("")
         out.append("Speed-up = the fastest peer's time to τ / the target's (medians over the repeats); above 1: the target is faster.")
         out.append("")
@@ -297,9 +304,9 @@ def render_report(
             elif r.get("status") != "ok":
                 row.append(f"**{r.get('status')}**")
             else:
-                row.append(" / ".join(_fmt(m["time_to_tau"][t], 3) for t in TAUS))
+                row.append(" / ".join(fmt(m["time_to_tau"][t], 3) for t in TAUS))
         rows.append(row)
-    out.append(_table(["problem", *[f"`{s}`" for s in solvers]], rows))
+    out.append(table(["problem", *[f"`{s}`" for s in solvers]], rows))
     out.append("")
 
     out.append(f"{hh} Total solver time (s) [iterations]")
@@ -316,10 +323,10 @@ def render_report(
             if r.get("report"):
                 base += f" [{m['num_iterations']}]"
             if r.get("status") == "timeout":
-                base = f"**timeout** (> {_fmt(as_float((r.get('settings') or {}).get('timeout_s')), 3)} s wall)"
+                base = f"**timeout** (> {fmt(as_float((r.get('settings') or {}).get('timeout_s')), 3)} s wall)"
             row.append(base)
         rows.append(row)
-    out.append(_table(["problem", *[f"`{s}`" for s in solvers]], rows))
+    out.append(table(["problem", *[f"`{s}`" for s in solvers]], rows))
     out.append("")
     out.append(
         "Iterations are the steps after iteration 0 for both solvers (Ceres's own count, which includes iteration 0, "
@@ -358,13 +365,13 @@ def render_report(
                         return "–"
                     if r.get("status") in ("timeout", "unavailable") or not r.get("report"):
                         return f"**{r.get('status')}**"
-                    return _fmt(v, digits) + ("" if r.get("status") == "ok" else f" ({r.get('status')})")
+                    return fmt(v, digits) + ("" if r.get("status") == "ok" else f" ({r.get('status')})")
 
                 def ratio(x, y):
-                    return _fmt(x / y, 3) + "×" if (finite(x) and finite(y) and y > 0) else "–"
+                    return fmt(x / y, 3) + "×" if (finite(x) and finite(y) and y > 0) else "–"
 
                 rows.append([p, f"`{a}` / `{b}`", side(ra, ta), side(rb, tb), ratio(ta, tb), side(ra, ma_, 4), side(rb, mb_, 4), ratio(ma_, mb_)])
-        out.append(_table(["problem", "pair", "sbax s/iter", "Ceres s/iter", "ratio", "sbax MB", "Ceres MB", "ratio"], rows, left=2))
+        out.append(table(["problem", "pair", "sbax s/iter", "Ceres s/iter", "ratio", "sbax MB", "Ceres MB", "ratio"], rows, left=2))
         out.append("")
         out.append("Per-iteration time: the median over iterations ≥ 1 of each run. A ratio above 1 means sbax is slower / larger.")
         out.append("")
@@ -380,7 +387,7 @@ def render_report(
             prof = performance_profile(times[tau], alphas)
             for s in solvers:
                 rows.append([f"τ = {tau:g}", f"`{s}`", *[f"{v:.2f}" for v in prof.get(s, [0.0] * len(alphas))]])
-        out.append(_table(["τ", "solver", *[f"ρ(α = {a:g})" for a in alphas]], rows, left=2))
+        out.append(table(["τ", "solver", *[f"ρ(α = {a:g})" for a in alphas]], rows, left=2))
         out.append("")
         out.append(
             f"Dolan–Moré: ρ_s(α) = fraction of the {len(problems)} problems on which solver s reaches τ within α times the "
@@ -426,7 +433,7 @@ def render_report(
     return "\n".join(out).rstrip() + "\n"
 
 
-def _header_lines(meta: Mapping, records: Sequence[Mapping]) -> list[str]:
+def header_lines(meta: Mapping, records: Sequence[Mapping]) -> list[str]:
     machine = meta.get("machine") or next((r.get("machine") for r in records if r.get("machine")), {}) or {}
     git = meta.get("git") or next((r.get("git") for r in records if r.get("git")), {}) or {}
     settings = meta.get("settings") or next((r.get("settings") for r in records if r.get("settings")), {}) or {}
@@ -458,8 +465,8 @@ def _header_lines(meta: Mapping, records: Sequence[Mapping]) -> list[str]:
         lines.append("* BLAS: " + "; ".join(parts))
         la, la_end = machine.get("load_average"), meta.get("load_average_end")
         if la or la_end:
-            fmt = lambda v: " / ".join(f"{x:g}" for x in v) if v else "?"  # noqa: E731
-            lines.append(f"* Load average (1 / 5 / 15 min) at the start: {fmt(la)}; at the end: {fmt(la_end)} "
+            loads = lambda v: " / ".join(f"{x:g}" for x in v) if v else "?"  # noqa: E731
+            lines.append(f"* Load average (1 / 5 / 15 min) at the start: {loads(la)}; at the end: {loads(la_end)} "
                          f"(on a shared {machine.get('cores_available')}-core machine other work makes the timings noisy)")  # fmt: skip
         te = machine.get("thread_env") or {}
         if te:
@@ -494,7 +501,7 @@ def _tau_times(records, metrics, solvers, problems) -> dict[float, dict[str, dic
 
 def _save_figure(fig, path: Path) -> None:
     """``fig`` as a PNG at ``path``, atomically (a temporary ``.png`` beside it, renamed); closed."""
-    plt = _pyplot()
+    plt = pyplot()
     try:
         with atomic_output(path, make_parents=False) as tmp:
             fig.savefig(tmp, dpi=90, format="png")
@@ -502,11 +509,11 @@ def _save_figure(fig, path: Path) -> None:
         plt.close(fig)
 
 
-def _safe(name: str) -> str:
+def safe_name(name: str) -> str:
     return re.sub(r"[^A-Za-z0-9._-]+", "_", str(name))
 
 
-def _pyplot():
+def pyplot():
     import matplotlib
 
     matplotlib.use("Agg")
@@ -523,7 +530,7 @@ def _styles(solvers):
 
 def plot_profiles(records: Sequence[Mapping], path: str | Path, problems: Sequence[str] | None = None) -> Path:
     """Dolan–Moré performance profiles, one panel per τ (0.1, 0.01, 0.001)."""
-    plt = _pyplot()
+    plt = pyplot()
     import numpy as np
 
     _, metrics = problem_metrics(records)
@@ -561,7 +568,7 @@ def plot_profiles(records: Sequence[Mapping], path: str | Path, problems: Sequen
 
 def plot_convergence(records: Sequence[Mapping], problem: str, path: str | Path) -> Path | None:
     """Cost against cumulative solver time (log-log) of every run on ``problem`` that reported iterations."""
-    plt = _pyplot()
+    plt = pyplot()
     runs = [r for r in records if r.get("problem") == problem and (r.get("report") or {}).get("iterations")]
     solvers, _ = solver_columns(records)
     styles = _styles(solvers)
@@ -603,7 +610,7 @@ def write_plots(records: Sequence[Mapping], out_dir: str | Path, meta: Mapping |
     problems = _problems_in_order(records, meta or {})
     paths = [str(plot_profiles(records, out_dir / "profiles.png", problems))]
     for p in problems:
-        q = plot_convergence(records, p, out_dir / f"convergence-{_safe(p)}.png")
+        q = plot_convergence(records, p, out_dir / f"convergence-{safe_name(p)}.png")
         if q is not None:
             paths.append(str(q))
     return paths

@@ -1,7 +1,7 @@
 """Distributed solving on Ray: DeepLM's sub-problems as Ray tasks, STBA over sharded actors.
 
 Only this package imports ``ray`` (the core reaches it through
-:func:`sbax.execution.make_executor` and ``--executor ray``). :class:`RayExecutor` runs
+:func:`sbax.plans.make_executor` and ``--executor ray``). :class:`RayExecutor` runs
 independent tasks (:mod:`sbax.distributed.executor`); :func:`solve_distributed_stba` runs STBA
 with the observations sharded over Ray actors (:mod:`sbax.distributed.stba`).
 """

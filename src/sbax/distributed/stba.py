@@ -639,12 +639,12 @@ def solve_distributed_stba(problem: Problem, options, callbacks=None, *, state_c
                            backend: str = "ray"):
     """STBA with the observations sharded over Ray actors (one per worker of the executor that
     ``options.execution`` names); returns ``(values, summary)`` as :func:`sbax.solver.solve`."""
-    from sbax.execution import make_executor
+    from sbax.distributed.executor import RayExecutor
     from sbax.minimizers import TrustRegionMinimizer
 
     ex = options.execution
-    executor = make_executor("ray", num_workers=ex.num_workers, address=ex.address, start_timeout_s=ex.start_timeout_s,
-                             task_timeout_s=ex.task_timeout_s) if backend == "ray" else None
+    executor = RayExecutor(num_workers=ex.num_workers, address=ex.address, start_timeout_s=ex.start_timeout_s,
+                           task_timeout_s=ex.task_timeout_s) if backend == "ray" else None
     try:
         num_shards = executor.num_workers if executor is not None else ex.num_workers
         parts = build_distributed_stba(problem, options, num_shards, backend=backend)

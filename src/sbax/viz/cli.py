@@ -8,7 +8,8 @@ from __future__ import annotations
 import argparse
 from pathlib import Path
 
-from sbax.cli import COUNT, SEED, float_in, int_in, require_observations
+from sbax.arguments import COUNT, SEED, float_in, int_in
+from sbax.diagnostics import require_observations
 from sbax.io._text import atomic_output
 
 DPI = int_in(10, 1200)

@@ -1,0 +1,228 @@
+"""The command line's vocabulary, below every command: argument types, the ``sbax solve`` options
+and the one translation of parsed arguments into :class:`~sbax.solver.SolverOptions`
+(:func:`options_from_args`), used by ``sbax solve``, ``sbax demo`` and the benchmark suite.
+"""
+
+from __future__ import annotations
+
+import argparse
+import math
+import re
+from dataclasses import replace
+
+from sbax.execution import DEFAULT_START_TIMEOUT_S, DEFAULT_TASK_TIMEOUT_S
+
+MAX_SEED = 2**63 - 1
+MAX_THREADS = 1024
+
+
+def float_in(low: float | None = None, high: float | None = None, *, above: bool = False):
+    """An argparse type: a finite float (NaN and Inf refused) in [low, high] ((low, high] with ``above``)."""
+
+    def parse(text: str) -> float:
+        try:
+            value = float(text)
+        except ValueError:
+            raise argparse.ArgumentTypeError(f"expected a number, got {text!r}") from None
+        if not math.isfinite(value):
+            raise argparse.ArgumentTypeError(f"expected a finite number, got {text!r}")
+        if low is not None and (value <= low if above else value < low):
+            raise argparse.ArgumentTypeError(f"must be {'>' if above else '>='} {low:g}, got {text!r}")
+        if high is not None and value > high:
+            raise argparse.ArgumentTypeError(f"must be <= {high:g}, got {text!r}")
+        return value
+
+    parse.__name__ = "number"
+    return parse
+
+
+def int_in(low: int | None = None, high: int | None = None):
+    """An argparse type: an integer in [low, high]."""
+
+    def parse(text: str) -> int:
+        try:
+            value = int(text)
+        except ValueError:
+            raise argparse.ArgumentTypeError(f"expected an integer, got {text!r}") from None
+        if low is not None and value < low:
+            raise argparse.ArgumentTypeError(f"must be >= {low}, got {text!r}")
+        if high is not None and value > high:
+            raise argparse.ArgumentTypeError(f"must be <= {high}, got {text!r}")
+        return value
+
+    parse.__name__ = "integer"
+    return parse
+
+
+NON_NEGATIVE = float_in(0.0)
+POSITIVE = float_in(0.0, above=True)
+COUNT = int_in(0)
+AT_LEAST_ONE = int_in(1)
+SEED = int_in(0, MAX_SEED)
+THREADS = int_in(1, MAX_THREADS)
+
+
+class ArgumentParser(argparse.ArgumentParser):
+    """Errors in one line (``sbax: error: solve: argument --max-time: ...``), exit status 2."""
+
+    def error(self, message: str):
+        command = self.prog.removeprefix("sbax").strip()
+        self.exit(2, f"sbax: error: {command + ': ' if command else ''}{message}\n")
+
+
+def add_solve_options(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--method", default="lm", choices=["lm", "dogleg", "stba", "ddlm", "sgd", "rmsprop", "adam"],
+                   help="ddlm: DeepLM's stochastic domain decomposition; sgd/rmsprop/adam: torch.optim baselines")
+    p.add_argument("--max-cluster-size", type=COUNT, default=None,
+                   help="STBA: Γ, the largest camera cluster (default 100; 0: one cluster); ddlm: the largest block")
+    p.add_argument("--num-clusters", type=AT_LEAST_ONE, default=None,
+                   help="ddlm: clusters including the separators (default 17 = 16 blocks + separators, as DeepLM)")
+    p.add_argument("--global-reinit", action="store_true", help="ddlm: rigid block descriptors with the separators (Eq. 5)")
+    p.add_argument("--descriptor", default="rigid", choices=["rigid", "similarity"], help="ddlm: the block descriptor")
+    p.add_argument("--max-epochs", type=COUNT, default=20, help="ddlm: epochs at most")
+    p.add_argument("--inner-iterations", type=AT_LEAST_ONE, default=1, help="ddlm: accepted LM steps per sub-problem and epoch (DeepLM: 1)")
+    p.add_argument("--inner-retries", type=COUNT, default=3, help="ddlm: rejected inner steps tried again per sub-problem and epoch (DeepLM: 0)")
+    p.add_argument("--acceleration-depth", type=COUNT, default=2, help="ddlm: epochs spanning the secant extrapolation after each epoch (0: none, as DeepLM)")
+    p.add_argument("--separator-rule", default="points", choices=["points", "paper"],
+                   help="ddlm: points: a point seen from two blocks is a separator, cameras stay in blocks; paper: one random end of every cut edge (DeepLM Sec. 3.4)")
+    p.add_argument("--executor", default="local", choices=["local", "ray"], help="ddlm: where sub-problems run; stba with ray: the observations sharded over Ray actors")
+    p.add_argument("--address", default=None, help="--executor ray: HOST:PORT of a running Ray cluster (default: start a local one)")
+    p.add_argument("--workers", type=int_in(1, MAX_THREADS), default=1,
+                   help="ddlm: sub-problems solved at once; --executor ray without --address: CPUs of the local Ray (stba: its shards)")
+    p.add_argument("--start-timeout", type=POSITIVE, default=DEFAULT_START_TIMEOUT_S, metavar="SECONDS",
+                   help="--executor ray: fail when the cluster does not answer, or no worker runs a task, within this time")
+    p.add_argument("--task-timeout", type=NON_NEGATIVE, default=DEFAULT_TASK_TIMEOUT_S, metavar="SECONDS",
+                   help="--executor ray: fail when no task finishes within this time (0: no limit)")
+    p.add_argument("--learning-rate", type=POSITIVE, default=1e-3, help="sgd/rmsprop/adam")
+    p.add_argument("--clustering", default="stochastic", choices=["stochastic", "fixed", "louvain", "kmeans", "ncut"], help="STBA")
+    p.add_argument("--no-correction", action="store_true", help="STBA: no steepest-descent correction (STBA*)")
+    p.add_argument("--cluster-solve", default="dense", choices=["dense", "cholmod"], help="STBA: dense Cholesky per cluster, or CHOLMOD")
+    p.add_argument("--edge-weighting", default="covisible", choices=["covisible", "jaccard"], help="STBA camera graph (jaccard: public code)")
+    p.add_argument("--local-softmax", action="store_true", help="STBA SGC: per-cluster softmax (public code)")
+    p.add_argument("--complementary", action="store_true", help="STBA SGC: first merge the pairs the last clustering cut (public code)")
+    p.add_argument("--positive-gain-only", action="store_true", help="STBA SGC: merge only while the modularity rises (Louvain's stop)")
+    p.add_argument("--recluster", default="every-iteration", choices=["every-iteration", "after-rejection", "after-success"],
+                   help="STBA: when to draw a new clustering (after-success: the public code's, with each new linearisation)")
+    p.add_argument("--stba-model", default="full", choices=["full", "split"], help="STBA: the model the step quality is measured against")
+    p.add_argument("--coarse-vectors", type=int_in(0, 1024), default=16,
+                   help="STBA: coarse vectors per cluster of the two-level step, besides the cluster's own split step")
+    p.add_argument("--two-level-from", default="start", choices=["start", "first-rejection"],
+                   help="STBA: take the two-level step from the start, or the split step until a step is rejected")
+    p.add_argument("--split-step", action="store_true", help="STBA: the paper's split step alone (no two-level step, no floor on λ)")
+    p.add_argument("--min-lambda", type=NON_NEGATIVE, default=0.0, help="lower bound on the LM damping λ (max trust-region radius 1/λ; STBA Fig. 8 uses 0.1)")
+    p.add_argument("--dogleg", default="traditional", choices=["traditional", "subspace"], help="Dog-leg variant")
+    p.add_argument("--linear-solver", default="sparse-schur", choices=["dense", "sparse-schur", "iterative-schur", "cg"],
+                   help="the damped normal equations: dense (small problems), sparse Schur (CHOLMOD), iterative Schur (PCG on the reduced camera system), cg (full-system PCG)")
+    p.add_argument("--preconditioner", default="schur-jacobi", choices=["identity", "jacobi", "schur-jacobi", "cluster-jacobi"],
+                   help="PCG preconditioner (iterative-schur, cg)")
+    p.add_argument("--ordering", default="default", choices=["amd", "metis", "nesdis", "natural", "default"], help="CHOLMOD ordering (default: the better of AMD and METIS)")
+    p.add_argument("--sparse-library", default="cholmod", choices=["cholmod", "scipy"],
+                   help="sparse Schur factorisation: CHOLMOD (scikit-sparse), or SciPy's SuperLU where CHOLMOD is not installed")
+    p.add_argument("--damping", default="ceres", choices=["ceres", "stba-paper"], help="LM damping rule")
+    p.add_argument("--loss", default="trivial", help="robust loss on each squared residual norm: trivial | huber:S | cauchy:S | soft_l1:S | tukey:S (S: the scale, pixels)")
+    p.add_argument("--max-iterations", type=COUNT, default=50, help="max_num_iterations (ddlm: see --max-epochs)")
+    p.add_argument("--max-time", type=NON_NEGATIVE, default=1e9, help="max_solver_time_in_seconds")
+    p.add_argument("--function-tolerance", type=NON_NEGATIVE, default=1e-6, help="stop when |cost change| / cost <= this")
+    p.add_argument("--gradient-tolerance", type=NON_NEGATIVE, default=1e-10, help="stop when max |projected gradient| <= this")
+    p.add_argument("--parameter-tolerance", type=NON_NEGATIVE, default=1e-8, help="stop when |step| <= this (|x| + this)")
+    p.add_argument("--max-linear-iterations", type=AT_LEAST_ONE, default=500, help="PCG iterations per linear solve at most")
+    p.add_argument("--rotation-update", default="additive", choices=["additive", "manifold"],
+                   help="angle-axis update: additive (Ceres's BAL example) or on the SO(3) manifold")
+    p.add_argument("--fix-intrinsics", action="store_true", help="refine 6-dof poses only")
+    p.add_argument("--refine-principal-point", action="store_true", help="COLMAP models: refine cx, cy too")
+    p.add_argument("--seed", type=SEED, default=0, help="seed of every random choice (clusterings, decompositions)")
+    p.add_argument("--device", default="cpu", help="cpu | cuda | cuda:N")
+    p.add_argument("--dtype", default="float64", choices=["float64", "float32"], help="floating-point type of the solve")
+    p.add_argument("--threads", type=THREADS, default=2, help="threads of the compiled kernels, torch and CHOLMOD")
+    p.add_argument("--output", help="write the refined problem here (in the input's format unless the suffix or an existing folder's model says otherwise; without a suffix, a folder: an existing one, or a new one when the input is a COLMAP model)")
+    p.add_argument("--overwrite", action="store_true", help="allow --output to name the input (it is replaced atomically)")
+    p.add_argument("--report-json", help="write the solver summary as JSON")
+    p.add_argument("--log-csv", help="write the per-iteration table as CSV")
+    p.add_argument("--checkpoint", metavar="DIR", help="keep the solver state in DIR (atomically) to --resume a killed solve")
+    p.add_argument("--checkpoint-every", type=AT_LEAST_ONE, default=1, metavar="N", help="write the checkpoint every N iterations")
+    p.add_argument("--resume", metavar="DIR", help="continue the solve checkpointed in DIR (same input and options)")
+    p.add_argument("--no-progress", action="store_true", help="no progress line (it shows only on a terminal anyway)")
+    p.add_argument("--verbose", type=int, default=2, choices=[0, 1, 2], help="0: silent, 1: the final report, 2: also the per-iteration table")
+
+
+def options_from_args(args):
+    from sbax.linear_solvers import LinearSolverOptions
+    from sbax.minimizers import TrustRegionOptions
+    from sbax.solver import ExecutionOptions, SolverOptions
+
+    tr = TrustRegionOptions(
+        strategy="dogleg" if args.method == "dogleg" else "levenberg-marquardt",
+        dogleg_type=args.dogleg, damping_rule=args.damping, max_num_iterations=args.max_iterations,
+        max_solver_time_in_seconds=args.max_time, function_tolerance=args.function_tolerance,
+        gradient_tolerance=args.gradient_tolerance, parameter_tolerance=args.parameter_tolerance,
+    )
+    if args.damping == "stba-paper":  # Algorithm 1 of the STBA paper: ×3 / ÷3, any cost decrease accepted
+        tr = replace(tr, min_relative_decrease=0.0, step_acceptance="cost-decrease")
+    ls = LinearSolverOptions(
+        type=args.linear_solver, preconditioner=args.preconditioner, ordering=args.ordering,
+        sparse_library=args.sparse_library, max_num_iterations=args.max_linear_iterations,
+        num_threads=args.threads, seed=args.seed,
+    )
+    from sbax.clustering import ClusteringOptions, StochasticClusteringOptions
+    from sbax.minimizers.stba import StbaOptions
+
+    clustering = ClusteringOptions(
+        clustering_type=args.clustering, complementary=args.complementary, edge_weighting=args.edge_weighting,
+        stochastic=StochasticClusteringOptions(max_cluster_size=(100 if args.max_cluster_size is None else args.max_cluster_size) or None, local_softmax=args.local_softmax,
+                                               positive_gain_only=args.positive_gain_only))
+    stba = StbaOptions(correction=not args.no_correction, seed=args.seed, cluster_solve=args.cluster_solve,
+                       recluster=args.recluster, model=args.stba_model, coarse_vectors=None if args.split_step else args.coarse_vectors,
+                       two_level_from=args.two_level_from,
+                       **({"min_lambda": 0.0} if args.split_step else {}))
+    if args.min_lambda > 0:
+        tr = replace(tr, max_trust_region_radius=1.0 / args.min_lambda, initial_trust_region_radius=min(tr.initial_trust_region_radius, 1.0 / args.min_lambda))
+    from sbax.decomposition import DecompositionOptions
+    from sbax.minimizers.first_order import FirstOrderOptions
+
+    clustering_dd = "fixed" if args.clustering == "fixed" else "stochastic"
+    if args.method == "ddlm" and args.clustering not in ("stochastic", "fixed"):
+        raise ValueError(f"--method ddlm: --clustering must be stochastic or fixed, got {args.clustering}")
+    num_clusters = args.num_clusters if args.num_clusters is not None else (None if args.max_cluster_size else 17)
+    decomposition = DecompositionOptions(
+        num_clusters=num_clusters, max_cluster_size=args.max_cluster_size or None, clustering=clustering_dd,
+        global_reinit=args.global_reinit, descriptor=args.descriptor, max_num_epochs=args.max_epochs,
+        inner_iterations=args.inner_iterations, inner_retries=args.inner_retries, acceleration_depth=args.acceleration_depth,
+        separator_rule=args.separator_rule, function_tolerance=args.function_tolerance, seed=args.seed)
+    execution = ExecutionOptions(num_threads=args.threads, executor=args.executor, num_workers=args.workers, address=args.address,
+                                 start_timeout_s=args.start_timeout, task_timeout_s=args.task_timeout or None)
+    return SolverOptions(method=args.method, trust_region=tr, linear_solver=ls, execution=execution,
+                         clustering=clustering, stba=stba, decomposition=decomposition,
+                         first_order=FirstOrderOptions(learning_rate=args.learning_rate))
+
+
+def ba_options_from_args(args):
+    import torch
+
+    from sbax.ba import BundleAdjustmentOptions
+    from sbax.losses import parse_loss
+
+    device = args.device
+    if not re.fullmatch(r"cpu|cuda(:[0-9]{1,4})?", device):
+        raise ValueError(f"--device {device!r}: expected cpu, cuda or cuda:N")
+    if device.startswith("cuda") and not torch.cuda.is_available():
+        raise ValueError(f"--device {device}: CUDA is not available on this machine")
+    if device.startswith("cuda:") and int(device[5:]) >= torch.cuda.device_count():
+        raise ValueError(f"--device {device}: this machine has {torch.cuda.device_count()} CUDA device(s)")
+    return BundleAdjustmentOptions(
+        loss=parse_loss(args.loss), rotation_update=args.rotation_update, refine_intrinsics=not args.fix_intrinsics,
+        refine_principal_point=args.refine_principal_point, dtype=getattr(torch, args.dtype), device=device,
+    )
+
+
+class HelpFormatter(argparse.ArgumentDefaultsHelpFormatter):
+    """Every option's help line ends with its default."""
+
+
+def solve_parser():
+    p = ArgumentParser(prog="sbax solve", formatter_class=HelpFormatter)
+    p.add_argument("path", help=PATH_HELP)
+    add_solve_options(p)
+    return p
+
+
+PATH_HELP = "a BAL file (.txt, .bz2, .gz), a Bundler .out, a COLMAP sparse model folder or a libmv .bin"
