@@ -710,7 +710,7 @@ def test_one_number_grammar_in_colmap_text(case, capsys, file, line_text, token)
     path = case / "model" / file
     data = path.read_bytes()
     lines = data.split(b"\n")
-    k = [i for i, l in enumerate(lines) if l.strip() and not l.startswith(b"#")][line_text - 3]
+    k = [i for i, ln in enumerate(lines) if ln.strip() and not ln.startswith(b"#")][line_text - 3]
     parts = lines[k].split(b" ")
     parts[-1 if file == "cameras.txt" else 1] = token
     lines[k] = b" ".join(parts)

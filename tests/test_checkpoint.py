@@ -5,7 +5,6 @@ SIGKILL and resumed from its checkpoint matches the unbroken run; Ctrl-C keeps t
 from __future__ import annotations
 
 import json
-import os
 import signal
 import subprocess
 import sys

@@ -27,7 +27,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from sbax.errors import SbaxInputError
-from sbax.io.colmap import angle_axis_to_rotation_matrix
+from sbax.io.rotations import angle_axis_to_rotation_matrix
 from sbax.io.scene import CameraModel, Scene
 
 

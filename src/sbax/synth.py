@@ -58,8 +58,14 @@ from dataclasses import dataclass
 from enum import StrEnum
 
 import numpy as np
-from scipy.spatial.transform import Rotation
 
+from sbax.io.rotations import (
+    angle_axis_to_quaternion,
+    angle_axis_to_rotation_matrix,
+    quaternion_product,
+    quaternion_to_angle_axis,
+    rotation_matrix_to_angle_axis,
+)
 from sbax.io.scene import CameraModel, Scene
 
 __all__ = ["NAMED_SPECS", "SceneKind", "SynthSpec", "generate_scene", "perturb_scene"]
@@ -235,7 +241,7 @@ class _Cameras:
 
     def __init__(self, rotvec, centre, focal, k1, k2, ball_centre, ball_radius, d0, group):
         self.rotvec = rotvec
-        self.R = Rotation.from_rotvec(rotvec).as_matrix()  # the matrices of the stored rotations
+        self.R = angle_axis_to_rotation_matrix(rotvec)  # the matrices of the stored rotations
         self.centre = centre
         self.t = -np.einsum("mij,mj->mi", self.R, centre)
         self.focal, self.k1, self.k2 = focal, k1, k2
@@ -252,7 +258,7 @@ class _Cameras:
 def _make_cameras(spec, rng, centre, look, roll, ball_centre, ball_radius, d0, group) -> _Cameras:
     m = centre.shape[0]
     R = _look_rotations(look, roll)
-    rotvec = Rotation.from_matrix(R).as_rotvec()
+    rotvec = rotation_matrix_to_angle_axis(R)
     focal = spec.focal_length * (1.0 + spec.focal_jitter * rng.uniform(-1.0, 1.0, m))
     k1 = spec.k1 + spec.k1_sigma * rng.standard_normal(m)
     k2 = spec.k2 + spec.k2_sigma * rng.standard_normal(m)
@@ -616,12 +622,12 @@ def _community(spec: SynthSpec, rng):
     angle = rng.uniform(0.0, 2 * np.pi, L)
     poly = np.empty((L, _POLY, 2))
     a_axis = np.empty(L)  # semi-axes a_axis and a_axis * ratio
-    for l in range(L):  # O(landmarks), vectorised bodies
-        unit = _outline(shape_p[l], ratio[l])
+    for j in range(L):  # O(landmarks), vectorised bodies
+        unit = _outline(shape_p[j], ratio[j])
         closed = np.concatenate([unit, unit[:1]])
-        a_axis[l] = perimeter[l] / np.linalg.norm(np.diff(closed, axis=0), axis=1).sum()
-        ca, sa = math.cos(angle[l]), math.sin(angle[l])
-        poly[l] = (unit * a_axis[l]) @ np.array([[ca, sa], [-sa, ca]])
+        a_axis[j] = perimeter[j] / np.linalg.norm(np.diff(closed, axis=0), axis=1).sum()
+        ca, sa = math.cos(angle[j]), math.sin(angle[j])
+        poly[j] = (unit * a_axis[j]) @ np.array([[ca, sa], [-sa, ca]])
     circum = np.linalg.norm(poly, axis=2).max(axis=1)
 
     # Layout: a tree; each landmark next to an earlier one with a gap of 25-45% of the range.
@@ -630,31 +636,31 @@ def _community(spec: SynthSpec, rng):
     link_a = np.zeros((L, 2))
     link_b = np.zeros((L, 2))
     sub = slice(None, None, 8)
-    for l in range(1, L):  # O(landmarks^2) small vectorised checks
+    for j in range(1, L):  # O(landmarks^2) small vectorised checks
         gap = rng.uniform(0.25, 0.45) * R
         for attempt in range(64):
-            par = int(rng.integers(0, l))
+            par = int(rng.integers(0, j))
             th = rng.uniform(0, 2 * np.pi)
             direction = np.array([math.cos(th), math.sin(th)])
-            dist = circum[par] + circum[l] + gap * (1 + attempt / 8)
+            dist = circum[par] + circum[j] + gap * (1 + attempt / 8)
             a = poly[par, sub] + centre[par]
             for _ in range(4):  # slide in until the outlines are about ``gap`` apart
-                b = poly[l, sub] + centre[par] + dist * direction
+                b = poly[j, sub] + centre[par] + dist * direction
                 closest = np.sqrt(((a[:, None, :] - b[None, :, :]) ** 2).sum(axis=2).min())
                 dist -= closest - gap * (1 + attempt / 8)
-            b = poly[l, sub] + centre[par] + dist * direction
+            b = poly[j, sub] + centre[par] + dist * direction
             closest = np.sqrt(((a[:, None, :] - b[None, :, :]) ** 2).sum(axis=2).min())
             c = centre[par] + dist * direction
-            clear = np.linalg.norm(centre[:l] - c, axis=1) > circum[:l] + circum[l] + 0.05 * R
+            clear = np.linalg.norm(centre[:j] - c, axis=1) > circum[:j] + circum[j] + 0.05 * R
             clear[par] = closest > 0.5 * gap
             if clear.all():
                 break
-        centre[l], parent[l] = c, par
+        centre[j], parent[j] = c, par
         a = poly[par] + centre[par]
-        b = poly[l] + c
+        b = poly[j] + c
         dd = ((a[::4, None, :] - b[None, ::4, :]) ** 2).sum(axis=2)
         ia, ib = np.unravel_index(int(np.argmin(dd)), dd.shape)
-        link_a[l], link_b[l] = a[4 * ia], b[4 * ib]
+        link_a[j], link_b[j] = a[4 * ia], b[4 * ib]
 
     # Regular cameras: aim at a wall point (often near a hotspot) from a log-normal distance.
     lm = np.repeat(np.arange(L), cams_per)
@@ -824,18 +830,18 @@ def _perturbed(scene: Scene, point_sigma: float, camera_sigma: float, rotation_s
     if point_sigma > 0:
         points += point_sigma * rng.standard_normal(points.shape)
     if camera_sigma > 0 or rotation_sigma > 0:
-        rot = Rotation.from_rotvec(scene.rotations)
-        R = rot.as_matrix()
+        R = angle_axis_to_rotation_matrix(scene.rotations)
         centre = -np.einsum("mji,mj->mi", R, scene.translations)
         if camera_sigma > 0:
             centre = centre + camera_sigma * rng.standard_normal(centre.shape)
         if rotation_sigma > 0:
             delta = rotation_sigma * rng.standard_normal(rotations.shape)
-            try:
-                rotations = (Rotation.from_rotvec(delta) * rot).as_rotvec()
-                R = Rotation.from_rotvec(rotations).as_matrix()
-            except ValueError:  # SciPy refuses the rotation vectors of a huge sigma
-                raise ValueError("the perturbed camera rotations are not finite: rotation_sigma is too large for this scene") from None
+            with np.errstate(over="ignore", invalid="ignore"):  # a huge sigma overflows: refused below
+                q = quaternion_product(angle_axis_to_quaternion(delta), angle_axis_to_quaternion(scene.rotations))
+                rotations = quaternion_to_angle_axis(q)
+            if not np.isfinite(rotations).all():
+                raise ValueError("the perturbed camera rotations are not finite: rotation_sigma is too large for this scene")
+            R = angle_axis_to_rotation_matrix(rotations)
         translations = -np.einsum("mij,mj->mi", R, centre)
     for name, values, sigma in (("points", points, "point_sigma"), ("camera translations", translations, "camera_sigma"),
                                 ("camera rotations", rotations, "rotation_sigma")):

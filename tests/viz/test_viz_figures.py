@@ -72,7 +72,7 @@ def test_plot_clusters_one_picture_per_seed(files, tmp_path):
         assert main(["plot-clusters", str(d / "truth.txt"), "--seeds", seeds, "--max-cluster-size", "10", "--output", str(out)]) == 0
         assert 10_000 < out.stat().st_size < 300_000
         outs[len(outs)] = _read_png(out)
-    a, b, again = outs[0], outs[1], outs[2]
+    a, _, again = outs[0], outs[1], outs[2]
     assert np.array_equal(a, again), "the same seed must give the same picture"
     # Compare the panels only (the titles name the seed, so they differ anyway).
     fig, (la, lb) = clusters_figure(truth, seeds=[0, 1], max_cluster_size=10)

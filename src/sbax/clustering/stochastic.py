@@ -82,7 +82,6 @@ import logging
 from dataclasses import dataclass
 from enum import StrEnum
 
-import numba as nb
 import numpy as np
 
 from sbax.clustering.graph import CameraGraph, resolve_max_cluster_size, sum_parallel_edges, validate_labels

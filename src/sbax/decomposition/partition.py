@@ -45,7 +45,6 @@ from __future__ import annotations
 from dataclasses import dataclass
 from enum import StrEnum
 
-import numba as nb
 import numpy as np
 
 from sbax.clustering import CameraGraph, camera_graph
@@ -112,11 +111,6 @@ class Partition:
 
     def num_separators(self) -> int:
         return int(sum((lab == SEPARATOR).sum() for lab in self.labels.values()))
-
-    def block_sizes(self, group: str) -> np.ndarray:
-        lab = self.labels[group]
-        return np.bincount(lab[lab >= 0], minlength=self.num_blocks)
-
 
 class VariableGraph:
     """The structure of a problem that the partition needs, built once (indices on the CPU).

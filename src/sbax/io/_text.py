@@ -286,3 +286,79 @@ def format_rows(f, fmt: str, values: np.ndarray, chunk: int = 65536) -> None:
     for start in range(0, values.shape[0], chunk):
         block = values[start : start + chunk]
         f.write(((fmt * block.shape[0]) % tuple(block.ravel().tolist())).encode("ascii"))
+
+
+# --------------------------------------------------------------------------------------------
+# Tokens: whole-buffer parsing with numpy; a token is only located on the error path.
+# --------------------------------------------------------------------------------------------
+
+
+def token_starts(data: bytes) -> np.ndarray:
+    """Byte offsets where whitespace-separated tokens start."""
+    ws = _WHITESPACE[np.frombuffer(data, dtype=np.uint8)]
+    start = ~ws
+    start[1:] &= ws[:-1]
+    return np.flatnonzero(start)
+
+
+def parse_tokens(data: bytes, starts: np.ndarray | None = None) -> tuple[np.ndarray, int | None]:
+    """All tokens as float64, at C speed. Returns ``(values, bad)``: ``bad`` is the index of
+    the first token that is not a number (``values`` then holds the tokens before it)."""
+    if starts is None:
+        starts = token_starts(data)
+    try:
+        values = parse_numbers(data)
+    except ValueError:  # recent NumPy raises where older versions stopped with a warning
+        values = None
+    if values is not None and values.size == starts.size:
+        return values, None
+    for k, match in enumerate(_TOKEN.finditer(data)):  # error path only
+        try:
+            to_float(match.group())
+        except ValueError:
+            return np.array([to_float(t) for t in data[: match.start()].split()]), k
+    return (values if values is not None else np.empty(0)), (values.size if values is not None else 0)
+
+
+def locate_token(data: bytes, starts: np.ndarray, k: int) -> tuple[int, str]:
+    """1-based line of token ``k`` and its text (the last line and ``''`` past the end)."""
+    if k >= starts.size:
+        return data.count(b"\n") + (0 if data.endswith(b"\n") else 1), ""
+    pos = int(starts[k])
+    match = _TOKEN.match(data, pos)
+    return data.count(b"\n", 0, pos) + 1, match.group().decode("latin-1")[:40] if match else ""
+
+
+def ragged_index(starts: np.ndarray, lengths: np.ndarray, stride: int = 1) -> np.ndarray:
+    """Concatenation of ``starts[i] + stride * arange(lengths[i])`` without a Python loop."""
+    lengths = np.asarray(lengths, dtype=np.int64)
+    total = int(lengths.sum())
+    before = np.cumsum(lengths) - lengths
+    return np.repeat(np.asarray(starts, dtype=np.int64) - stride * before, lengths) + stride * np.arange(total)
+
+
+def write_ragged(f, head_fmt: str, head: np.ndarray, elem_fmt: str, elems: np.ndarray, lengths: np.ndarray,
+                 chunk: int = 1 << 18) -> None:
+    """Writes one line per row: ``head_fmt`` with ``head[i]`` then ``lengths[i]`` times
+    ``elem_fmt`` with consecutive rows of ``elems``. Formatting runs in C, a chunk at a time;
+    integer columns are formatted with ``%d`` from exact float64 values."""
+    head = np.asarray(head, dtype=np.float64)
+    elems = np.asarray(elems, dtype=np.float64).reshape(-1, elem_fmt.count("%") or 1)
+    lengths = np.asarray(lengths, dtype=np.int64)
+    n, h = head.shape
+    e = elems.shape[1]
+    offsets = np.concatenate([[0], np.cumsum(lengths)])
+    i = 0
+    while i < n:
+        j = int(np.searchsorted(offsets, offsets[i] + chunk, side="right")) - 1
+        j = min(max(j, i + 1), n, i + chunk)
+        L = lengths[i:j]
+        fmt = "".join([head_fmt + elem_fmt * length + "\n" for length in L.tolist()])
+        sizes = h + e * L
+        row_start = np.concatenate([[0], np.cumsum(sizes)[:-1]])
+        flat = np.empty(int(sizes.sum()), dtype=np.float64)
+        flat[(row_start[:, None] + np.arange(h)).ravel()] = head[i:j].ravel()
+        pos = ragged_index(row_start + h, L, e)
+        flat[(pos[:, None] + np.arange(e)).ravel()] = elems[offsets[i] : offsets[j]].ravel()
+        f.write((fmt % tuple(flat.tolist())).encode("ascii"))
+        i = j

@@ -15,8 +15,17 @@ import os
 import numpy as np
 
 from sbax.errors import SbaxInputError
-from sbax.io._text import (MAX_BYTES_PER_NUMBER, PREFIX_BYTES, atomic_write_bytes, format_rows, line_of_token,
-                           parse_numbers, quiet_floating, read_bytes, to_float)
+from sbax.io._text import (
+    MAX_BYTES_PER_NUMBER,
+    PREFIX_BYTES,
+    atomic_write_bytes,
+    format_rows,
+    line_of_token,
+    parse_numbers,
+    quiet_floating,
+    read_bytes,
+    to_float,
+)
 from sbax.io.scene import CameraModel, Scene
 
 

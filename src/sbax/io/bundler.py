@@ -27,16 +27,21 @@ import os
 import numpy as np
 
 from sbax.errors import SbaxInputError
-from sbax.io._text import atomic_write_bytes, format_rows, quiet_floating, read_bytes
-from sbax.io.colmap import (
-    _ragged_index,
-    angle_axis_to_rotation_matrix,
+from sbax.io._text import (
+    atomic_write_bytes,
+    format_rows,
     locate_token,
     parse_tokens,
-    rotation_matrix_error,
-    rotation_matrix_to_angle_axis,
+    quiet_floating,
+    ragged_index,
+    read_bytes,
     token_starts,
     write_ragged,
+)
+from sbax.io.rotations import (
+    angle_axis_to_rotation_matrix,
+    rotation_matrix_error,
+    rotation_matrix_to_angle_axis,
 )
 from sbax.io.scene import CameraModel, Scene
 
@@ -100,7 +105,7 @@ def read_bundler(path: str | os.PathLike) -> Scene:
     bad_rgb = np.any((rgb != np.round(rgb)) | (rgb < 0) | (rgb > 255), axis=1)
     if bad_rgb.any():
         fail(int(offs[np.argmax(bad_rgb)]) + 3, "R G B must be integers in [0, 255]")
-    elem = _ragged_index(offs + 7, lens, 4)
+    elem = ragged_index(offs + 7, lens, 4)
     track = values[elem[:, None] + np.arange(4)]
     cam, key = track[:, 0], track[:, 1]
     bad_cam = (cam != np.round(cam)) | (cam < 0) | (cam >= m)

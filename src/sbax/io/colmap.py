@@ -54,7 +54,7 @@ The ``ERROR`` column is written as each point's mean reprojection error in pixel
 written values (COLMAP's definition, :func:`point_errors`); points without a track keep the
 error read (or -1).
 
-This module also holds the vectorised rotation conversions the other readers use.
+The rotation conversions are :mod:`sbax.io.rotations` (re-exported here for older callers).
 """
 
 from __future__ import annotations
@@ -71,177 +71,34 @@ from pathlib import Path
 import numpy as np
 
 from sbax.errors import SbaxInputError
-from sbax.io._text import atomic_write_bytes, parse_numbers, quiet_floating, read_bytes, to_float, to_int
+from sbax.io._text import (
+    atomic_write_bytes,
+    locate_token,
+    parse_tokens,
+    quiet_floating,
+    ragged_index,
+    read_bytes,
+    to_float,
+    to_int,
+    token_starts,
+    write_ragged,
+)
+from sbax.io.rotations import (  # noqa: F401 (some re-exported for older callers)
+    angle_axis_to_quaternion,
+    angle_axis_to_rotation_matrix,
+    compose_poses,
+    invert_poses,
+    quaternion_product,
+    quaternion_to_angle_axis,
+    quaternion_to_rotation_matrix,
+    rotation_angle_between,
+    rotation_matrix_error,
+    rotation_matrix_to_angle_axis,
+    rotation_matrix_to_quaternion,
+)
 from sbax.io.scene import NUM_INTRINSICS, CameraModel, Scene
 
 log = logging.getLogger(__name__)
-
-# --------------------------------------------------------------------------------------------
-# Rotations (vectorised over leading axes).
-# --------------------------------------------------------------------------------------------
-
-
-def angle_axis_to_quaternion(aa: np.ndarray) -> np.ndarray:
-    """Angle-axis ``[..., 3]`` -> unit quaternion ``[..., 4]`` as (w, x, y, z)."""
-    aa = np.asarray(aa, dtype=np.float64)
-    theta = np.sqrt(np.sum(aa * aa, axis=-1))
-    small = theta < 1e-4
-    safe = np.where(small, 1.0, theta)
-    k = np.where(small, 0.5 - theta * theta / 48.0, np.sin(0.5 * safe) / safe)
-    return np.concatenate([np.cos(0.5 * theta)[..., None], aa * k[..., None]], axis=-1)
-
-
-def quaternion_to_angle_axis(q: np.ndarray) -> np.ndarray:
-    """Quaternion ``[..., 4]`` (w, x, y, z; any non-zero norm) -> angle-axis ``[..., 3]``, angle in [0, π]."""
-    q = np.asarray(q, dtype=np.float64)
-    q = q / np.sqrt(np.sum(q * q, axis=-1))[..., None]
-    q = np.where((q[..., 0] < 0)[..., None], -q, q)
-    w, v = q[..., 0], q[..., 1:]
-    s = np.sqrt(np.sum(v * v, axis=-1))
-    small = s < 1e-6
-    theta = 2.0 * np.arctan2(s, w)
-    safe_w = np.where(small, w, 1.0)
-    k = np.where(small, 2.0 / safe_w * (1.0 - s * s / (3.0 * safe_w * safe_w)), theta / np.where(small, 1.0, s))
-    return v * k[..., None]
-
-
-def rotation_matrix_to_quaternion(R: np.ndarray) -> np.ndarray:
-    """Rotation matrices ``[..., 3, 3]`` -> unit quaternions (w, x, y, z), Shepperd's method
-    (stable for every angle; a slightly non-orthonormal input is projected)."""
-    R = np.asarray(R, dtype=np.float64)
-    r00, r01, r02 = R[..., 0, 0], R[..., 0, 1], R[..., 0, 2]
-    r10, r11, r12 = R[..., 1, 0], R[..., 1, 1], R[..., 1, 2]
-    r20, r21, r22 = R[..., 2, 0], R[..., 2, 1], R[..., 2, 2]
-    trace = r00 + r11 + r22
-    choice = np.argmax(np.stack([trace, r00, r11, r22], axis=-1), axis=-1)
-    with np.errstate(divide="ignore", invalid="ignore"):
-        cands = []
-        w = 0.5 * np.sqrt(np.maximum(1.0 + trace, 0.0))
-        cands.append(np.stack([w, (r21 - r12) / (4 * w), (r02 - r20) / (4 * w), (r10 - r01) / (4 * w)], -1))
-        x = 0.5 * np.sqrt(np.maximum(1.0 + r00 - r11 - r22, 0.0))
-        cands.append(np.stack([(r21 - r12) / (4 * x), x, (r01 + r10) / (4 * x), (r02 + r20) / (4 * x)], -1))
-        y = 0.5 * np.sqrt(np.maximum(1.0 - r00 + r11 - r22, 0.0))
-        cands.append(np.stack([(r02 - r20) / (4 * y), (r01 + r10) / (4 * y), y, (r12 + r21) / (4 * y)], -1))
-        z = 0.5 * np.sqrt(np.maximum(1.0 - r00 - r11 + r22, 0.0))
-        cands.append(np.stack([(r10 - r01) / (4 * z), (r02 + r20) / (4 * z), (r12 + r21) / (4 * z), z], -1))
-    stacked = np.stack(cands, axis=-2)  # [..., 4 candidates, 4]
-    q = np.take_along_axis(stacked, choice[..., None, None], axis=-2)[..., 0, :]
-    return q / np.sqrt(np.sum(q * q, axis=-1))[..., None]
-
-
-def quaternion_to_rotation_matrix(q: np.ndarray) -> np.ndarray:
-    """Quaternions ``[..., 4]`` (w, x, y, z) -> rotation matrices ``[..., 3, 3]``."""
-    q = np.asarray(q, dtype=np.float64)
-    q = q / np.sqrt(np.sum(q * q, axis=-1))[..., None]
-    w, x, y, z = q[..., 0], q[..., 1], q[..., 2], q[..., 3]
-    rows = [
-        [1 - 2 * (y * y + z * z), 2 * (x * y - w * z), 2 * (x * z + w * y)],
-        [2 * (x * y + w * z), 1 - 2 * (x * x + z * z), 2 * (y * z - w * x)],
-        [2 * (x * z - w * y), 2 * (y * z + w * x), 1 - 2 * (x * x + y * y)],
-    ]
-    return np.stack([np.stack(r, axis=-1) for r in rows], axis=-2)
-
-
-def rotation_matrix_to_angle_axis(R: np.ndarray) -> np.ndarray:
-    """Rotation matrices ``[..., 3, 3]`` -> angle-axis ``[..., 3]`` (robust near 0 and π)."""
-    return quaternion_to_angle_axis(rotation_matrix_to_quaternion(R))
-
-
-def angle_axis_to_rotation_matrix(aa: np.ndarray) -> np.ndarray:
-    """Angle-axis ``[..., 3]`` -> rotation matrices ``[..., 3, 3]``."""
-    return quaternion_to_rotation_matrix(angle_axis_to_quaternion(aa))
-
-
-def rotation_matrix_error(R: np.ndarray) -> np.ndarray:
-    """``max |R Rᵀ − I|`` per matrix, and ``inf`` where ``det R < 0`` or the products overflow
-    (huge entries give inf − inf = NaN, which must not pass a ``<= tolerance`` test): a cheap layout check."""
-    R = np.asarray(R, dtype=np.float64)
-    with np.errstate(over="ignore", invalid="ignore"):
-        err = np.abs(R @ np.swapaxes(R, -1, -2) - np.eye(3)).max(axis=(-1, -2))
-        det = np.linalg.det(R) if R.size else np.ones(R.shape[:-2])
-    return np.where(np.isfinite(err) & (det > 0), err, np.inf)
-
-
-def _unit(q: np.ndarray) -> np.ndarray:
-    return q / np.sqrt(np.sum(q * q, axis=-1))[..., None]
-
-
-def quaternion_product(a: np.ndarray, b: np.ndarray) -> np.ndarray:
-    """Hamilton product ``a ⊗ b`` of quaternions ``[..., 4]`` (w, x, y, z): the rotation ``R(a) R(b)``."""
-    aw, ax, ay, az = np.moveaxis(np.asarray(a, dtype=np.float64), -1, 0)
-    bw, bx, by, bz = np.moveaxis(np.asarray(b, dtype=np.float64), -1, 0)
-    return np.stack([aw * bw - ax * bx - ay * by - az * bz,
-                     aw * bx + ax * bw + ay * bz - az * by,
-                     aw * by - ax * bz + ay * bw + az * bx,
-                     aw * bz + ax * by - ay * bx + az * bw], axis=-1)
-
-
-def compose_poses(qa: np.ndarray, ta: np.ndarray, qb: np.ndarray, tb: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """``a ∘ b`` of rigid transforms given as unit quaternions ``[..., 4]`` and translations
-    ``[..., 3]``: ``x -> R(a) (R(b) x + t_b) + t_a`` (COLMAP's ``Rigid3d`` product ``a * b``)."""
-    qa, qb = _unit(np.asarray(qa, dtype=np.float64)), _unit(np.asarray(qb, dtype=np.float64))
-    t = np.einsum("...ij,...j->...i", quaternion_to_rotation_matrix(qa), np.asarray(tb, dtype=np.float64)) + ta
-    return quaternion_product(qa, qb), t
-
-
-def invert_poses(q: np.ndarray, t: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """The inverse of rigid transforms ``(q, t)``: ``(q̄, -R(q)ᵀ t)``."""
-    q = _unit(np.asarray(q, dtype=np.float64))
-    conj = q * np.array([1.0, -1.0, -1.0, -1.0])
-    return conj, -np.einsum("...ji,...j->...i", quaternion_to_rotation_matrix(q), np.asarray(t, dtype=np.float64))
-
-
-def rotation_angle_between(qa: np.ndarray, qb: np.ndarray) -> np.ndarray:
-    """Angle in radians of ``R(a)ᵀ R(b)``, accurate for small angles (``2 atan2(|v|, |w|)``)."""
-    rel = quaternion_product(_unit(np.asarray(qa, dtype=np.float64)) * np.array([1.0, -1.0, -1.0, -1.0]),
-                             _unit(np.asarray(qb, dtype=np.float64)))
-    return 2.0 * np.arctan2(np.sqrt(np.sum(rel[..., 1:] ** 2, axis=-1)), np.abs(rel[..., 0]))
-
-
-# --------------------------------------------------------------------------------------------
-# Tokens: whole-buffer parsing with numpy; a token is only located on the error path.
-# --------------------------------------------------------------------------------------------
-
-_WHITESPACE = np.zeros(256, dtype=bool)
-_WHITESPACE[[9, 10, 11, 12, 13, 32]] = True
-_TOKEN = re.compile(rb"\S+")
-
-
-def token_starts(data: bytes) -> np.ndarray:
-    """Byte offsets where whitespace-separated tokens start."""
-    ws = _WHITESPACE[np.frombuffer(data, dtype=np.uint8)]
-    start = ~ws
-    start[1:] &= ws[:-1]
-    return np.flatnonzero(start)
-
-
-def parse_tokens(data: bytes, starts: np.ndarray | None = None) -> tuple[np.ndarray, int | None]:
-    """All tokens as float64, at C speed. Returns ``(values, bad)``: ``bad`` is the index of
-    the first token that is not a number (``values`` then holds the tokens before it)."""
-    if starts is None:
-        starts = token_starts(data)
-    try:
-        values = parse_numbers(data)
-    except ValueError:  # recent NumPy raises where older versions stopped with a warning
-        values = None
-    if values is not None and values.size == starts.size:
-        return values, None
-    for k, match in enumerate(_TOKEN.finditer(data)):  # error path only
-        try:
-            to_float(match.group())
-        except ValueError:
-            return np.array([to_float(t) for t in data[: match.start()].split()]), k
-    return (values if values is not None else np.empty(0)), (values.size if values is not None else 0)
-
-
-def locate_token(data: bytes, starts: np.ndarray, k: int) -> tuple[int, str]:
-    """1-based line of token ``k`` and its text (the last line and ``''`` past the end)."""
-    if k >= starts.size:
-        return data.count(b"\n") + (0 if data.endswith(b"\n") else 1), ""
-    pos = int(starts[k])
-    match = _TOKEN.match(data, pos)
-    return data.count(b"\n", 0, pos) + 1, match.group().decode("latin-1")[:40] if match else ""
-
 
 @dataclass
 class _Table:
@@ -266,7 +123,7 @@ def _numeric_table(path: str, data: bytes, skip_lines: np.ndarray, what: str) ->
     buf = np.frombuffer(data, dtype=np.uint8).copy()
     skip_lines = np.asarray(skip_lines, dtype=np.int64)
     if skip_lines.size:  # only the skipped (short) lines' bytes are indexed
-        buf[_ragged_index(starts[skip_lines], ends[skip_lines] - starts[skip_lines])] = 32
+        buf[ragged_index(starts[skip_lines], ends[skip_lines] - starts[skip_lines])] = 32
     blanked = buf.tobytes()
     tok = token_starts(blanked)
     values, bad = parse_tokens(blanked, tok)
@@ -277,41 +134,6 @@ def _numeric_table(path: str, data: bytes, skip_lines: np.ndarray, what: str) ->
     counts = np.bincount(tok_line, minlength=starts.size)
     first = np.concatenate([[0], np.cumsum(counts)[:-1]])
     return _Table(blanked, values, counts, first)
-
-
-def _ragged_index(starts: np.ndarray, lengths: np.ndarray, stride: int = 1) -> np.ndarray:
-    """Concatenation of ``starts[i] + stride * arange(lengths[i])`` without a Python loop."""
-    lengths = np.asarray(lengths, dtype=np.int64)
-    total = int(lengths.sum())
-    before = np.cumsum(lengths) - lengths
-    return np.repeat(np.asarray(starts, dtype=np.int64) - stride * before, lengths) + stride * np.arange(total)
-
-
-def write_ragged(f, head_fmt: str, head: np.ndarray, elem_fmt: str, elems: np.ndarray, lengths: np.ndarray,
-                 chunk: int = 1 << 18) -> None:
-    """Writes one line per row: ``head_fmt`` with ``head[i]`` then ``lengths[i]`` times
-    ``elem_fmt`` with consecutive rows of ``elems``. Formatting runs in C, a chunk at a time;
-    integer columns are formatted with ``%d`` from exact float64 values."""
-    head = np.asarray(head, dtype=np.float64)
-    elems = np.asarray(elems, dtype=np.float64).reshape(-1, elem_fmt.count("%") or 1)
-    lengths = np.asarray(lengths, dtype=np.int64)
-    n, h = head.shape
-    e = elems.shape[1]
-    offsets = np.concatenate([[0], np.cumsum(lengths)])
-    i = 0
-    while i < n:
-        j = int(np.searchsorted(offsets, offsets[i] + chunk, side="right")) - 1
-        j = min(max(j, i + 1), n, i + chunk)
-        L = lengths[i:j]
-        fmt = "".join([head_fmt + elem_fmt * length + "\n" for length in L.tolist()])
-        sizes = h + e * L
-        row_start = np.concatenate([[0], np.cumsum(sizes)[:-1]])
-        flat = np.empty(int(sizes.sum()), dtype=np.float64)
-        flat[(row_start[:, None] + np.arange(h)).ravel()] = head[i:j].ravel()
-        pos = _ragged_index(row_start + h, L, e)
-        flat[(pos[:, None] + np.arange(e)).ravel()] = elems[offsets[i] : offsets[j]].ravel()
-        f.write((fmt % tuple(flat.tolist())).encode("ascii"))
-        i = j
 
 
 # --------------------------------------------------------------------------------------------
@@ -596,7 +418,7 @@ def _read_points_text(path: str) -> _Points:
     v = table.values
     head = v[table.first[rows][:, None] + np.arange(8)]
     lengths = (counts - 8) // 2
-    track = v[_ragged_index(table.first[rows] + 8, lengths, 2)[:, None] + np.arange(2)]
+    track = v[ragged_index(table.first[rows] + 8, lengths, 2)[:, None] + np.arange(2)]
     ids, rgb = head[:, 0], head[:, 4:7]
     checks = [
         ((ids != np.round(ids)) | (ids < 0) | (ids >= _MAX_EXACT), "POINT3D_ID must be a non-negative integer"),
@@ -848,7 +670,7 @@ def _read_points_bin(path: str) -> _Points:
     b.end(off, "point")
     raw = np.frombuffer(buf, dtype=np.uint8)
     head = raw[starts[:, None] + np.arange(51)].view(_POINT_HEAD)[:, 0] if n else np.empty(0, _POINT_HEAD)
-    elems = _ragged_index(starts + 51, lengths, 8)
+    elems = ragged_index(starts + 51, lengths, 8)
     track = raw[elems[:, None] + np.arange(8)].view("<i4").astype(np.int64) if elems.size else np.empty((0, 2), np.int64)
     out = _Points(path, starts, binary=True)
     if np.any(head["id"] >= np.uint64(2**63)):
@@ -1060,7 +882,7 @@ def _warn_if_images_differ(imgs: _Images, qvecs: np.ndarray, tvecs: np.ndarray, 
 
 def _assemble(cams: _Cameras, imgs: _Images, pts: _Points, source: str,
               rigs: _Rigs | None = None, frames: _Frames | None = None) -> Scene:
-    k, m, n = cams.ids.size, imgs.ids.size, pts.ids.size
+    k, n = cams.ids.size, pts.ids.size
     if k == 0:
         raise SbaxInputError(cams.path, "no cameras")
     cam_sorted, cam_order = _check_unique(cams, cams.ids, "CAMERA_ID")
@@ -1543,7 +1365,7 @@ def _binary_files(cams: _Cameras, imgs: _Images, pts: _Points, rig_model: _RigMo
         out[:8] = np.frombuffer(struct.pack("<Q", n), dtype=np.uint8)
         out[(starts[:, None] + np.arange(51)).ravel()] = head.view(np.uint8)
         track = np.column_stack([pts.image_ids, pts.point2d_idx]).astype("<i4")
-        pos = _ragged_index(starts + 51, pts.lengths, 8)
+        pos = ragged_index(starts + 51, pts.lengths, 8)
         out[(pos[:, None] + np.arange(8)).ravel()] = track.view(np.uint8).ravel()
         f.write(out.tobytes())
 

@@ -37,7 +37,10 @@ from dataclasses import replace
 
 import numpy as np
 
-from sbax.io.colmap import angle_axis_to_rotation_matrix, rotation_matrix_to_angle_axis
+from sbax.io.rotations import (
+    angle_axis_to_rotation_matrix,
+    rotation_matrix_to_angle_axis,
+)
 from sbax.io.scene import CameraModel, Scene
 
 _FLIP = np.diag([1.0, -1.0, -1.0])

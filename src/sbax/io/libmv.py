@@ -27,7 +27,7 @@ import numpy as np
 
 from sbax.errors import SbaxInputError
 from sbax.io._text import quiet_floating, read_bytes
-from sbax.io.colmap import rotation_matrix_error, rotation_matrix_to_angle_axis
+from sbax.io.rotations import rotation_matrix_error, rotation_matrix_to_angle_axis
 from sbax.io.scene import CameraModel, Scene
 
 _ROTATION_TOLERANCE = 1e-3  # float32 matrices are orthonormal to about 1e-7

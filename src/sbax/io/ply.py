@@ -13,7 +13,7 @@ import os
 import numpy as np
 
 from sbax.io._text import atomic_write_bytes
-from sbax.io.colmap import angle_axis_to_rotation_matrix
+from sbax.io.rotations import angle_axis_to_rotation_matrix
 from sbax.io.scene import Scene
 
 POINT_GREY = (128, 128, 128)

@@ -72,8 +72,3 @@ class Scene:
     @property
     def num_observations(self) -> int:
         return int(self.observations.shape[0])
-
-    @property
-    def shared_intrinsics(self) -> bool:
-        """True when intrinsics are stored per physical camera rather than per image."""
-        return self.intrinsics.shape[0] != self.rotations.shape[0] or self.camera_model != CameraModel.SNAVELY

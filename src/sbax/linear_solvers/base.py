@@ -123,9 +123,6 @@ class TangentLayout:
         return self.offsets[name] + idx[:, None] * d + torch.arange(d, device=idx.device)
 
 
-def add_dicts(a, b, alpha=1.0):
-    return {n: a[n] + alpha * b[n] for n in a}
-
-
-def dot_dicts(a, b) -> torch.Tensor:
+def dot(a: dict[str, torch.Tensor], b: dict[str, torch.Tensor]) -> torch.Tensor:
+    """aᵀb of two vectors held as dicts of tensors with the same keys and shapes."""
     return sum((a[n] * b[n]).sum() for n in a)

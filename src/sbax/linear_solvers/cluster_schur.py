@@ -438,11 +438,15 @@ class ClusterSchurSolver(LinearSolver):
             for j in range(count):
                 idx = scal[j][keep[j]]
                 sub = full[j][np.ix_(keep[j], keep[j])]
-                rows.append(np.repeat(idx, idx.size)); cols.append(np.tile(idx, idx.size)); vals.append(sub.ravel())
+                rows.append(np.repeat(idx, idx.size))
+                cols.append(np.tile(idx, idx.size))
+                vals.append(sub.ravel())
         if A is not None:
             coo = A.tocoo()
             s = self._sparse["scalars"]
-            rows.append(s[coo.row]); cols.append(s[coo.col]); vals.append(coo.data)
+            rows.append(s[coo.row])
+            cols.append(s[coo.col])
+            vals.append(coo.data)
         full = sp.csc_matrix((np.concatenate(vals), (np.concatenate(rows), np.concatenate(cols))), shape=(m * D,) * 2)
         return full, rhs
 
@@ -473,7 +477,6 @@ class ClusterSchurSolver(LinearSolver):
         if system is None:
             return None, "a virtual point block is not positive definite"
         S, A, rhs = system
-        m, D = self.num_cameras, self.D
         rhs = rhs[:, None] if extra is None else np.concatenate([rhs[:, None], extra], axis=1)
         X = np.zeros(rhs.shape)
         if self.groups:
@@ -573,7 +576,3 @@ class ClusterSchurSolver(LinearSolver):
         from scipy.sparse.linalg import splu
 
         return splu(A).solve(b)
-
-    @property
-    def cluster_sizes(self) -> np.ndarray:
-        return np.diff(self.cluster_start)

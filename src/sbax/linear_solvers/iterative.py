@@ -28,6 +28,7 @@ from sbax.linear_solvers.base import (
     LinearSolverSummary,
     LinearSolverTermination,
     PreconditionerType,
+    dot,
 )
 
 
@@ -39,25 +40,21 @@ class PCGResult:
     message: str
 
 
-def _dot(a, b):
-    return sum((a[n] * b[n]).sum() for n in a)
-
-
 def pcg(apply_A, b: dict, apply_M, *, eta: float, max_iterations: int, min_iterations: int = 0, r_tolerance: float = 0.0) -> PCGResult:
     """Preconditioned CG on dicts of tensors, with Ceres's η-based stopping and, as Ceres's
     ``r_tolerance``, stopping once ‖r‖ ≤ r_tolerance ‖b‖."""
     x = {n: torch.zeros_like(v) for n, v in b.items()}
     r = {n: v.clone() for n, v in b.items()}
-    norm_b = float(torch.sqrt(_dot(b, b)))
+    norm_b = float(torch.sqrt(dot(b, b)))
     if norm_b == 0.0:
         return PCGResult(x, 0, LinearSolverTermination.SUCCESS, "zero right-hand side")
     z = apply_M(r)
     p = {n: v.clone() for n, v in z.items()}
-    rz = _dot(r, z)
+    rz = dot(r, z)
     Q0 = 0.0
     for it in range(1, max_iterations + 1):
         Ap = apply_A(p)
-        pAp = _dot(p, Ap)
+        pAp = dot(p, Ap)
         if not (float(pAp) > 0.0) or not np.isfinite(float(pAp)):
             if it == 1:
                 return PCGResult(x, it, LinearSolverTermination.FAILURE, f"matrix is not positive definite (pᵀAp = {float(pAp):.3e})")
@@ -67,16 +64,16 @@ def pcg(apply_A, b: dict, apply_M, *, eta: float, max_iterations: int, min_itera
             x[n].add_(alpha * p[n])
             r[n].sub_(alpha * Ap[n])
         # Q(x) = -½ xᵀ(b + r) for A x = b - r
-        Q1 = -0.5 * float(_dot(x, {n: b[n] + r[n] for n in b}))
+        Q1 = -0.5 * float(dot(x, {n: b[n] + r[n] for n in b}))
         zeta = it * (Q1 - Q0) / Q1 if Q1 != 0 else 0.0
         if eta > 0 and zeta < eta and it >= min_iterations:
             return PCGResult(x, it, LinearSolverTermination.SUCCESS, f"iteration {it}: i (Q_i - Q_i-1)/Q_i = {zeta:.3e} < eta = {eta:.1e}")
         Q0 = Q1
-        norm_r = float(torch.sqrt(_dot(r, r)))
+        norm_r = float(torch.sqrt(dot(r, r)))
         if norm_r <= r_tolerance * norm_b and it >= min_iterations:
             return PCGResult(x, it, LinearSolverTermination.SUCCESS, f"iteration {it}: |r| = {norm_r:.3e} <= {r_tolerance:.1e} |b|")
         z = apply_M(r)
-        rz_new = _dot(r, z)
+        rz_new = dot(r, z)
         beta = rz_new / rz
         rz = rz_new
         for n in p:

@@ -98,10 +98,14 @@ def _coo_gather(lo, hi, flat_off, block_dim, block_scalar, nf):
             r_ = block_scalar[lo[sel]][:, None] + x[None, :]
             c_ = block_scalar[hi[sel]][:, None] + y[None, :]
             s_ = flat_off[sel][:, None] + (x * dh + y)[None, :]
-            rows.append(r_.ravel()); cols.append(c_.ravel()); src.append(s_.ravel())
+            rows.append(r_.ravel())
+            cols.append(c_.ravel())
+            src.append(s_.ravel())
             off_diag = lo[sel] != hi[sel]
             if off_diag.any():
-                rows.append(c_[off_diag].ravel()); cols.append(r_[off_diag].ravel()); src.append(s_[off_diag].ravel())
+                rows.append(c_[off_diag].ravel())
+                cols.append(r_[off_diag].ravel())
+                src.append(s_[off_diag].ravel())
     rows, cols, src = np.concatenate(rows), np.concatenate(cols), np.concatenate(src)
     order = np.lexsort((rows, cols))
     indptr = np.concatenate([[0], np.cumsum(np.bincount(cols, minlength=nf))]).astype(np.int32)

@@ -2,7 +2,7 @@
 
 from __future__ import annotations
 
-from dataclasses import dataclass, replace
+from dataclasses import dataclass
 from enum import StrEnum
 
 
@@ -64,9 +64,6 @@ class TrustRegionOptions:
         )
         base.update(overrides)
         return cls(**base)
-
-    def with_(self, **changes) -> "TrustRegionOptions":
-        return replace(self, **changes)
 
     def validate(self) -> None:
         TrustRegionStrategyType(self.strategy)

@@ -24,7 +24,7 @@ from dataclasses import dataclass
 
 import torch
 
-from sbax.linear_solvers.base import LinearSolverSummary, LinearSolverTermination
+from sbax.linear_solvers.base import LinearSolverSummary, LinearSolverTermination, dot
 from sbax.minimizers.options import DampingRule, DoglegType, TrustRegionOptions
 
 
@@ -32,10 +32,6 @@ from sbax.minimizers.options import DampingRule, DoglegType, TrustRegionOptions
 class StepResult:
     step: dict[str, torch.Tensor] | None  # Δ in the problem's coordinates; None when invalid
     linear_summary: LinearSolverSummary
-
-
-def _dot(a, b):
-    return sum((a[n] * b[n]).sum() for n in a)
 
 
 class TrustRegionStrategy:
@@ -143,7 +139,7 @@ class DoglegStrategy(TrustRegionStrategy):
         # α = ‖ĝ‖² / ‖J̃ D̃⁻¹ ĝ‖², with J̃ D̃⁻¹ ĝ = J (S D̃⁻¹ ĝ)
         Jg = lin.j({n: scaling[n] * g_hat[n] / D[n] for n in g})
         jg2 = float(sum((y * y).sum() for y in Jg))
-        g2 = float(_dot(g_hat, g_hat))
+        g2 = float(dot(g_hat, g_hat))
         alpha = g2 / jg2 if jg2 > 0 else 0.0
         gn, summary = None, None
         while self.mu <= self.max_mu:
@@ -168,22 +164,22 @@ class DoglegStrategy(TrustRegionStrategy):
             z = self._subspace_step(lin, scaling, D, g_hat, gn)
         else:
             z = self._traditional_step(g_hat, alpha, gn)
-        self.step_norm = float(torch.sqrt(_dot(z, z)))
+        self.step_norm = float(torch.sqrt(dot(z, z)))
         return StepResult({n: scaling[n] * z[n] / D[n] for n in z}, summary)
 
     def _traditional_step(self, g, alpha, gn):
         radius = self.radius
-        g_norm = float(torch.sqrt(_dot(g, g)))
-        gn_norm = float(torch.sqrt(_dot(gn, gn)))
+        g_norm = float(torch.sqrt(dot(g, g)))
+        gn_norm = float(torch.sqrt(dot(gn, gn)))
         if gn_norm <= radius:
             return gn
         if g_norm * alpha >= radius:
             return {n: -(radius / g_norm) * g[n] for n in g}
         a = {n: -alpha * g[n] for n in g}
         b = gn
-        b_dot_a = float(_dot(b, a))
-        a2 = float(_dot(a, a))
-        b_minus_a2 = a2 - 2.0 * b_dot_a + float(_dot(b, b))
+        b_dot_a = float(dot(b, a))
+        a2 = float(dot(a, a))
+        b_minus_a2 = a2 - 2.0 * b_dot_a + float(dot(b, b))
         c = b_dot_a - a2
         d = math.sqrt(c * c + b_minus_a2 * (radius * radius - a2))
         beta = (d - c) / b_minus_a2 if c <= 0 else (radius * radius - a2) / (d + c)
@@ -191,13 +187,13 @@ class DoglegStrategy(TrustRegionStrategy):
 
     def _subspace_step(self, lin, scaling, D, g, gn):
         """Minimise m(z) = ĝᵀz + ½ zᵀ H z over z ∈ span{ĝ, GN}, ‖z‖ ≤ radius (H = D̃⁻¹ J̃ᵀJ̃ D̃⁻¹)."""
-        g_norm = float(torch.sqrt(_dot(g, g)))
+        g_norm = float(torch.sqrt(dot(g, g)))
         y1 = {n: g[n] / g_norm for n in g}
-        proj = float(_dot(gn, y1))
+        proj = float(dot(gn, y1))
         w = {n: gn[n] - proj * y1[n] for n in gn}
-        w_norm = float(torch.sqrt(_dot(w, w)))
+        w_norm = float(torch.sqrt(dot(w, w)))
         basis = [y1]
-        if w_norm > 1e-12 * max(1.0, float(torch.sqrt(_dot(gn, gn)))):
+        if w_norm > 1e-12 * max(1.0, float(torch.sqrt(dot(gn, gn)))):
             basis.append({n: w[n] / w_norm for n in w})
         k = len(basis)
         Jb = [lin.j({n: scaling[n] * y[n] / D[n] for n in y}) for y in basis]
@@ -205,7 +201,7 @@ class DoglegStrategy(TrustRegionStrategy):
         for i in range(k):
             for j in range(k):
                 H[i, j] = float(sum((a * b).sum() for a, b in zip(Jb[i], Jb[j])))
-        gs = torch.tensor([float(_dot(g, y)) for y in basis], dtype=torch.float64)
+        gs = torch.tensor([float(dot(g, y)) for y in basis], dtype=torch.float64)
         coef = _trust_region_2d(H, gs, self.radius)
         return {n: sum(float(coef[i]) * basis[i][n] for i in range(k)) for n in g}
 

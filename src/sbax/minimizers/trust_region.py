@@ -103,10 +103,6 @@ def _norm(d) -> float:
     return math.sqrt(sum(float((v * v).sum()) for v in d.values()))
 
 
-def _max_abs(d) -> float:
-    return max((float(v.abs().max()) for v in d.values() if v.numel()), default=0.0)
-
-
 def _all_finite(d) -> bool:
     return all(bool(torch.isfinite(v).all()) for v in d.values())
 

@@ -105,7 +105,7 @@ def cmd_plot_clusters(args) -> int:
                                   name=Path(args.path).name, max_edges=args.max_edges, show_cut_edges=args.cut_edges)
     with atomic_output(out, make_parents=False) as tmp:
         save_figure(fig, tmp, dpi=args.dpi)
-    counts = ", ".join(f"seed {s}: {int(l.max()) + 1 if l.size else 0} clusters" for s, l in zip(args.seeds, labels))
+    counts = ", ".join(f"seed {s}: {int(lab.max()) + 1 if lab.size else 0} clusters" for s, lab in zip(args.seeds, labels))
     print(f"wrote {out} ({counts})")
     return 0
 

@@ -24,6 +24,7 @@ from enum import StrEnum
 
 import numpy as np
 
+from sbax.io.rotations import angle_axis_to_rotation_matrix
 from sbax.io.scene import Scene
 
 
@@ -73,10 +74,6 @@ class SceneData:
     def finite_cameras(self) -> np.ndarray:
         return np.isfinite(self.centres).all(1) & np.isfinite(self.camera_axes).all((1, 2))
 
-    @property
-    def finite_points(self) -> np.ndarray:
-        return np.isfinite(self.points).all(1)
-
     def point_values(self, colouring: Colouring) -> np.ndarray:
         """[n] float: the number each point is coloured by (NaN: none; clusters as floats)."""
         colouring = Colouring(colouring)
@@ -91,8 +88,6 @@ class SceneData:
 
 def camera_poses(scene: Scene) -> tuple[np.ndarray, np.ndarray]:
     """Centres ``C = −Rᵀ t`` [m, 3] and camera axes (the rows of ``R``) [m, 3, 3]."""
-    from scipy.spatial.transform import Rotation
-
     m = scene.num_cameras
     if m == 0:
         return np.zeros((0, 3)), np.zeros((0, 3, 3))
@@ -100,7 +95,7 @@ def camera_poses(scene: Scene) -> tuple[np.ndarray, np.ndarray]:
     ok = np.isfinite(rot).all(1)
     R = np.full((m, 3, 3), np.nan)
     if ok.any():
-        R[ok] = Rotation.from_rotvec(rot[ok]).as_matrix()
+        R[ok] = angle_axis_to_rotation_matrix(rot[ok])
     centres = -np.einsum("mji,mj->mi", R, np.asarray(scene.translations, dtype=np.float64))
     return centres, R
 
