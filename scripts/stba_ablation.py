@@ -41,9 +41,9 @@ def run(path, method, *, gamma=None, correction=True, min_lambda_for_correction=
     from sbax.minimizers.stba import StbaOptions
     from sbax.solver import ExecutionOptions, SolverOptions, solve
 
-    tr = TrustRegionOptions(max_num_iterations=iterations, min_lambda_for_correction=min_lambda_for_correction)
+    tr = TrustRegionOptions(max_num_iterations=iterations)
     if paper_damping:
-        tr = TrustRegionOptions.stba_paper(max_num_iterations=iterations, min_lambda_for_correction=min_lambda_for_correction)
+        tr = TrustRegionOptions.stba_paper(max_num_iterations=iterations)
     if lambda_floor > 0:
         tr = replace(tr, max_trust_region_radius=1.0 / lambda_floor,
                      initial_trust_region_radius=min(tr.initial_trust_region_radius, 1.0 / lambda_floor))
@@ -51,7 +51,8 @@ def run(path, method, *, gamma=None, correction=True, min_lambda_for_correction=
         method=method, trust_region=tr, execution=ExecutionOptions(num_threads=1),
         clustering=ClusteringOptions(stochastic=StochasticClusteringOptions(max_cluster_size=gamma)),
         stba=StbaOptions(correction=correction, seed=seed, coarse_vectors=coarse_vectors,
-                         min_lambda=0.0 if coarse_vectors is None else 1e-6),
+                         min_lambda=0.0 if coarse_vectors is None else 1e-6,
+                         min_lambda_for_correction=min_lambda_for_correction),
     )
     _, s = solve(problem_from_scene(load_scene(path)), options)
     steps = s.iterations[1:]

@@ -123,7 +123,7 @@ def test_ctrl_c_in_the_loop_keeps_the_best_point(scene):
     opts = _options("lm")
     full_values, full = solve(problem_from_scene(scene), opts)
 
-    def interrupt_in_iteration_4(iteration):
+    def interrupt_in_iteration_4(iteration, state, radius):
         if iteration == 4:
             raise KeyboardInterrupt
 

@@ -26,9 +26,9 @@ from sbax.decomposition.acceleration import chunked_cost, secant_extrapolation
 from sbax.decomposition.descriptors import DESCRIPTOR_GROUP, TransformedReprojection
 from sbax.evaluator import Evaluator
 from sbax.execution import LocalExecutor
-from sbax.plans import make_executor
 from sbax.io.formats import load_scene
 from sbax.losses import parse_loss
+from sbax.plans import make_executor
 from sbax.problem import Problem
 from sbax.residuals import autodiff_of
 from sbax.solver import SolverOptions, solve

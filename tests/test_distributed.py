@@ -16,6 +16,7 @@ import subprocess
 import sys
 import threading
 import time
+
 import numpy as np
 import pytest
 import torch
@@ -61,15 +62,13 @@ def run_loop(problem, options, evaluator, solver, driver, callbacks=()):
     costs = []
     minimizer = TrustRegionMinimizer(problem, evaluator, solver, options.trust_region, [lambda r: costs.append(r.cost), *callbacks],
                                      driver.before_iteration, components={"clustering": driver})
-    driver.minimizer = minimizer
     _, summary = minimizer.minimize(problem.values())
     return costs, summary
 
 
 def partitioned_local_stba(problem, options, shard_of_camera):
     """The reference: local STBA (one process, the whole Jacobian) on clusterings cut at the shards."""
-    driver = PartitionedStbaDriver(problem, options.clustering, options.stba, options.linear_solver,
-                                   options.trust_region.min_lambda_for_correction, shard_of_camera)
+    driver = PartitionedStbaDriver(problem, options.clustering, options.stba, options.linear_solver, shard_of_camera)
     return run_loop(problem, options, Evaluator(problem, options.evaluator), driver.solver, driver)
 
 

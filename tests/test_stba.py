@@ -108,7 +108,7 @@ def test_public_code_options_are_wired(ladybug_subset, monkeypatch):
     rejected = sum(1 for it in s.iterations[1:-1] if not it.step_is_successful)  # each followed by another iteration
     assert len(calls) == 1 + rejected < len(s.iterations) - 1  # a new clustering only after a rejected step
     assert s.final_cost < 0.1 * s.initial_cost
-    driver = StbaDriver(problem_from_scene(read_bal(ladybug_subset)), opts.clustering, opts.stba, opts.linear_solver, 0.1)
+    driver = StbaDriver(problem_from_scene(read_bal(ladybug_subset)), opts.clustering, opts.stba, opts.linear_solver)
     assert driver.clusterer.graph.weights.max() <= 1.0 and opts.clustering.edge_weighting == EdgeWeighting.JACCARD
 
 

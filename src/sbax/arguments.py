@@ -148,7 +148,7 @@ def add_solve_options(p: argparse.ArgumentParser) -> None:
 def options_from_args(args):
     from sbax.linear_solvers import LinearSolverOptions
     from sbax.minimizers import TrustRegionOptions
-    from sbax.solver import ExecutionOptions, SolverOptions
+    from sbax.options import ExecutionOptions, SolverOptions
 
     tr = TrustRegionOptions(
         strategy="dogleg" if args.method == "dogleg" else "levenberg-marquardt",
@@ -226,3 +226,14 @@ def solve_parser():
 
 
 PATH_HELP = "a BAL file (.txt, .bz2, .gz), a Bundler .out, a COLMAP sparse model folder or a libmv .bin"
+
+
+def solve_arguments(path: str = "-", **overrides) -> argparse.Namespace:
+    """The arguments of ``sbax solve PATH`` with every option at its default but ``overrides``
+    (by destination name: ``max_iterations=10``), without writing them out as a command line."""
+    args = solve_parser().parse_args([path])
+    unknown = sorted(set(overrides) - set(vars(args)))
+    if unknown:
+        raise ValueError(f"not options of sbax solve: {unknown}")
+    vars(args).update(overrides)
+    return args

@@ -30,7 +30,7 @@ from sbax.arguments import (
     float_in,
     int_in,
     options_from_args,
-    solve_parser,
+    solve_arguments,
 )
 from sbax.diagnostics import require_observations, scene_statistics
 from sbax.errors import ExecutionError, SbaxInputError
@@ -471,7 +471,7 @@ def cmd_demo(args) -> int:
     scene = perturb_scene(truth, point_sigma=0.05, camera_sigma=0.05, rotation_sigma=0.002, seed=args.seed + 1)
     print(f"sbax demo: {spec.name}: {scene.num_cameras} cameras, {scene.num_points} points, {scene.num_observations} observations,")
     print("perturbed (points and camera centres sigma 0.05, rotations 0.002 rad); solving with LM + sparse Schur:\n")
-    solve_args = solve_parser().parse_args(["-", "--max-iterations", str(args.max_iterations), "--threads", str(args.threads)])
+    solve_args = solve_arguments(max_iterations=args.max_iterations, threads=args.threads)
     refined, summary = run_solve(scene, solve_args, input_path=None)
     print(summary.full_report())
     truth_stats = scene_statistics(truth)

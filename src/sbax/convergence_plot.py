@@ -93,8 +93,8 @@ def plot_reports(paths: list[str | os.PathLike], output: str | os.PathLike, *, l
     import matplotlib
 
     matplotlib.use("Agg", force=False)
-    from matplotlib.figure import Figure
     from matplotlib.backends.backend_agg import FigureCanvasAgg
+    from matplotlib.figure import Figure
 
     fig = Figure(figsize=(11, 4.2), dpi=dpi)
     FigureCanvasAgg(fig)

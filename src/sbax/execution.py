@@ -53,13 +53,14 @@ class LocalExecutor:
         self._pool = ThreadPoolExecutor(self.num_workers) if self.num_workers > 1 else None
 
     def map(self, fn, tasks):
-        if self._pool is None:
+        pool = self._pool
+        if pool is None:
             return [fn(t) for t in tasks]
         results, pending, source = {}, {}, enumerate(tasks)
 
         def submit() -> None:
             for i, task in source:  # at most one: the next task, built only now
-                pending[self._pool.submit(fn, task)] = i
+                pending[pool.submit(fn, task)] = i
                 return
 
         for _ in range(self.num_workers):

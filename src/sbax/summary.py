@@ -1,4 +1,11 @@
-"""What a solve reports: per-iteration records and the Ceres-style solver summary."""
+"""What a solve reports: per-iteration records and the Ceres-style solver summary.
+
+The three loops (the trust-region loop, domain decomposition's epochs, the first-order
+baselines) share what is not their algorithm: :func:`notify` is the one callback rule (every
+callback sees every record, including iteration 0; if any returns False the solve ends with
+USER_SUCCESS after that record), the termination messages (:func:`gradient_tolerance_reached`,
+... — Ceres's wording, with the numbers) and :func:`build_summary`.
+"""
 
 from __future__ import annotations
 
@@ -6,7 +13,7 @@ import dataclasses
 import math
 from dataclasses import dataclass, field
 from enum import StrEnum
-from typing import Any
+from typing import Any, Callable, Iterable
 
 
 class TerminationType(StrEnum):
@@ -147,3 +154,51 @@ class SolverSummary:
         }
         d.update(self.problem_info)
         return d
+
+
+# --------------------------------------------------------------------------------------------
+# Shared by the loops: the callback rule, the termination messages, the summary.
+
+Callback = Callable[[IterationSummary], "bool | None"]  # return False to stop (USER_SUCCESS)
+
+STOPPED_BY_CALLBACK = "Stopped by a callback."
+
+
+def notify(callbacks: Iterable[Callback], record: IterationSummary) -> bool:
+    """Tells every callback about ``record`` (all of them, always); False when any returned False."""
+    keep_going = True
+    for cb in callbacks:
+        if cb(record) is False:
+            keep_going = False
+    return keep_going
+
+
+def gradient_tolerance_reached(norm: float, tolerance: float) -> str:
+    return f"Gradient tolerance reached. Gradient max norm: {norm:.6e} <= {tolerance:.6e}"
+
+
+def function_tolerance_reached(cost_change: float, cost: float, tolerance: float) -> str:
+    return f"Function tolerance reached. |cost_change|/cost: {abs(cost_change) / max(cost, 1e-300):.6e} <= {tolerance:.6e}"
+
+
+def max_iterations_reached(count: int, unit: str = "iterations") -> str:
+    return f"Maximum number of {unit} reached. Number of {unit}: {count}."
+
+
+def max_time_reached(elapsed_s: float, limit_s: float) -> str:
+    return f"Maximum solver time reached. Total solver time: {elapsed_s:.3f} >= {limit_s:.3f}."
+
+
+def initial_cost_not_finite(cost: float) -> str:
+    return f"Initial cost is not finite: {cost}"
+
+
+def build_summary(termination: TerminationType, message: str, *, initial_cost: float, final_cost: float,
+                  records: list[IterationSummary], phase_times: dict[str, dict[str, float]], total_time_s: float,
+                  problem, usable: bool) -> SolverSummary:
+    """The summary of a finished loop (``problem``: for its residual and parameter counts)."""
+    return SolverSummary(
+        termination_type=termination, message=message, initial_cost=initial_cost, final_cost=final_cost,
+        iterations=records, phase_times=phase_times, total_time_s=total_time_s,
+        num_residuals=problem.num_residuals, num_parameters=problem.num_parameters, usable=usable,
+    )

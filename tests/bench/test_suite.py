@@ -11,7 +11,15 @@ import pytest
 
 from sbax.bench import metrics, report
 from sbax.bench.suite import (
-    PROBLEMS, SUITES, SolverSpec, _classify, load_results, prepare_problem, run_one, run_suite, sbax_unavailable,
+    PROBLEMS,
+    SUITES,
+    SolverSpec,
+    _classify,
+    load_results,
+    prepare_problem,
+    run_one,
+    run_suite,
+    sbax_unavailable,
 )  # fmt: skip
 
 INF = math.inf

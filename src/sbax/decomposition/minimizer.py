@@ -65,6 +65,7 @@ from sbax.decomposition.descriptors import DESCRIPTOR_GROUP, BlockDescriptor, De
 from sbax.decomposition.partition import SEPARATOR, Partition, SeparatorRule, VariableGraph
 from sbax.decomposition.subproblem import SubproblemTask, extract, solve_subproblem, threads_for
 from sbax.execution import Executor, LocalExecutor
+from sbax.minimizers.state import TrustRegionState
 from sbax.summary import IterationSummary, SolverSummary, TerminationType
 from sbax.timing import PhaseTimes
 
@@ -299,7 +300,12 @@ class DomainDecompositionMinimizer:
         with self.times.phase("residual_evaluation"):
             return chunked_cost(self.problem, values)
 
-    def minimize(self, values: dict[str, torch.Tensor]) -> tuple[dict[str, torch.Tensor], SolverSummary]:
+    def minimize(self, values: dict[str, torch.Tensor], state: TrustRegionState | None = None, *, setup_s: float = 0.0
+                 ) -> tuple[dict[str, torch.Tensor], SolverSummary]:
+        """Runs the epochs from ``values``. ``state``: none (the epochs are not resumable);
+        ``setup_s``: time already spent preparing the solve, counted in every reported time."""
+        if state is not None:
+            raise ValueError("domain decomposition has no resumable state")
         # The epochs' own work (partitions, sub-problem extraction, the chunked cost and the secant
         # step) is many small operations: one thread (see SINGLE_THREAD_RESIDUALS); a sub-problem
         # large enough for threads to pay sets its own count (threads_for).
@@ -309,14 +315,14 @@ class DomainDecompositionMinimizer:
         torch.set_num_threads(1)
         numba.set_num_threads(1)
         try:
-            return self._minimize(values)
+            return self._minimize(values, setup_s)
         finally:
             torch.set_num_threads(threads)
             numba.set_num_threads(numba_threads)
 
-    def _minimize(self, values: dict[str, torch.Tensor]) -> tuple[dict[str, torch.Tensor], SolverSummary]:
+    def _minimize(self, values: dict[str, torch.Tensor], setup_s: float) -> tuple[dict[str, torch.Tensor], SolverSummary]:
         dd, tr = self.dd, self.options.trust_region
-        start = time.perf_counter()
+        start = time.perf_counter() - setup_s
         x = dict(values)
         cost = self._cost(x)
         initial_cost = cost

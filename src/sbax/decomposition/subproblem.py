@@ -182,10 +182,8 @@ def _solve_subproblem(task: SubproblemTask) -> SubproblemResult:
     from dataclasses import replace
 
     from sbax.evaluator import Evaluator
-    from sbax.linear_solvers import make_linear_solver
+    from sbax.linear_solvers import make_linear_solver, options_for
     from sbax.minimizers import TrustRegionMinimizer
-
-    from sbax.linear_solvers import options_for
 
     o = task.options
     tr = replace(o.trust_region, initial_trust_region_radius=task.initial_radius)

@@ -2,8 +2,8 @@
 
 Only this package imports ``ray`` (the core reaches it through
 :func:`sbax.plans.make_executor` and ``--executor ray``). :class:`RayExecutor` runs
-independent tasks (:mod:`sbax.distributed.executor`); :func:`solve_distributed_stba` runs STBA
-with the observations sharded over Ray actors (:mod:`sbax.distributed.stba`).
+independent tasks (:mod:`sbax.distributed.executor`); :func:`build_distributed_stba` builds the sharded evaluator, solver and
+clustering driver with which STBA's plan (:mod:`sbax.plans`) runs over Ray actors (:mod:`sbax.distributed.stba`).
 """
 
 from sbax.distributed.executor import RayExecutor
@@ -17,11 +17,10 @@ from sbax.distributed.stba import (
     build_distributed_stba,
     camera_partition,
     refine_labels,
-    solve_distributed_stba,
 )
 
 __all__ = [
     "PartitionedClusterer", "PartitionedStbaDriver", "RayExecutor", "ShardedClusterSchurSolver", "ShardedEvaluator",
     "ShardedLinearization", "build_distributed_stba", "camera_partition", "connect", "import_ray", "refine_labels",
-    "register_torch", "solve_distributed_stba",
+    "register_torch",
 ]

@@ -134,9 +134,9 @@ class PartitionedStbaDriver(StbaDriver):
     :class:`ClusterSchurSolver`) it is the local reference the distributed solve must equal.
     """
 
-    def __init__(self, problem, clustering, stba, linear_options, min_lambda_for_correction: float,
-                 shard_of_camera: np.ndarray, solver=None):
-        super().__init__(problem, clustering, stba, linear_options, min_lambda_for_correction, solver=solver)
+    def __init__(self, problem, clustering, stba, linear_options, shard_of_camera: np.ndarray, solver=None, *,
+                 holds_radius: bool = True):
+        super().__init__(problem, clustering, stba, linear_options, solver=solver, holds_radius=holds_radius)
         self.clusterer = PartitionedClusterer(self.clusterer, shard_of_camera)
         self.single = False  # even Γ = ∞ is one cluster per shard
 
@@ -592,11 +592,18 @@ class DistributedStba:
     def close(self) -> None:
         self.backend.close()
 
+    def used_options(self) -> dict[str, object]:
+        """What the sharded solve ran with, for the summary's options used."""
+        return {"linear_solver": "cluster-schur", "executor": "ray" if isinstance(self.backend, RayShards) else "local-shards",
+                "num_shards": len(self.shards), "sparse_library": self.solver.used,
+                "stba_step": "split"}  # the two-level step (sbax.linear_solvers.cluster_coarse) is local only
+
 
 def build_distributed_stba(problem: Problem, options, num_shards: int, *, backend: str = "ray",
                            cpus_per_shard: int = 1) -> DistributedStba:
     """Partitions the cameras, starts one worker per shard (``backend`` ``ray`` or ``local``) and
-    builds the evaluator, solver and STBA driver; ``options`` is a :class:`~sbax.solver.SolverOptions`."""
+    builds the evaluator, solver and STBA driver; ``options`` is a :class:`~sbax.solver.SolverOptions`.
+    STBA's plan (:mod:`sbax.plans`) runs the trust-region loop with them."""
     from sbax.minimizers import TrustRegionStrategyType
 
     if options.trust_region.strategy != TrustRegionStrategyType.LEVENBERG_MARQUARDT:
@@ -629,37 +636,7 @@ def build_distributed_stba(problem: Problem, options, num_shards: int, *, backen
     del datas
     evaluator = ShardedEvaluator(problem, shards, workers)
     solver = ShardedClusterSchurSolver(problem, evaluator, shard_of_camera, model=options.stba.model)
-    driver = PartitionedStbaDriver(problem, options.clustering, options.stba, options.linear_solver,
-                                   options.trust_region.min_lambda_for_correction, shard_of_camera, solver=solver)
+    driver = PartitionedStbaDriver(problem, options.clustering, options.stba, options.linear_solver, shard_of_camera,
+                                   solver=solver)
     log.info("distributed STBA: %d shards, %s observations each", len(shards), [s.num_observations for s in shards])
     return DistributedStba(shard_of_camera, shards, workers, evaluator, solver, driver)
-
-
-def solve_distributed_stba(problem: Problem, options, callbacks=None, *, state_callbacks=None, resume=None,
-                           backend: str = "ray"):
-    """STBA with the observations sharded over Ray actors (one per worker of the executor that
-    ``options.execution`` names); returns ``(values, summary)`` as :func:`sbax.solver.solve`."""
-    from sbax.distributed.executor import RayExecutor
-    from sbax.minimizers import TrustRegionMinimizer
-
-    ex = options.execution
-    executor = RayExecutor(num_workers=ex.num_workers, address=ex.address, start_timeout_s=ex.start_timeout_s,
-                           task_timeout_s=ex.task_timeout_s) if backend == "ray" else None
-    try:
-        num_shards = executor.num_workers if executor is not None else ex.num_workers
-        parts = build_distributed_stba(problem, options, num_shards, backend=backend)
-        try:
-            minimizer = TrustRegionMinimizer(problem, parts.evaluator, parts.solver, options.trust_region, callbacks,
-                                             parts.driver.before_iteration, state_callbacks=state_callbacks,
-                                             components={"clustering": parts.driver})
-            parts.driver.minimizer = minimizer
-            values, summary = minimizer.minimize(problem.values(), state=resume)
-        finally:
-            parts.close()
-    finally:
-        if executor is not None:
-            executor.close()
-    summary.options_used = {"linear_solver": "cluster-schur", "executor": "ray" if backend == "ray" else "local-shards",
-                            "num_shards": len(parts.shards), "sparse_library": parts.solver.used,
-                            "stba_step": "split"}  # the two-level step (sbax.linear_solvers.cluster_coarse) is local only
-    return values, summary

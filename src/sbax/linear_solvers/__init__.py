@@ -35,6 +35,9 @@ def make_linear_solver(problem, options: LinearSolverOptions) -> LinearSolver:
         return SparseSchurSolver(problem, options)
     if kind == LinearSolverType.ITERATIVE_SCHUR:
         return IterativeSchurSolver(problem, options)
+    if kind == LinearSolverType.CLUSTER_SCHUR:
+        raise ValueError("the cluster-schur linear solver needs a clustering every iteration: use method stba "
+                         "(sbax.plans builds it with STBA's driver)")
     return ConjugateGradientsSolver(problem, options)
 
 

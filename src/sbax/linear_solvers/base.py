@@ -9,6 +9,7 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 from enum import StrEnum
+from typing import cast
 
 import torch
 
@@ -18,6 +19,9 @@ class LinearSolverType(StrEnum):
     SPARSE_SCHUR = "sparse-schur"
     ITERATIVE_SCHUR = "iterative-schur"
     CG = "cg"
+    # STBA's cluster-diagonal Schur solver (sbax.linear_solvers.cluster_schur); it needs a
+    # clustering every iteration, so STBA's plan builds it with its driver.
+    CLUSTER_SCHUR = "cluster-schur"
 
 
 class PreconditionerType(StrEnum):
@@ -87,9 +91,15 @@ class LinearSolver:
 
     #: what the solver actually used (e.g. "cholmod" or "scipy" after a fallback)
     used: str = ""
+    #: the clusters the system was split into (STBA's cluster-diagonal solvers), else None
+    num_clusters: int | None = None
 
     def solve(self, lin, damping: dict[str, torch.Tensor], eta: float = 0.1):
         raise NotImplementedError
+
+    def used_options(self) -> dict[str, object]:
+        """What this solver ran with, for the summary's options used (after the solve)."""
+        return {"sparse_library": self.used} if self.used else {}
 
 
 class TangentLayout:
@@ -125,4 +135,4 @@ class TangentLayout:
 
 def dot(a: dict[str, torch.Tensor], b: dict[str, torch.Tensor]) -> torch.Tensor:
     """aᵀb of two vectors held as dicts of tensors with the same keys and shapes."""
-    return sum((a[n] * b[n]).sum() for n in a)
+    return cast(torch.Tensor, sum((a[n] * b[n]).sum() for n in a))

@@ -63,9 +63,14 @@ import numpy as np
 import scipy.sparse as sp
 import torch
 
-from sbax.linear_solvers.base import LinearSolver, LinearSolverOptions, LinearSolverSummary, LinearSolverTermination, TangentLayout
+from sbax.linear_solvers.base import (
+    LinearSolver,
+    LinearSolverOptions,
+    LinearSolverSummary,
+    LinearSolverTermination,
+    TangentLayout,
+)
 from sbax.linear_solvers.schur import HAVE_CHOLMOD, _cholmod, symmetric_block_csc
-
 
 MAX_SHARED_PARAMETERS = 64  # free parameters of the groups that cameras share (a few Jacobian products each per step)
 

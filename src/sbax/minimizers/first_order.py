@@ -18,6 +18,7 @@ from enum import StrEnum
 
 import torch
 
+from sbax.minimizers.state import TrustRegionState
 from sbax.summary import IterationSummary, SolverSummary, TerminationType
 from sbax.timing import PhaseTimes
 
@@ -63,8 +64,12 @@ class FirstOrderMinimizer:
         self.callbacks = list(callbacks or [])
         self.times = PhaseTimes()
 
-    def minimize(self, values):
-        start = time.perf_counter()
+    def minimize(self, values: dict[str, torch.Tensor], state: TrustRegionState | None = None, *, setup_s: float = 0.0
+                 ) -> tuple[dict[str, torch.Tensor], SolverSummary]:
+        """Runs the optimiser from ``values``; ``setup_s`` (time spent preparing) counts in every reported time."""
+        if state is not None:
+            raise ValueError("the first-order methods have no resumable state")
+        start = time.perf_counter() - setup_s
         params = {n: v.detach().clone() for n, v in values.items()}
         opt = _optimizer(self.kind, list(params.values()), self.options)
         best, best_cost = dict(params), math.inf

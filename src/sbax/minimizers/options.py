@@ -48,7 +48,6 @@ class TrustRegionOptions:
     parameter_tolerance: float = 1e-8  # stop when ‖Δx‖ <= (‖x‖ + parameter_tolerance) · parameter_tolerance
     jacobi_scaling: bool = True
     eta: float = 1e-1  # forcing sequence for the iterative linear solvers
-    min_lambda_for_correction: float = 0.1  # STBA: steepest-descent correction when λ >= this
 
     @classmethod
     def ceres_defaults(cls, **overrides) -> "TrustRegionOptions":
@@ -57,13 +56,13 @@ class TrustRegionOptions:
     @classmethod
     def stba_paper(cls, **overrides) -> "TrustRegionOptions":
         """Algorithm 1 of the STBA paper: λ₀ = 1e-4, ×3 / ÷3, any decrease accepted, 100 iterations, ε = 1e-6."""
-        base = dict(
+        base: dict[str, object] = dict(
             damping_rule=DampingRule.STBA_PAPER, step_acceptance=StepAcceptance.COST_DECREASE,
             initial_trust_region_radius=1e4, min_relative_decrease=0.0,
             max_num_iterations=100, function_tolerance=1e-6, gradient_tolerance=1e-6, parameter_tolerance=1e-6,
         )
         base.update(overrides)
-        return cls(**base)
+        return cls(**base)  # type: ignore[arg-type]  # the fields' own types, checked by validate()
 
     def validate(self) -> None:
         TrustRegionStrategyType(self.strategy)

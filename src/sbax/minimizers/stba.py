@@ -3,7 +3,7 @@
 Every iteration (Algorithm 1) draws a new clustering of the camera graph (stochastic graph
 clustering, Sec. 4.4, or one of the Appendix B baselines), hands it to
 :class:`~sbax.linear_solvers.cluster_schur.ClusterSchurSolver`, and switches on the
-steepest-descent correction when λ = 1/μ ≥ ``min_lambda_for_correction`` (Sec. 4.3). The rest —
+steepest-descent correction when λ = 1/μ ≥ ``StbaOptions.min_lambda_for_correction`` (Sec. 4.3). The rest —
 step acceptance, damping updates, tolerances — is the baseline loop unchanged, so with one
 cluster (Γ = ∞) STBA is LM exactly.
 
@@ -24,7 +24,7 @@ import torch
 
 from sbax.clustering import Clusterer, ClusteringOptions, camera_graph
 from sbax.linear_solvers.cluster_schur import ClusterSchurSolver, ClusterSolveType, StepModel
-from sbax.minimizers.strategies import LevenbergMarquardtStrategy
+from sbax.minimizers.state import TrustRegionState
 from sbax.rotation import rotation_matrix
 
 
@@ -61,6 +61,7 @@ class StbaOptions:
     # λ = 1/μ is held at or above this while there are several clusters (the cluster systems of the
     # split problem have gauge directions that only λ holds; measured: see the two-level module).
     min_lambda: float = 1e-6
+    min_lambda_for_correction: float = 0.1  # the steepest-descent correction when λ >= this (Sec. 4.3)
 
     def __post_init__(self):
         if self.cluster_solve not in set(ClusterSolveType):
@@ -85,6 +86,8 @@ class StbaOptions:
             raise ValueError(f"coarse_vectors must be None or a non-negative integer, got {self.coarse_vectors}")
         if not self.min_lambda >= 0:
             raise ValueError(f"min_lambda must be >= 0, got {self.min_lambda}")
+        if not self.min_lambda_for_correction >= 0:
+            raise ValueError(f"min_lambda_for_correction must be >= 0, got {self.min_lambda_for_correction}")
 
 
 def camera_centres(problem, name: str) -> np.ndarray:
@@ -95,10 +98,13 @@ def camera_centres(problem, name: str) -> np.ndarray:
 
 
 class StbaDriver:
-    """Owns the clusterer and the cluster-diagonal solver; ``before_iteration`` is the loop's hook."""
+    """Owns the clusterer and the cluster-diagonal solver; :meth:`before_iteration` is the loop's hook.
 
-    def __init__(self, problem, clustering: ClusteringOptions, stba: StbaOptions, linear_options, min_lambda_for_correction: float,
-                 solver=None):
+    ``holds_radius``: hold λ = 1/radius at or above ``StbaOptions.min_lambda`` while there are several
+    clusters (the plan sets it for the Levenberg–Marquardt strategy, whose radius is 1/λ)."""
+
+    def __init__(self, problem, clustering: ClusteringOptions, stba: StbaOptions, linear_options, solver=None, *,
+                 holds_radius: bool = True):
         """``solver``: a cluster-diagonal solver with ClusterSchurSolver's interface (the distributed
         one); by default a :class:`ClusterSchurSolver` of ``problem``."""
         stba.validate()
@@ -114,8 +120,7 @@ class StbaDriver:
         self.clusterer = None if self.single else Clusterer(clustering, graph, centres, seed=stba.seed)
         self.num_cameras = num
         self.stba = stba
-        self.min_lambda = min_lambda_for_correction
-        self.minimizer = None
+        self.holds_radius = holds_radius
 
     def state_dict(self) -> dict:
         """The clusterer's memory across iterations (a checkpoint's ``components["clustering"]``)."""
@@ -125,24 +130,30 @@ class StbaDriver:
         if self.clusterer is not None and state:
             self.clusterer.load_state_dict(state)
 
-    def before_iteration(self, iteration: int) -> None:
+    def used_options(self) -> dict[str, object]:
+        """What this component ran with, for the summary's options used."""
+        return {"linear_solver": "cluster-schur", "sparse_library": self.solver.used} if self.solver.used else {
+            "linear_solver": "cluster-schur"}
+
+    def before_iteration(self, iteration: int, state: TrustRegionState | None, radius: float) -> float:
+        """The loop's hook: draws (or keeps) this iteration's clustering from what ``state`` (the
+        loop's state at the top of the iteration) records; returns the trust-region radius to use."""
+        records = state.records if state is not None else []
         if self.single:
             if self.solver.num_clusters != 1:
                 self.solver.set_clustering(np.zeros(self.num_cameras, dtype=np.int64))
-        else:
-            state = self.minimizer.state if self.minimizer is not None else None
-            last = state.records[-1] if state is not None and len(state.records) > 1 else None
+        elif self.clusterer is not None:
+            last = records[-1] if len(records) > 1 else None
             rule = self.stba.recluster
             keep = (rule != ReclusterRule.EVERY_ITERATION and last is not None and self.clusterer.labels is not None
                     and last.step_is_successful == (rule == ReclusterRule.AFTER_REJECTION))
             if not keep:
                 self.solver.set_clustering(self.clusterer.next(iteration))
         if self.stba.coarse_vectors is not None and self.stba.two_level_from == TwoLevelFrom.FIRST_REJECTION:
-            state = self.minimizer.state if self.minimizer is not None else None
-            rejected = state is not None and any(not r.step_is_successful for r in state.records[1:])
+            rejected = any(not r.step_is_successful for r in records[1:])
             self.solver.coarse_vectors = self.stba.coarse_vectors if rejected else None
-        strategy = self.minimizer.strategy
-        if not self.single and self.stba.min_lambda > 0 and isinstance(strategy, LevenbergMarquardtStrategy):
-            strategy.radius = min(strategy.radius, 1.0 / self.stba.min_lambda)
-        lam = 1.0 / strategy.radius
-        self.solver.correct = self.stba.correction and lam >= self.min_lambda
+        if not self.single and self.stba.min_lambda > 0 and self.holds_radius:
+            radius = min(radius, 1.0 / self.stba.min_lambda)
+        lam = 1.0 / radius
+        self.solver.correct = self.stba.correction and lam >= self.stba.min_lambda_for_correction
+        return radius

@@ -32,13 +32,15 @@ import math
 import signal
 import threading
 import time
-from typing import Callable
+from typing import Any, Callable
 
 import torch
 
 from sbax.minimizers.options import StepAcceptance, TrustRegionOptions, TrustRegionStrategyType
 from sbax.minimizers.state import TrustRegionState
-from sbax.minimizers.strategies import DoglegStrategy, LevenbergMarquardtStrategy
+from sbax.minimizers.strategies import DoglegStrategy, LevenbergMarquardtStrategy, TrustRegionStrategy
+from sbax.problem import Problem
+from sbax.protocols import EvaluatorLike, LinearSolverLike
 from sbax.summary import IterationSummary, SolverSummary, TerminationType
 from sbax.timing import PhaseTimes
 
@@ -46,6 +48,9 @@ log = logging.getLogger(__name__)
 
 Callback = Callable[[IterationSummary], "bool | None"]  # return False to stop (USER_SUCCESS)
 StateCallback = Callable[[TrustRegionState], None]  # sees the state at the top of each iteration
+# Before each iteration's step: (iteration about to run, the state at its top, the trust-region
+# radius) -> the radius to use (None: unchanged). STBA's clustering is such a hook.
+IterationHook = Callable[[int, "TrustRegionState | None", float], "float | None"]
 
 
 class _DeferredInterrupt:
@@ -57,7 +62,7 @@ class _DeferredInterrupt:
     def __init__(self):
         self.requested = False
         self.signal_name = "SIGINT"
-        self._previous: dict[int, object] = {}
+        self._previous: dict[int, Any] = {}
 
     def _handle(self, signum, frame):
         if self.requested:
@@ -81,7 +86,7 @@ class _DeferredInterrupt:
         self._previous = {}
 
 
-def _interrupted(exc: BaseException) -> bool:
+def _interrupted(exc: BaseException | None) -> bool:
     """True if ``exc`` is, or was caused by, a KeyboardInterrupt (numba reports one that lands
     inside a compiled call as a SystemError whose cause is the interrupt)."""
     seen = 0
@@ -128,8 +133,9 @@ class TrustRegionMinimizer:
     >>> # see sbax.solver.solve for the usual entry point
     """
 
-    def __init__(self, problem, evaluator, linear_solver, options: TrustRegionOptions, callbacks: list[Callback] | None = None,
-                 before_iteration: Callable[[int], None] | None = None, state_callbacks: list[StateCallback] | None = None,
+    def __init__(self, problem: Problem, evaluator: EvaluatorLike, linear_solver: LinearSolverLike, options: TrustRegionOptions,
+                 callbacks: list[Callback] | None = None,
+                 before_iteration: IterationHook | None = None, state_callbacks: list[StateCallback] | None = None,
                  components: dict | None = None):
         """``components``: name -> object with ``state_dict()`` / ``load_state_dict(d)`` whose
         memory across iterations belongs in the state (STBA's clusterer)."""
@@ -143,6 +149,7 @@ class TrustRegionMinimizer:
         self.state_callbacks = list(state_callbacks or [])
         self.components = dict(components or {})
         self.state: TrustRegionState | None = None
+        self.strategy: TrustRegionStrategy
         if options.strategy == TrustRegionStrategyType.DOGLEG:
             self.strategy = DoglegStrategy(options, linear_solver)
         else:
@@ -264,14 +271,16 @@ class TrustRegionMinimizer:
                 iteration += 1
                 iter_start = time.perf_counter()
                 if self.before_iteration is not None:
-                    self.before_iteration(iteration)
+                    radius = self.before_iteration(iteration, self.state, self.strategy.radius)
+                    if radius is not None:
+                        self.strategy.radius = radius
                 radius_before = self.strategy.radius
                 with self.times.phase("linear_solver", self._device()):
                     result = self.strategy.compute_step(lin, scaling)
                 step = result.step
                 record = IterationSummary(iteration, cost, trust_region_radius=radius_before,
                                           linear_solver_iterations=result.linear_summary.num_iterations if result.linear_summary else 0,
-                                          num_clusters=getattr(self.linear_solver, "num_clusters", None))
+                                          num_clusters=self.linear_solver.num_clusters)
                 model_change = float("nan")
                 own_model = result.linear_summary.model_cost_change if result.linear_summary else None
                 if step is not None and _all_finite(step):

@@ -142,7 +142,7 @@ def majority_labels(point_index: np.ndarray, camera_index: np.ndarray, camera_la
 
 def camera_clusters(scene: Scene, spec: ClusteringSpec) -> np.ndarray:
     """Cluster labels [m] of the camera co-visibility graph: the draw STBA makes at iteration 0."""
-    from sbax.clustering import ClusteringOptions, Clusterer, StochasticClusteringOptions, camera_graph
+    from sbax.clustering import Clusterer, ClusteringOptions, StochasticClusteringOptions, camera_graph
 
     graph = camera_graph(scene.camera_index, scene.point_index, scene.num_cameras)
     options = ClusteringOptions(stochastic=StochasticClusteringOptions(max_cluster_size=spec.max_cluster_size))
