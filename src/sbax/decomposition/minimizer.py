@@ -66,7 +66,19 @@ from sbax.decomposition.partition import SEPARATOR, Partition, SeparatorRule, Va
 from sbax.decomposition.subproblem import SubproblemTask, extract, solve_subproblem, threads_for
 from sbax.execution import Executor, LocalExecutor
 from sbax.minimizers.state import TrustRegionState
-from sbax.summary import IterationSummary, SolverSummary, TerminationType
+from sbax.summary import (
+    STOPPED_BY_CALLBACK,
+    IterationSummary,
+    SolverSummary,
+    TerminationType,
+    build_summary,
+    function_tolerance_reached,
+    gradient_tolerance_reached,
+    initial_cost_not_finite,
+    max_iterations_reached,
+    max_time_reached,
+    notify,
+)
 from sbax.timing import PhaseTimes
 
 log = logging.getLogger(__name__)
@@ -330,26 +342,24 @@ class DomainDecompositionMinimizer:
                                     iteration_time_s=time.perf_counter() - start)]
 
         def finish(termination, message):
-            return x, SolverSummary(
-                termination_type=termination, message=message, initial_cost=initial_cost, final_cost=cost,
-                iterations=records, phase_times=self.times.to_dict(), total_time_s=time.perf_counter() - start,
-                num_residuals=self.problem.num_residuals, num_parameters=self.problem.num_parameters,
-                usable=math.isfinite(cost) and all(bool(torch.isfinite(v).all()) for v in x.values()),
-            )
+            return x, build_summary(termination, message, initial_cost=initial_cost, final_cost=cost, records=records,
+                                    phase_times=self.times.to_dict(), total_time_s=time.perf_counter() - start,
+                                    problem=self.problem,
+                                    usable=math.isfinite(cost) and all(bool(torch.isfinite(v).all()) for v in x.values()))
 
         if not math.isfinite(cost):
-            return finish(TerminationType.FAILURE, f"Initial cost is not finite: {cost}")
+            return finish(TerminationType.FAILURE, initial_cost_not_finite(cost))
         grad_norm = records[0].gradient_max_norm = self._gradient_norm(x)
-        for cb in self.callbacks:
-            cb(records[0])
+        if not notify(self.callbacks, records[0]):
+            return finish(TerminationType.USER_SUCCESS, STOPPED_BY_CALLBACK)
         if grad_norm <= tr.gradient_tolerance:
-            return finish(TerminationType.CONVERGENCE, f"Gradient tolerance reached. Gradient max norm: {grad_norm:.6e} <= {tr.gradient_tolerance:.6e}")
+            return finish(TerminationType.CONVERGENCE, gradient_tolerance_reached(grad_norm, tr.gradient_tolerance))
         sep_radius = block_radius = tr.initial_trust_region_radius
         history: list[dict[str, torch.Tensor]] = []  # iterates at the start of the last epochs, newest first
         for epoch in range(1, dd.max_num_epochs + 1):
             elapsed = time.perf_counter() - start
             if elapsed >= tr.max_solver_time_in_seconds:
-                return finish(TerminationType.NO_CONVERGENCE, f"Maximum solver time reached. Total solver time: {elapsed:.3f} >= {tr.max_solver_time_in_seconds:.3f}.")
+                return finish(TerminationType.NO_CONVERGENCE, max_time_reached(elapsed, tr.max_solver_time_in_seconds))
             t0 = time.perf_counter()
             if dd.acceleration_depth:
                 history = [x, *history][:dd.acceleration_depth]
@@ -378,15 +388,14 @@ class DomainDecompositionMinimizer:
             records.append(record)
             log.debug("epoch %d: %d blocks, %d separators, cost %.6e", epoch, partition.num_blocks,
                       partition.num_separators(), cost)
-            keep_going = all(cb(record) is not False for cb in self.callbacks)
-            if not keep_going:
-                return finish(TerminationType.USER_SUCCESS, "Stopped by a callback.")
+            if not notify(self.callbacks, record):
+                return finish(TerminationType.USER_SUCCESS, STOPPED_BY_CALLBACK)
             # Only an epoch whose sub-problems have all settled says anything about convergence: a
             # step rejected without a retry has shrunk its radius and tries again next epoch (as a
             # rejected LM step does); one rejected again after its retries has nowhere left to go.
             if grad_norm <= tr.gradient_tolerance:
-                return finish(TerminationType.CONVERGENCE, f"Gradient tolerance reached. Gradient max norm: {grad_norm:.6e} <= {tr.gradient_tolerance:.6e}")
+                return finish(TerminationType.CONVERGENCE, gradient_tolerance_reached(grad_norm, tr.gradient_tolerance))
             settled = all(r.successful or r.num_iterations > 1 for r in sep_results + block_results)
             if settled and change <= dd.function_tolerance * cost:
-                return finish(TerminationType.CONVERGENCE, f"Function tolerance reached. |cost_change|/cost: {abs(change) / max(cost, 1e-300):.6e} <= {dd.function_tolerance:.6e}")
-        return finish(TerminationType.NO_CONVERGENCE, f"Maximum number of epochs reached. Number of epochs: {dd.max_num_epochs}.")
+                return finish(TerminationType.CONVERGENCE, function_tolerance_reached(change, cost, dd.function_tolerance))
+        return finish(TerminationType.NO_CONVERGENCE, max_iterations_reached(dd.max_num_epochs, "epochs"))

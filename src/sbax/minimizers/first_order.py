@@ -19,7 +19,16 @@ from enum import StrEnum
 import torch
 
 from sbax.minimizers.state import TrustRegionState
-from sbax.summary import IterationSummary, SolverSummary, TerminationType
+from sbax.summary import (
+    STOPPED_BY_CALLBACK,
+    IterationSummary,
+    SolverSummary,
+    TerminationType,
+    build_summary,
+    max_iterations_reached,
+    max_time_reached,
+    notify,
+)
 from sbax.timing import PhaseTimes
 
 
@@ -75,7 +84,7 @@ class FirstOrderMinimizer:
         best, best_cost = dict(params), math.inf
         records = []
         initial_cost = math.nan
-        termination, message = TerminationType.NO_CONVERGENCE, f"Maximum number of iterations reached. Number of iterations: {self.max_num_iterations}."
+        termination, message = TerminationType.NO_CONVERGENCE, max_iterations_reached(self.max_num_iterations)
         for it in range(self.max_num_iterations + 1):
             with self.times.phase("jacobian_evaluation"):
                 lin = self.evaluator.linearize(params)
@@ -88,25 +97,24 @@ class FirstOrderMinimizer:
             record = IterationSummary(it, cost, gradient_max_norm=max(float(g.abs().max()) for g in grad.values() if g.numel()),
                                       step_is_successful=math.isfinite(cost), cumulative_time_s=time.perf_counter() - start)
             records.append(record)
-            if any(cb(record) is False for cb in self.callbacks):
-                termination, message = TerminationType.USER_SUCCESS, "Stopped by a callback."
+            if not notify(self.callbacks, record):
+                termination, message = TerminationType.USER_SUCCESS, STOPPED_BY_CALLBACK
                 break
             if not math.isfinite(cost):
                 termination, message = TerminationType.FAILURE, f"The cost is not finite at iteration {it}: {cost}"
                 break
             if it == self.max_num_iterations:
                 break
-            if time.perf_counter() - start >= self.max_time:
-                termination, message = TerminationType.NO_CONVERGENCE, "Maximum solver time reached."
+            elapsed = time.perf_counter() - start
+            if elapsed >= self.max_time:
+                termination, message = TerminationType.NO_CONVERGENCE, max_time_reached(elapsed, self.max_time)
                 break
             for n, p in params.items():
                 p.grad = grad[n]
             with self.times.phase("update"):
                 opt.step()
         best_record_cost = best_cost if math.isfinite(best_cost) else records[-1].cost
-        return best, SolverSummary(
-            termination_type=termination, message=message, initial_cost=initial_cost, final_cost=best_record_cost,
-            iterations=records, phase_times=self.times.to_dict(), total_time_s=time.perf_counter() - start,
-            num_residuals=self.problem.num_residuals, num_parameters=self.problem.num_parameters,
-            usable=math.isfinite(best_cost),
-        )
+        return best, build_summary(termination, message, initial_cost=initial_cost, final_cost=best_record_cost,
+                                   records=records, phase_times=self.times.to_dict(),
+                                   total_time_s=time.perf_counter() - start, problem=self.problem,
+                                   usable=math.isfinite(best_cost))

@@ -41,12 +41,25 @@ from sbax.minimizers.state import TrustRegionState
 from sbax.minimizers.strategies import DoglegStrategy, LevenbergMarquardtStrategy, TrustRegionStrategy
 from sbax.problem import Problem
 from sbax.protocols import EvaluatorLike, LinearSolverLike
-from sbax.summary import IterationSummary, SolverSummary, TerminationType
+from sbax.summary import (
+    STOPPED_BY_CALLBACK,
+    Callback,
+    IterationSummary,
+    SolverSummary,
+    TerminationType,
+    build_summary,
+    function_tolerance_reached,
+    gradient_tolerance_reached,
+    initial_cost_not_finite,
+    max_iterations_reached,
+    max_time_reached,
+    notify,
+)
 from sbax.timing import PhaseTimes
 
 log = logging.getLogger(__name__)
 
-Callback = Callable[[IterationSummary], "bool | None"]  # return False to stop (USER_SUCCESS)
+__all__ = ["Callback", "IterationHook", "StateCallback", "TrustRegionMinimizer", "gradient_max_norm"]
 StateCallback = Callable[[TrustRegionState], None]  # sees the state at the top of each iteration
 # Before each iteration's step: (iteration about to run, the state at its top, the trust-region
 # radius) -> the radius to use (None: unchanged). STBA's clustering is such a hook.
@@ -171,11 +184,7 @@ class TrustRegionMinimizer:
         return gradient_max_norm(self.problem, values, lin.gradient)
 
     def _notify(self, record: IterationSummary) -> bool:
-        keep_going = True
-        for cb in self.callbacks:
-            if cb(record) is False:
-                keep_going = False
-        return keep_going
+        return notify(self.callbacks, record)
 
     def _snapshot(self, iteration, x, cost, initial_cost, scaling, invalid_steps, records, elapsed) -> TrustRegionState:
         """The state at the top of an iteration; tells the state callbacks."""
@@ -205,12 +214,9 @@ class TrustRegionMinimizer:
         records: list[IterationSummary] = []
 
         def finish(termination, message, x, cost, initial_cost):
-            usable = math.isfinite(cost) and _all_finite(x)
-            return x, SolverSummary(
-                termination_type=termination, message=message, initial_cost=initial_cost, final_cost=cost,
-                iterations=records, phase_times=self.times.to_dict(), total_time_s=now(),
-                num_residuals=self.problem.num_residuals, num_parameters=self.problem.num_parameters, usable=usable,
-            )
+            return x, build_summary(termination, message, initial_cost=initial_cost, final_cost=cost, records=records,
+                                    phase_times=self.times.to_dict(), total_time_s=now(), problem=self.problem,
+                                    usable=math.isfinite(cost) and _all_finite(x))
 
         if state is None:
             x = dict(values)
@@ -218,7 +224,7 @@ class TrustRegionMinimizer:
             initial_cost = cost
             if not math.isfinite(cost):
                 records.append(IterationSummary(0, cost, step_is_successful=False, step_is_valid=False))
-                return finish(TerminationType.FAILURE, f"Initial cost is not finite: {cost}", x, cost, initial_cost)
+                return finish(TerminationType.FAILURE, initial_cost_not_finite(cost), x, cost, initial_cost)
             lin = self._linearize(x)
             if o.jacobi_scaling:
                 cn = lin.jacobian_column_norms_squared()
@@ -229,9 +235,10 @@ class TrustRegionMinimizer:
             record = IterationSummary(0, cost, gradient_max_norm=grad_norm, trust_region_radius=self.strategy.radius,
                                       cumulative_time_s=now(), iteration_time_s=now())
             records.append(record)
-            self._notify(record)
+            if not self._notify(record):
+                return finish(TerminationType.USER_SUCCESS, STOPPED_BY_CALLBACK, x, cost, initial_cost)
             if grad_norm <= o.gradient_tolerance:
-                return finish(TerminationType.CONVERGENCE, f"Gradient tolerance reached. Gradient max norm: {grad_norm:.6e} <= {o.gradient_tolerance:.6e}", x, cost, initial_cost)
+                return finish(TerminationType.CONVERGENCE, gradient_tolerance_reached(grad_norm, o.gradient_tolerance), x, cost, initial_cost)
             invalid_steps = 0
             iteration = 0
         else:
@@ -264,10 +271,10 @@ class TrustRegionMinimizer:
                     return finish(TerminationType.USER_INTERRUPT, f"Interrupted ({interrupt.signal_name}) after iteration {iteration}; the best point reached is kept.",
                                   x, cost, initial_cost)
                 if iteration >= o.max_num_iterations:
-                    return finish(TerminationType.NO_CONVERGENCE, f"Maximum number of iterations reached. Number of iterations: {iteration}.", x, cost, initial_cost)
+                    return finish(TerminationType.NO_CONVERGENCE, max_iterations_reached(iteration), x, cost, initial_cost)
                 elapsed = now()
                 if elapsed >= o.max_solver_time_in_seconds:
-                    return finish(TerminationType.NO_CONVERGENCE, f"Maximum solver time reached. Total solver time: {elapsed:.3f} >= {o.max_solver_time_in_seconds:.3f}.", x, cost, initial_cost)
+                    return finish(TerminationType.NO_CONVERGENCE, max_time_reached(elapsed, o.max_solver_time_in_seconds), x, cost, initial_cost)
                 iteration += 1
                 iter_start = time.perf_counter()
                 if self.before_iteration is not None:
@@ -297,7 +304,7 @@ class TrustRegionMinimizer:
                     record.trust_region_radius = self.strategy.radius
                     record.step_is_valid = False
                     if not close(record, False, iter_start):
-                        return finish(TerminationType.USER_SUCCESS, "Stopped by a callback.", x, cost, initial_cost)
+                        return finish(TerminationType.USER_SUCCESS, STOPPED_BY_CALLBACK, x, cost, initial_cost)
                     if invalid_steps > o.max_num_consecutive_invalid_steps:
                         why = result.linear_summary.message if result.linear_summary else "no step"
                         return finish(TerminationType.FAILURE, f"Number of consecutive invalid steps more than max_num_consecutive_invalid_steps: {o.max_num_consecutive_invalid_steps} ({why})", x, cost, initial_cost)
@@ -316,7 +323,7 @@ class TrustRegionMinimizer:
                     return finish(TerminationType.CONVERGENCE, f"Parameter tolerance reached. Relative step_norm: {step_norm / (x_norm + o.parameter_tolerance):.6e} <= {o.parameter_tolerance:.6e}.", x, cost, initial_cost)
                 if math.isfinite(candidate_cost) and abs(cost_change) <= o.function_tolerance * cost:
                     close(record, False, iter_start)
-                    return finish(TerminationType.CONVERGENCE, f"Function tolerance reached. |cost_change|/cost: {abs(cost_change) / cost:.6e} <= {o.function_tolerance:.6e}", x, cost, initial_cost)
+                    return finish(TerminationType.CONVERGENCE, function_tolerance_reached(cost_change, cost, o.function_tolerance), x, cost, initial_cost)
                 if not math.isfinite(candidate_cost):
                     rho = -math.inf
                 elif model_change > 0.0:
@@ -339,9 +346,9 @@ class TrustRegionMinimizer:
                 record.cost = cost
                 record.trust_region_radius = self.strategy.radius  # at the end of the iteration, as Ceres reports it
                 if not close(record, success, iter_start):
-                    return finish(TerminationType.USER_SUCCESS, "Stopped by a callback.", x, cost, initial_cost)
+                    return finish(TerminationType.USER_SUCCESS, STOPPED_BY_CALLBACK, x, cost, initial_cost)
                 if success and grad_norm <= o.gradient_tolerance:
-                    return finish(TerminationType.CONVERGENCE, f"Gradient tolerance reached. Gradient max norm: {grad_norm:.6e} <= {o.gradient_tolerance:.6e}", x, cost, initial_cost)
+                    return finish(TerminationType.CONVERGENCE, gradient_tolerance_reached(grad_norm, o.gradient_tolerance), x, cost, initial_cost)
                 if self.strategy.radius < o.min_trust_region_radius:
                     return finish(TerminationType.CONVERGENCE, f"Minimum trust region radius reached. Trust region radius: {self.strategy.radius:.6e} <= {o.min_trust_region_radius:.6e}", x, cost, initial_cost)
         except (KeyboardInterrupt, SystemError) as exc:
