@@ -21,7 +21,7 @@ before and after, with only the files the command is meant to write added. The c
 
 Elsewhere, because they need ray or are about one writer: ``--executor ray`` with workers that
 die at start, an address nobody answers, a task past ``--task-timeout`` and a task that kills
-its worker (tests/test_distributed.py); a COLMAP model replaced all or nothing
+its worker (tests/distributed/test_distributed.py); a COLMAP model replaced all or nothing
 (tests/io/test_colmap.py); ``sbax bench``'s output folder (tests/bench/test_outputs.py).
 
 Inputs are tiny (the 3-camera Dubrovnik cut, a 5-camera synthetic scene, a 40-point COLMAP cut).

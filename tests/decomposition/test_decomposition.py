@@ -34,7 +34,7 @@ from sbax.residuals import autodiff_of
 from sbax.solver import SolverOptions, solve
 from tests.conftest import DATA, LADYBUG, LADYBUG_SUBSET, require
 
-EXAMPLES = Path(__file__).resolve().parents[1] / "examples"
+EXAMPLES = Path(__file__).resolve().parents[2] / "examples"
 sys.path.insert(0, str(EXAMPLES))
 import ball_chain  # noqa: E402
 

@@ -16,7 +16,7 @@ from sbax.decomposition.descriptors import DESCRIPTOR_GROUP
 from sbax.evaluator import Evaluator
 from sbax.io.formats import load_scene
 
-sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "examples"))
+sys.path.insert(0, str(Path(__file__).resolve().parents[2] / "examples"))
 import pose_graph  # noqa: E402
 
 
