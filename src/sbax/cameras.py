@@ -26,6 +26,7 @@ from sbax.projection import gen_to_model as _gen_to_model
 from sbax.projection import model_sign
 from sbax.rotation import rotate_point, rotate_point_jacobian, rotation_matrix
 
+
 def expansion_matrix(model: CameraModel, dtype=torch.float64, device=None) -> torch.Tensor:
     """The [9, p] 0/1 matrix mapping a model's intrinsics to the general nine."""
     M = torch.zeros(9, NUM_INTRINSICS[model], dtype=dtype, device=device)

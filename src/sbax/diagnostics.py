@@ -25,7 +25,8 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from sbax.io.colmap import angle_axis_to_rotation_matrix
+from sbax.errors import SbaxInputError
+from sbax.io.rotations import angle_axis_to_rotation_matrix
 from sbax.io.scene import CameraModel, Scene
 
 
@@ -84,3 +85,54 @@ def scene_diagnostics(scene: Scene, residual_norms: np.ndarray | None = None, *,
             add("outliers", big, f"{big} observations have a residual above {limit:.3g} ({outlier_factor:g} x the median "
                                  f"{median:.3g}): likely outliers, consider --loss cauchy:S or huber:S")
     return out
+
+
+def require_observations(scene, path: str, what: str) -> None:
+    """One line naming the file where a scene has nothing to work on."""
+    if scene.num_observations == 0:
+        dropped = scene.extras.get("bundler_dropped_observations") if isinstance(scene.extras, dict) else None
+        why = ""
+        if scene.num_cameras == 0 and dropped is not None:
+            why = f" (no camera is registered: every camera has f = 0; {dropped} observations dropped with them)"
+        elif scene.num_cameras == 0:
+            why = " (no cameras)"
+        raise SbaxInputError(str(path), f"the scene has no observations{why}: nothing to {what}")
+
+
+def scene_statistics(scene) -> dict:
+    """What ``sbax info`` reports: sizes, the cost at the given values, the error measure, track
+    lengths and the warnings. NumPy only (:mod:`sbax.projection`): no torch import, no kernel
+    compilation."""
+    from sbax.error_measures import colmap_mean_error, error_measure
+    from sbax.projection import scene_residuals
+
+    tracks = np.bincount(scene.point_index, minlength=scene.num_points)
+    per_cam = np.bincount(scene.camera_index, minlength=scene.num_cameras)
+    r = scene_residuals(scene)
+    sq = (r * r).sum(1)
+    cost = 0.5 * float(sq.sum())
+    measure = error_measure(np.sqrt(sq))
+    stats = {
+        "camera_model": str(scene.camera_model),
+        "num_cameras": scene.num_cameras,
+        "num_points": scene.num_points,
+        "num_observations": scene.num_observations,
+        "num_intrinsics_groups": int(scene.intrinsics.shape[0]),
+        "initial_cost": cost,
+        "mean_squared_error": float(sq.sum()) / max(1, scene.num_observations),
+        **measure.to_dict(),
+        "track_length": {"min": int(tracks.min()), "median": float(np.median(tracks)), "mean": float(tracks.mean()),
+                         "max": int(tracks.max())} if scene.num_points else {},
+        "observations_per_camera": {"min": int(per_cam.min()), "median": float(np.median(per_cam)),
+                                    "mean": float(per_cam.mean()), "max": int(per_cam.max())} if scene.num_cameras else {},
+    }
+    colmap_mean = colmap_mean_error(scene)
+    if colmap_mean is not None:
+        stats["colmap_mean_reprojection_error_px"] = colmap_mean
+    models = scene.extras.get("colmap_camera_models")
+    if models is not None:
+        stats["colmap_camera_models"] = {name: models.count(name) for name in dict.fromkeys(models)}
+    found = scene_diagnostics(scene, np.sqrt(sq))
+    stats["warnings"] = [w.message for w in found]
+    stats["warning_counts"] = {w.kind: w.count for w in found}
+    return stats

@@ -21,7 +21,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from sbax.io.colmap import angle_axis_to_rotation_matrix
+from sbax.io.rotations import angle_axis_to_rotation_matrix
 from sbax.io.scene import CameraModel, Scene
 
 # Rows: fx, fy, cx, cy, k1, k2, k3, p1, p2. Columns: the model's own intrinsics.

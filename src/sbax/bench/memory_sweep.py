@@ -155,9 +155,9 @@ def render(records: Sequence[Mapping], figure_paths: Sequence[str] = (),
 
 def plot(records: Sequence[Mapping], out_dir: str | Path) -> list[str]:
     """``memory.png``: peak resident memory against observations, each solver's fitted line and slope."""
-    from sbax.bench.report import _pyplot
+    from sbax.bench.report import pyplot
 
-    plt = _pyplot()
+    plt = pyplot()
     idx = _by(records)
     fig, ax = plt.subplots(figsize=(8, 5))
     for s in SOLVERS:

@@ -98,10 +98,14 @@ def _coo_gather(lo, hi, flat_off, block_dim, block_scalar, nf):
             r_ = block_scalar[lo[sel]][:, None] + x[None, :]
             c_ = block_scalar[hi[sel]][:, None] + y[None, :]
             s_ = flat_off[sel][:, None] + (x * dh + y)[None, :]
-            rows.append(r_.ravel()); cols.append(c_.ravel()); src.append(s_.ravel())
+            rows.append(r_.ravel())
+            cols.append(c_.ravel())
+            src.append(s_.ravel())
             off_diag = lo[sel] != hi[sel]
             if off_diag.any():
-                rows.append(c_[off_diag].ravel()); cols.append(r_[off_diag].ravel()); src.append(s_[off_diag].ravel())
+                rows.append(c_[off_diag].ravel())
+                cols.append(r_[off_diag].ravel())
+                src.append(s_[off_diag].ravel())
     rows, cols, src = np.concatenate(rows), np.concatenate(cols), np.concatenate(src)
     order = np.lexsort((rows, cols))
     indptr = np.concatenate([[0], np.cumsum(np.bincount(cols, minlength=nf))]).astype(np.int32)
@@ -284,8 +288,17 @@ class SchurStructure:
         self.num_f_scalars = nf
         self.scalar_csr = bool(scalar_csr and self.compact and NB)
         if self.scalar_csr:  # the kernel writes S as the scalar CSR of its upper block triangle
-            self.csr_indptr, self.csr_indices, self.diag_pos = upper_scalar_csr(
-                self.block_row_ptr, self.block_col, int(block_dim[0]), NB)
+            d = int(block_dim[0])
+            self.csr_indptr, self.csr_indices, self.diag_pos = upper_scalar_csr(self.block_row_ptr, self.block_col, d, NB)
+            # In the CSC view a diagonal block's lower half reads the kernel's upper half (element (y, x)
+            # lands at (x, y)); the kernel computes the two halves separately, so they differ in their
+            # last bits. Swapping the strict halves after the elimination hands CHOLMOD the same
+            # values as the full symmetric gather did: the same factorisation bit for bit.
+            yy, xx = np.triu_indices(d, 1)
+            start = (self.block_row_ptr[:-1] * d * d)[:, None]
+            ld = (np.diff(self.block_row_ptr) * d)[:, None]
+            self.diag_upper = (start + yy[None, :] * ld + xx[None, :]).ravel()
+            self.diag_lower = (start + xx[None, :] * ld + yy[None, :]).ravel()
             return
         # Scalar CSC of the full symmetric S, as a gather from the flat block storage.
         if self.compact and NB:
@@ -330,6 +343,8 @@ def eliminate(structure: SchurStructure, lin, damping, num_threads: int = 2):
             structure.arg_off, structure.arg_dim, damp_e, structure.f_scalar, structure.num_f_scalars,
             structure.flat_size, chunks, structure.max_track, structure.point_order,
         )
+    if structure.scalar_csr:
+        S[structure.diag_upper], S[structure.diag_lower] = S[structure.diag_lower], S[structure.diag_upper]
     S[structure.diag_pos] += host(structure.layout.flatten(damping))
     rhs -= host(structure.layout.flatten(lin.gradient))
     return S, rhs, Cinv, ge, ok

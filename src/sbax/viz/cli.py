@@ -8,7 +8,8 @@ from __future__ import annotations
 import argparse
 from pathlib import Path
 
-from sbax.cli import COUNT, SEED, float_in, int_in, require_observations
+from sbax.arguments import COUNT, SEED, float_in, int_in
+from sbax.diagnostics import require_observations
 from sbax.io._text import atomic_output
 
 DPI = int_in(10, 1200)
@@ -104,7 +105,7 @@ def cmd_plot_clusters(args) -> int:
                                   name=Path(args.path).name, max_edges=args.max_edges, show_cut_edges=args.cut_edges)
     with atomic_output(out, make_parents=False) as tmp:
         save_figure(fig, tmp, dpi=args.dpi)
-    counts = ", ".join(f"seed {s}: {int(l.max()) + 1 if l.size else 0} clusters" for s, l in zip(args.seeds, labels))
+    counts = ", ".join(f"seed {s}: {int(lab.max()) + 1 if lab.size else 0} clusters" for s, lab in zip(args.seeds, labels))
     print(f"wrote {out} ({counts})")
     return 0
 

@@ -25,6 +25,7 @@ from enum import StrEnum
 
 import numpy as np
 
+from sbax.io.rotations import angle_axis_to_rotation_matrix
 from sbax.io.scene import Scene
 
 
@@ -74,10 +75,6 @@ class SceneData:
     def finite_cameras(self) -> np.ndarray:
         return np.isfinite(self.centres).all(1) & np.isfinite(self.camera_axes).all((1, 2))
 
-    @property
-    def finite_points(self) -> np.ndarray:
-        return np.isfinite(self.points).all(1)
-
     def point_values(self, colouring: Colouring) -> np.ndarray:
         """[n] float: the number each point is coloured by (NaN: none; clusters as floats)."""
         colouring = Colouring(colouring)
@@ -92,8 +89,6 @@ class SceneData:
 
 def camera_poses(scene: Scene) -> tuple[np.ndarray, np.ndarray]:
     """Centres ``C = −Rᵀ t`` [m, 3] and camera axes (the rows of ``R``) [m, 3, 3]."""
-    from scipy.spatial.transform import Rotation
-
     m = scene.num_cameras
     if m == 0:
         return np.zeros((0, 3)), np.zeros((0, 3, 3))
@@ -101,7 +96,7 @@ def camera_poses(scene: Scene) -> tuple[np.ndarray, np.ndarray]:
     ok = np.isfinite(rot).all(1)
     R = np.full((m, 3, 3), np.nan)
     if ok.any():
-        R[ok] = Rotation.from_rotvec(rot[ok]).as_matrix()
+        R[ok] = angle_axis_to_rotation_matrix(rot[ok])
     centres = -np.einsum("mji,mj->mi", R, np.asarray(scene.translations, dtype=np.float64))
     return centres, R
 
@@ -147,7 +142,7 @@ def majority_labels(point_index: np.ndarray, camera_index: np.ndarray, camera_la
 
 def camera_clusters(scene: Scene, spec: ClusteringSpec) -> np.ndarray:
     """Cluster labels [m] of the camera co-visibility graph: the draw STBA makes at iteration 0."""
-    from sbax.clustering import ClusteringOptions, Clusterer, StochasticClusteringOptions, camera_graph
+    from sbax.clustering import Clusterer, ClusteringOptions, StochasticClusteringOptions, camera_graph
 
     graph = camera_graph(scene.camera_index, scene.point_index, scene.num_cameras)
     options = ClusteringOptions(stochastic=StochasticClusteringOptions(max_cluster_size=spec.max_cluster_size))

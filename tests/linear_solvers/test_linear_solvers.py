@@ -108,11 +108,8 @@ def test_scalar_csr_layout_is_the_block_layout_rearranged(ladybug_subset, num_th
     full = blocks.matrix(S_b)
     view = csr.matrix(S_c)
     assert np.shares_memory(view.data, S_c)
-    # Equal but in the diagonal blocks' strict lower parts, which the block layout's full matrix reads
-    # from the block's upper half (the kernel computes the two halves separately: last bits differ)
-    np.testing.assert_allclose(sp.tril(view).toarray(), sp.tril(full).toarray(), rtol=1e-12, atol=0)
-    d = int(csr.block_dim[0])  # entries d or more below the diagonal lie outside the diagonal blocks: identical
-    np.testing.assert_array_equal(sp.tril(view, -d).toarray(), sp.tril(full, -d).toarray())
+    # the lower triangle CHOLMOD reads holds the same values, bit for bit, as the full gather's
+    np.testing.assert_array_equal(sp.tril(view).toarray(), sp.tril(full).toarray())
     np.testing.assert_array_equal(S_c[csr.diag_pos], S_b[blocks.diag_pos])
     np.testing.assert_array_equal(S_c[csr.diag_pos], full.diagonal())
 

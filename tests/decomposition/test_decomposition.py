@@ -25,15 +25,16 @@ from sbax.decomposition import (
 from sbax.decomposition.acceleration import chunked_cost, secant_extrapolation
 from sbax.decomposition.descriptors import DESCRIPTOR_GROUP, TransformedReprojection
 from sbax.evaluator import Evaluator
-from sbax.execution import LocalExecutor, make_executor
+from sbax.execution import LocalExecutor
 from sbax.io.formats import load_scene
 from sbax.losses import parse_loss
+from sbax.plans import make_executor
 from sbax.problem import Problem
 from sbax.residuals import autodiff_of
 from sbax.solver import SolverOptions, solve
 from tests.conftest import DATA, LADYBUG, LADYBUG_SUBSET, require
 
-EXAMPLES = Path(__file__).resolve().parents[1] / "examples"
+EXAMPLES = Path(__file__).resolve().parents[2] / "examples"
 sys.path.insert(0, str(EXAMPLES))
 import ball_chain  # noqa: E402
 
