@@ -33,7 +33,46 @@ def test_add_residuals_infers_the_dimension_and_wraps_autodiff():
     values, summary = solve(p, SolverOptions(trust_region=TrustRegionOptions(function_tolerance=1e-14, parameter_tolerance=1e-14)))
     assert torch.equal(values["x"][0], torch.tensor([1.0, 2.0], dtype=torch.float64)), "constant rows stay"
     torch.testing.assert_close(values["x"][1].abs(), torch.ones(2, dtype=torch.float64), rtol=1e-6, atol=1e-6)
-    assert summary.options_used["linear_solver"] == "cg", "nothing to eliminate: full-system PCG"
+    assert summary.options_used["linear_solver"] == "dense", "small, nothing to eliminate: a dense Cholesky"
+
+
+@pytest.mark.parametrize(("rows", "used"), [(500, "dense"), (501, "cg")])
+def test_nothing_to_eliminate_is_dense_when_small_and_pcg_when_large(rows, used):
+    """The default (sparse Schur) on a problem with no eliminated group: dense up to
+    DENSE_MAX_PARAMETERS = 1000 parameters, full-system PCG above, said as the option used."""
+    from sbax.linear_solvers import DENSE_MAX_PARAMETERS
+
+    assert DENSE_MAX_PARAMETERS == 1000
+    p = sbax.Problem()
+    p.add_variable("x", torch.full((rows, 2), 2.0, dtype=torch.float64))
+    p.add_residuals(lambda a, d: a * a - d, [("x", list(range(rows)))], data=torch.ones(rows, 2, dtype=torch.float64))
+    values, summary = solve(p, SolverOptions())
+    assert summary.options_used["linear_solver"] == used
+    torch.testing.assert_close(values["x"], torch.ones(rows, 2, dtype=torch.float64), rtol=1e-5, atol=1e-5)
+
+
+def test_a_small_solve_runs_on_one_thread_and_gives_the_threads_back():
+    from sbax.solver import SINGLE_THREAD_MAX_RESIDUALS, set_threads
+
+    set_threads(2)
+    seen = []
+    p = sbax.Problem()
+    p.add_variable("x", torch.full((3, 2), 2.0, dtype=torch.float64))
+    p.add_residuals(lambda a, d: a * a - d, [("x", [0, 1, 2])], data=torch.ones(3, 2, dtype=torch.float64))
+    assert p.num_residuals < SINGLE_THREAD_MAX_RESIDUALS
+    solve(p, SolverOptions(), callbacks=[lambda it: seen.append(torch.get_num_threads())])
+    assert seen and set(seen) == {1}
+    assert torch.get_num_threads() == 2  # the caller's count, restored
+
+
+def test_set_threads_reaches_torch():
+    """numba's OpenMP layer resets the count torch reads: set_threads sets numba first."""
+    from sbax.solver import set_threads
+
+    for n in (1, 2, 1):
+        set_threads(n)
+        assert torch.get_num_threads() == n
+    set_threads(2)
 
 
 def test_add_residuals_rejects_misuse():

@@ -79,7 +79,7 @@ class Linearization:
         for gl in self.groups:
             y = torch.zeros_like(gl.residuals)
             for arg, idx, J in zip(gl.group.arguments, gl.group.indices, gl.jacobians):
-                if self._compiled(J, x[arg], y):
+                if idx.shape[0] >= COMPILED_MIN_ROWS and self._compiled(J, x[arg], y):
                     from sbax.kernels.products import gather_j
 
                     gather_j(_host(J), _host(x[arg]), _host(idx), y.numpy())
@@ -116,10 +116,18 @@ class Linearization:
         return out
 
 
+# Below this many residual rows the torch reference serves J x and Jᵀ y: a parallel numba kernel
+# costs a thread-pool launch per call (measured 7–15 ms on a busy 2-core machine, ~70 % of a
+# 2-parameter Rosenbrock solve), torch's einsum + index_add_ a few microseconds.
+COMPILED_MIN_ROWS = 4096
+
+
 def scatter_jt_into(out, idx, J, y, squared: bool, *, compiled: bool = True, chunk: int = 1 << 18) -> None:
     """out[idx[i]] += J_iᵀ y_i (or the squared column norms with ``squared``): the compiled kernel
-    for CPU tensors, else the torch reference (``einsum`` + ``index_add_``, ``chunk`` rows at a time)."""
-    if compiled and use_kernels(J, y, out) and all(t.dtype in (torch.float32, torch.float64) for t in (J, y, out)):
+    for CPU tensors of at least ``COMPILED_MIN_ROWS`` rows, else the torch reference (``einsum`` +
+    ``index_add_``, ``chunk`` rows at a time)."""
+    if (compiled and idx.shape[0] >= COMPILED_MIN_ROWS and use_kernels(J, y, out)
+            and all(t.dtype in (torch.float32, torch.float64) for t in (J, y, out))):
         from sbax.kernels.products import scatter_jt
 
         chunks = max(1, min(torch.get_num_threads(), idx.shape[0] // 4096))

@@ -28,14 +28,27 @@ log = logging.getLogger(__name__)
 
 
 def set_threads(num_threads: int) -> None:
-    """The threads of torch and of the compiled kernels (numba) in this process."""
-    torch.set_num_threads(num_threads)
+    """The threads of torch and of the compiled kernels (numba) in this process. numba first: with
+    its OpenMP layer, ``numba.set_num_threads`` resets the OpenMP thread count that torch reads
+    (torch set first then reported 2 threads for ``--threads 1``)."""
     try:
         import numba
 
         numba.set_num_threads(min(num_threads, numba.config.NUMBA_NUM_THREADS))  # type: ignore[attr-defined]
     except ImportError:  # pragma: no cover
         pass
+    torch.set_num_threads(num_threads)
+
+
+# Below this many residuals a solve runs on one thread: waking a second thread for an operation on a
+# few numbers costs more than the operation (a batched 2 × 2 Cholesky: 1.9 µs on one thread, 7 ms on
+# two of a busy 2-core machine), and such problems have nothing to share out.
+SINGLE_THREAD_MAX_RESIDUALS = 4096
+
+
+def threads_for(problem: Problem, num_threads: int) -> int:
+    """The threads a solve of ``problem`` uses when ``num_threads`` are given."""
+    return 1 if problem.num_residuals < SINGLE_THREAD_MAX_RESIDUALS else num_threads
 
 
 def solve(problem: Problem, options: SolverOptions | None = None, callbacks=None, linear_solver=None,
@@ -53,7 +66,8 @@ def solve(problem: Problem, options: SolverOptions | None = None, callbacks=None
     options = with_method_rewrites(options or SolverOptions())
     options.validate()
     given = options.given()
-    set_threads(options.execution.num_threads)
+    previous = torch.get_num_threads()
+    set_threads(threads_for(problem, options.execution.num_threads))
     plan = make_plan(problem, options, callbacks=callbacks, state_callbacks=state_callbacks,
                      resumable=bool(state_callbacks) or resume is not None, linear_solver=linear_solver,
                      before_iteration=before_iteration)
@@ -65,6 +79,8 @@ def solve(problem: Problem, options: SolverOptions | None = None, callbacks=None
         values, summary = plan.minimizer.minimize(problem.values(), state=resume, setup_s=time.perf_counter() - started)
     finally:
         plan.close()
+        if problem.num_residuals < SINGLE_THREAD_MAX_RESIDUALS:
+            set_threads(previous)  # the caller's torch and numba threads as they were
     summary.options_given = given
     summary.options_used = plan.options_used()
     return values, summary

@@ -324,13 +324,13 @@ class DomainDecompositionMinimizer:
         import numba
 
         threads, numba_threads = torch.get_num_threads(), numba.get_num_threads()
+        numba.set_num_threads(1)  # numba first: it resets the OpenMP count torch reads (sbax.solver.set_threads)
         torch.set_num_threads(1)
-        numba.set_num_threads(1)
         try:
             return self._minimize(values, setup_s)
         finally:
-            torch.set_num_threads(threads)
             numba.set_num_threads(numba_threads)
+            torch.set_num_threads(threads)
 
     def _minimize(self, values: dict[str, torch.Tensor], setup_s: float) -> tuple[dict[str, torch.Tensor], SolverSummary]:
         dd, tr = self.dd, self.options.trust_region

@@ -169,13 +169,14 @@ def solve_subproblem(task: SubproblemTask) -> SubproblemResult:
     import numba
 
     torch_threads, numba_threads = torch.get_num_threads(), numba.get_num_threads()
-    torch.set_num_threads(task.num_threads)
+    # numba first: it resets the OpenMP count torch reads (sbax.solver.set_threads)
     numba.set_num_threads(min(task.num_threads, numba.config.NUMBA_NUM_THREADS))  # this thread's regions
+    torch.set_num_threads(task.num_threads)
     try:
         return _solve_subproblem(task)
     finally:
-        torch.set_num_threads(torch_threads)
         numba.set_num_threads(numba_threads)
+        torch.set_num_threads(torch_threads)
 
 
 def _solve_subproblem(task: SubproblemTask) -> SubproblemResult:

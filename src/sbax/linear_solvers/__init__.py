@@ -14,14 +14,21 @@ from sbax.linear_solvers.dense import DenseSolver
 from sbax.linear_solvers.iterative import ConjugateGradientsSolver, IterativeSchurSolver
 from sbax.linear_solvers.schur import HAVE_CHOLMOD, SparseSchurSolver
 
+# Up to this many parameters a problem with nothing to eliminate is solved densely: JᵀJ is at most
+# 8 MB and one Cholesky takes well under a millisecond, where PCG needs tens of products per step.
+DENSE_MAX_PARAMETERS = 1000
+
 
 def options_for(problem, options: LinearSolverOptions) -> LinearSolverOptions:
     """The options as they apply to ``problem``: a Schur solver asked for where nothing is
-    eliminated becomes full-system PCG (DeepLM's global solver), reported as the option used."""
+    eliminated becomes a dense Cholesky on small problems (up to ``DENSE_MAX_PARAMETERS``
+    parameters) and full-system PCG on larger ones (DeepLM's global solver), reported as the
+    option used."""
     from dataclasses import replace
 
     if problem.eliminate is None and options.type in (LinearSolverType.SPARSE_SCHUR, LinearSolverType.ITERATIVE_SCHUR):
-        return replace(options, type=LinearSolverType.CG)
+        small = problem.num_parameters <= DENSE_MAX_PARAMETERS
+        return replace(options, type=LinearSolverType.DENSE if small else LinearSolverType.CG)
     return options
 
 
@@ -44,5 +51,5 @@ def make_linear_solver(problem, options: LinearSolverOptions) -> LinearSolver:
 __all__ = [
     "ConjugateGradientsSolver", "DenseSolver", "HAVE_CHOLMOD", "IterativeSchurSolver", "LinearSolver",
     "LinearSolverOptions", "LinearSolverSummary", "LinearSolverTermination", "LinearSolverType",
-    "OrderingType", "PreconditionerType", "options_for", "SparseSchurSolver", "TangentLayout", "make_linear_solver",
+    "DENSE_MAX_PARAMETERS", "OrderingType", "PreconditionerType", "options_for", "SparseSchurSolver", "TangentLayout", "make_linear_solver",
 ]
