@@ -143,3 +143,17 @@ def test_cli_ddlm_and_adam_write_reports(ladybug_subset, tmp_path):
     proc = subprocess.run([sys.executable, "-m", "sbax.cli", "solve", str(ladybug_subset), "--method", "ddlm", "--clustering", "kmeans"],
                           capture_output=True, text=True, timeout=120)
     assert proc.returncode == 2 and "stochastic or fixed" in proc.stderr
+
+
+def test_verbose_prints_the_cli_table_and_report(capsys):
+    from sbax.summary import TABLE_HEADER
+
+    p = sbax.Problem()
+    p.add_variable("x", torch.full((2, 2), 2.0, dtype=torch.float64))
+    p.add_residuals(lambda a, d: a * a - d, [("x", [0, 1])], data=torch.ones(2, 2, dtype=torch.float64))
+    _, summary = solve(p, SolverOptions(), verbose=2)
+    out = capsys.readouterr().out
+    assert out.startswith(TABLE_HEADER)
+    assert out.count("\n") > summary.num_iterations + 5 and "Solver Summary (sbax)" in out
+    solve(p, SolverOptions())
+    assert capsys.readouterr().out == ""  # quiet by default

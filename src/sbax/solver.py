@@ -52,7 +52,7 @@ def threads_for(problem: Problem, num_threads: int) -> int:
 
 
 def solve(problem: Problem, options: SolverOptions | None = None, callbacks=None, linear_solver=None,
-          before_iteration=None, *, state_callbacks=None, resume: TrustRegionState | None = None
+          before_iteration=None, *, state_callbacks=None, resume: TrustRegionState | None = None, verbose: int = 0,
           ) -> tuple[dict[str, torch.Tensor], SolverSummary]:
     """Minimises ½ Σ ρ(‖r‖²) from the problem's current values. Returns the best values and a summary.
 
@@ -60,12 +60,18 @@ def solve(problem: Problem, options: SolverOptions | None = None, callbacks=None
     ``state_callbacks`` see the loop's :class:`TrustRegionState` at the top of every iteration
     (a checkpoint keeps the last); ``resume`` continues from such a state, with the same problem
     and options, to the result of the unbroken solve. ``linear_solver`` and ``before_iteration``
-    replace the plan's own (see :func:`sbax.plans.make_plan`).
+    replace the plan's own (see :func:`sbax.plans.make_plan`). ``verbose`` prints what ``sbax solve``
+    prints: 2 the iteration table as it goes, 1 (or 2) the full report at the end.
     """
     started = time.perf_counter()
     options = with_method_rewrites(options or SolverOptions())
     options.validate()
     given = options.given()
+    if verbose >= 2:
+        from sbax.summary import TABLE_HEADER, format_iteration
+
+        print(TABLE_HEADER, flush=True)
+        callbacks = [*(callbacks or []), lambda record: print(format_iteration(record), flush=True)]
     previous = torch.get_num_threads()
     set_threads(threads_for(problem, options.execution.num_threads))
     plan = make_plan(problem, options, callbacks=callbacks, state_callbacks=state_callbacks,
@@ -83,6 +89,8 @@ def solve(problem: Problem, options: SolverOptions | None = None, callbacks=None
             set_threads(previous)  # the caller's torch and numba threads as they were
     summary.options_given = given
     summary.options_used = plan.options_used()
+    if verbose >= 1:
+        print(summary.full_report(), flush=True)
     return values, summary
 
 
