@@ -127,7 +127,7 @@ def _not_a_folder(tmp_path: Path) -> Path:
 
 def _run_from(site: Path, env: dict, tmp_path: Path, *args):
     """``sbax ARGS`` with the package imported from ``site`` (the kernels compile there: the
-    reprojection kernel for ``info``, a few more for a dense solve)."""
+    reprojection kernel and a few more for a dense solve)."""
     code = ("import sys; sys.path.insert(0, sys.argv[1]); import sbax; assert sbax.__file__.startswith(sys.argv[1]), sbax.__file__; "
             "from sbax.cli import main; sys.exit(main(sys.argv[2:]))")
     return subprocess.run([sys.executable, "-c", code, str(site), *map(str, args)], capture_output=True, text=True,
@@ -137,10 +137,13 @@ def _run_from(site: Path, env: dict, tmp_path: Path, *args):
 def test_read_only_install_caches_kernels_in_the_user_cache(tmp_path):
     site = _read_only_copy(tmp_path)
     cache = tmp_path / "user-cache"
-    done = _run_from(site, _env(HOME=str(_not_a_folder(tmp_path)), XDG_CACHE_HOME=str(cache)), tmp_path, "info", require(TINY_BAL))
+    # a solve (``info`` computes its residuals with NumPy and compiles nothing)
+    done = _run_from(site, _env(HOME=str(_not_a_folder(tmp_path)), XDG_CACHE_HOME=str(cache)), tmp_path,
+                     "solve", require(TINY_BAL), "--linear-solver", "dense", "--max-iterations", "2", "--verbose", "0",
+                     "--no-progress", "--report-json", tmp_path / "report.json")
     try:
         assert done.returncode == 0, done.stderr
-        assert "initial cost" in done.stdout
+        assert (tmp_path / "report.json").is_file()
         assert "cannot cache" not in done.stderr and "no writable folder" not in done.stderr, done.stderr
         assert list((cache / "numba").rglob("*.nbi")), "the kernels are cached in $XDG_CACHE_HOME/numba"
     finally:

@@ -188,7 +188,8 @@ def _solve_subproblem(task: SubproblemTask) -> SubproblemResult:
 
     o = task.options
     tr = replace(o.trust_region, initial_trust_region_radius=task.initial_radius)
-    solver = make_linear_solver(task.problem, options_for(task.problem, o.linear_solver))
+    # DeepLM's sub-problem solver as the paper has it (PCG where nothing is eliminated), small or not
+    solver = make_linear_solver(task.problem, options_for(task.problem, o.linear_solver, dense_when_small=False))
     callbacks = []
     if task.accepted_steps is not None:
         accepted = 0

@@ -19,15 +19,16 @@ from sbax.linear_solvers.schur import HAVE_CHOLMOD, SparseSchurSolver
 DENSE_MAX_PARAMETERS = 1000
 
 
-def options_for(problem, options: LinearSolverOptions) -> LinearSolverOptions:
+def options_for(problem, options: LinearSolverOptions, *, dense_when_small: bool = True) -> LinearSolverOptions:
     """The options as they apply to ``problem``: a Schur solver asked for where nothing is
     eliminated becomes a dense Cholesky on small problems (up to ``DENSE_MAX_PARAMETERS``
-    parameters) and full-system PCG on larger ones (DeepLM's global solver), reported as the
+    parameters; not with ``dense_when_small=False``, which ddlm's sub-problems pass to keep
+    DeepLM's solver) and full-system PCG otherwise (DeepLM's global solver), reported as the
     option used."""
     from dataclasses import replace
 
     if problem.eliminate is None and options.type in (LinearSolverType.SPARSE_SCHUR, LinearSolverType.ITERATIVE_SCHUR):
-        small = problem.num_parameters <= DENSE_MAX_PARAMETERS
+        small = dense_when_small and problem.num_parameters <= DENSE_MAX_PARAMETERS
         return replace(options, type=LinearSolverType.DENSE if small else LinearSolverType.CG)
     return options
 
