@@ -465,27 +465,22 @@ def _write_reports(spec: SuiteSpec, out: Path, meta: dict, benchmarks_md: bool, 
     if benchmarks_md:
         docs = project_root() / "docs" / "bench"
         docs.mkdir(parents=True, exist_ok=True)
-        linked = []
-        for p in pngs:
-            dest = docs / f"{spec.name}-{Path(p).name}"
-            _copy(p, dest)
-            linked.append(dest)
-        section = report.render_report(records, meta, [str(p.relative_to(project_root())) for p in linked], RATIO_PAIRS,
+
+        def published(paths) -> list[str]:
+            """The figures copied into docs/bench (as <suite>-<name>), as paths from the project root."""
+            out_paths = []
+            for p in paths:
+                dest = docs / f"{spec.name}-{Path(p).name}"
+                _copy(p, dest)
+                out_paths.append(str(dest.relative_to(project_root())))
+            return out_paths
+
+        section = report.render_report(records, meta, published(pngs), RATIO_PAIRS,
                                        heading_level=2, for_benchmarks_md=True)  # fmt: skip
         if spec.name == "stba-ablation":
-            figs = []
-            for p in _ablation.plot(records, out):
-                dest = docs / f"{spec.name}-{Path(p).name}"
-                _copy(p, dest)
-                figs.append(str(dest.relative_to(project_root())))
-            section += "\n" + _ablation.render(records, figs)
+            section += "\n" + _ablation.render(records, published(_ablation.plot(records, out)))
         if spec.name == "memory":
-            figs = []
-            for p in _memory.plot(records, out):
-                dest = docs / f"{spec.name}-{Path(p).name}"
-                _copy(p, dest)
-                figs.append(str(dest.relative_to(project_root())))
-            section += "\n" + _memory.render(records, figs, meta.get("process"))
+            section += "\n" + _memory.render(records, published(_memory.plot(records, out)), meta.get("process"))
         report.update_benchmarks_md(project_root() / "BENCHMARKS.md", spec.name, section)
         log(f"updated {project_root() / 'BENCHMARKS.md'} (section {spec.name}) and {docs}")
     return 0
