@@ -190,3 +190,26 @@ def test_evals_report_only_rewrites_its_report_atomically(tmp_path, capsys, monk
         run_evals(out, benchmarks_md=False, report_only=True, log=lambda *a: None)
     monkeypatch.undo()
     assert _sums(tmp_path) == before
+
+
+def test_memory_section_publishes_its_figures(tmp_path, monkeypatch):
+    """--report-only of the memory suite into a project: BENCHMARKS.md's section links the profiles,
+    the convergence plots and the memory plot, each copied into docs/bench as memory-<name>."""
+    from sbax.bench import memory_sweep as mem
+    from sbax.bench.suite import run_suite
+
+    project = tmp_path / "project"
+    out = project / "bench-results"
+    out.mkdir(parents=True)
+    monkeypatch.setenv("SBAX_PROJECT_ROOT", str(project))
+    records = []
+    for name, cams in mem.SWEEP:
+        for solver, slope in (("sbax-lm-iterative-schur", 500.0), ("ceres-iterative-schur", 800.0)):
+            rec = _rec(name, solver, n=1000 * cams, peak_rss_mb=700.0 + slope * 1000 * cams / 2**20)
+            records.append(dict(rec, suite="memory"))
+    (out / "results.jsonl").write_text("".join(json.dumps(r) + "\n" for r in records))
+    assert run_suite("memory", out, report_only=True, log=lambda *a: None) == 0
+    section = (project / "BENCHMARKS.md").read_text()
+    assert "### Peak memory against observations" in section and "| `sbax-lm-iterative-schur` | 500 | 700 | 4 |" in section
+    assert (project / "docs" / "bench" / "memory-memory.png").is_file()
+    assert "(docs/bench/memory-memory.png)" in section and "(docs/bench/memory-profiles.png)" in section
