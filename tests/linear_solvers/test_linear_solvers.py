@@ -62,6 +62,25 @@ def test_shared_intrinsics_schur_equals_dense():
         assert float(num / den) <= 1e-8, (options.type, summary)
 
 
+def _random_upper_blocks(nb: int, d: int, density: float, seed: int):
+    """A random upper block triangle in block-CSR order (diagonal blocks present and symmetric) and
+    the dense symmetric matrix it stands for: (row_ptr, col, blocks [k, d, d], rows of the blocks, dense)."""
+    import numpy as np
+    import scipy.sparse as sp
+
+    U = sp.triu(sp.random(nb, nb, density=density, random_state=seed + 3) + sp.identity(nb), format="csr")
+    U.sort_indices()
+    row_ptr, col = U.indptr.astype(np.int64), U.indices.astype(np.int64)
+    blocks = np.random.default_rng(seed).normal(size=(col.size, d, d))
+    rows = np.repeat(np.arange(nb), np.diff(row_ptr))
+    blocks[rows == col] = blocks[rows == col] + blocks[rows == col].transpose(0, 2, 1)  # symmetric diagonal blocks
+    dense = np.zeros((nb * d, nb * d))
+    for k, (i, j) in enumerate(zip(rows, col)):
+        dense[i * d:(i + 1) * d, j * d:(j + 1) * d] = blocks[k]
+        dense[j * d:(j + 1) * d, i * d:(i + 1) * d] = blocks[k].T
+    return row_ptr, col, blocks, rows, dense
+
+
 def test_symmetric_block_csc_matches_a_dense_assembly():
     """The CSC gather of the block storage reproduces the full symmetric matrix."""
     import numpy as np
@@ -70,17 +89,7 @@ def test_symmetric_block_csc_matches_a_dense_assembly():
     from sbax.linear_solvers.schur import symmetric_block_csc
 
     nb, d = 40, 3
-    U = sp.triu(sp.random(nb, nb, density=0.2, random_state=3) + sp.identity(nb), format="csr")
-    U.sort_indices()
-    row_ptr, col = U.indptr.astype(np.int64), U.indices.astype(np.int64)
-    rng = np.random.default_rng(0)
-    blocks = rng.normal(size=(col.size, d, d))
-    rows = np.repeat(np.arange(nb), np.diff(row_ptr))
-    blocks[rows == col] = blocks[rows == col] + blocks[rows == col].transpose(0, 2, 1)  # symmetric diagonal blocks
-    dense = np.zeros((nb * d, nb * d))
-    for k, (i, j) in enumerate(zip(rows, col)):
-        dense[i * d:(i + 1) * d, j * d:(j + 1) * d] = blocks[k]
-        dense[j * d:(j + 1) * d, i * d:(i + 1) * d] = blocks[k].T
+    row_ptr, col, blocks, _, dense = _random_upper_blocks(nb, d, 0.2, 0)
     perm, indices, indptr = symmetric_block_csc(row_ptr, col, d, nb)
     A = sp.csc_matrix((blocks.reshape(-1)[perm], indices, indptr), shape=dense.shape)
     assert np.array_equal(A.toarray(), dense)
@@ -121,17 +130,7 @@ def test_upper_scalar_csr_against_a_dense_assembly():
     from sbax.linear_solvers.schur import lower_triangle_matrix, upper_scalar_csr
 
     nb, d = 30, 4
-    U = sp.triu(sp.random(nb, nb, density=0.25, random_state=5) + sp.identity(nb), format="csr")
-    U.sort_indices()
-    row_ptr, col = U.indptr.astype(np.int64), U.indices.astype(np.int64)
-    rng = np.random.default_rng(1)
-    blocks = rng.normal(size=(col.size, d, d))
-    rows = np.repeat(np.arange(nb), np.diff(row_ptr))
-    blocks[rows == col] = blocks[rows == col] + blocks[rows == col].transpose(0, 2, 1)
-    dense = np.zeros((nb * d, nb * d))
-    for k, (i, j) in enumerate(zip(rows, col)):
-        dense[i * d:(i + 1) * d, j * d:(j + 1) * d] = blocks[k]
-        dense[j * d:(j + 1) * d, i * d:(i + 1) * d] = blocks[k].T
+    row_ptr, col, blocks, rows, dense = _random_upper_blocks(nb, d, 0.25, 1)
     indptr, indices, diag_pos = upper_scalar_csr(row_ptr, col, d, nb)
     values = np.empty(col.size * d * d)  # the layout, written block by block as the kernel does
     for k, b in enumerate(rows):
