@@ -2,7 +2,6 @@
 
 from __future__ import annotations
 
-import os
 import shutil
 import struct
 import time
@@ -24,6 +23,7 @@ from sbax.io.colmap import (
     write_colmap,
 )
 from sbax.io.scene import CameraModel, Scene
+from tests.io.faults import refuse_nth
 
 # --------------------------------------------------------------------------------------------
 # An independent projection (scipy rotations, COLMAP's camera models written out here).
@@ -590,19 +590,8 @@ def test_replacing_a_model_that_fails_after_the_first_file_leaves_the_old_model(
 
 @pytest.mark.parametrize("binary", [False, True])
 def test_replacing_a_model_that_fails_between_the_renames_puts_the_old_files_back(tmp_path, monkeypatch, binary):
-    import sbax.io.colmap as colmap
-
     folder, before = _model_with_user_files(tmp_path, binary)
-    real, renames = colmap.os.replace, []
-
-    def refuse_second_rename_into_the_model(src, dst):
-        if os.path.dirname(os.fspath(dst)) == str(folder):
-            renames.append(dst)
-            if len(renames) == 2:
-                raise PermissionError(13, "Permission denied", os.fspath(dst))
-        real(src, dst)
-
-    monkeypatch.setattr(colmap.os, "replace", refuse_second_rename_into_the_model)
+    refuse_nth(monkeypatch, "replace", folder, 2)  # the second rename into the model
     with pytest.raises(PermissionError):
         write_colmap(folder, _moved(synthetic_scene()), binary=binary)
     monkeypatch.undo()

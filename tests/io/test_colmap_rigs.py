@@ -10,7 +10,6 @@ from __future__ import annotations
 
 import json
 import logging
-import os
 import shutil
 import struct
 import subprocess
@@ -24,6 +23,7 @@ from sbax import SolverOptions, TrustRegionOptions, problem_from_scene, scene_wi
 from sbax.errors import SbaxInputError
 from sbax.io.colmap import point_errors, read_colmap, write_colmap
 from sbax.io.scene import CameraModel, Scene
+from tests.io.faults import refuse_nth
 
 CODES = {"INVALID": -1, "CAMERA": 0, "IMU": 1}
 TEXT, BINARY = "crane_mast_8imgs", "astrovision_opnav_022"  # the shared text and binary models
@@ -410,19 +410,8 @@ def test_a_failure_after_the_first_file_leaves_the_old_rig_model(data_dir, tmp_p
 
 @pytest.mark.parametrize("name", [TEXT, BINARY])
 def test_a_refused_rename_puts_the_old_rig_model_back(data_dir, tmp_path, monkeypatch, name):
-    import sbax.io.colmap as colmap
-
     folder, _, moved, before = _rig_folder_with_notes(data_dir, tmp_path, name)
-    real, renames = colmap.os.replace, []
-
-    def refuse_fourth(src, dst):
-        if os.path.dirname(os.fspath(dst)) == str(folder):
-            renames.append(dst)
-            if len(renames) == 4:
-                raise PermissionError(13, "Permission denied", os.fspath(dst))
-        real(src, dst)
-
-    monkeypatch.setattr(colmap.os, "replace", refuse_fourth)
+    refuse_nth(monkeypatch, "replace", folder, 4)  # the fourth rename into the model
     with pytest.raises(PermissionError):
         write_colmap(folder, moved, binary=name == BINARY)
     monkeypatch.undo()
@@ -430,21 +419,10 @@ def test_a_refused_rename_puts_the_old_rig_model_back(data_dir, tmp_path, monkey
 
 
 def test_a_refused_removal_of_stale_frames_puts_everything_back(data_dir, tmp_path, monkeypatch):
-    import sbax.io.colmap as colmap
-
     folder, scene, _, before = _rig_folder_with_notes(data_dir, tmp_path, TEXT)
     legacy = Scene(**{**vars(scene), "translations": scene.translations + 0.5,
                       "extras": {k: v for k, v in scene.extras.items() if k not in ("colmap_rigs", "colmap_frames")}})
-    real, removals = colmap.os.rename, []
-
-    def refuse_second_removal(src, dst):
-        if os.path.dirname(os.fspath(src)) == str(folder):
-            removals.append(src)
-            if len(removals) == 2:
-                raise PermissionError(13, "Permission denied", os.fspath(src))
-        real(src, dst)
-
-    monkeypatch.setattr(colmap.os, "rename", refuse_second_removal)
+    removals = refuse_nth(monkeypatch, "rename", folder, 2, by="src")  # the second stale file moved out
     with pytest.raises(PermissionError):
         write_colmap(folder, legacy)
     monkeypatch.undo()
