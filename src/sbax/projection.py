@@ -65,6 +65,12 @@ def scene_residuals(scene: Scene, chunk: int = CHUNK) -> np.ndarray:
     """Each observation's residual, prediction − observation, ``[q, 2]`` in pixels (the
     solver's cost is ½ Σ of their squares). Points behind the camera give the model's finite
     value, as in the solve; a point at zero depth gives a non-finite one."""
+    return scene_reprojection(scene, chunk)[0]
+
+
+def scene_reprojection(scene: Scene, chunk: int = CHUNK) -> tuple[np.ndarray, np.ndarray]:
+    """(:func:`scene_residuals` ``[q, 2]``, each observation's camera-frame z ``[q]``): the point's
+    depth for COLMAP and libmv cameras, minus it for the Snavely camera (which looks down −z)."""
     model = CameraModel(scene.camera_model)
     sign = model_sign(model)
     R = angle_axis_to_rotation_matrix(np.asarray(scene.rotations, dtype=np.float64))
@@ -76,10 +82,12 @@ def scene_residuals(scene: Scene, chunk: int = CHUNK) -> np.ndarray:
     pt_idx = np.asarray(scene.point_index, dtype=np.int64)
     obs = np.asarray(scene.observations, dtype=np.float64)
     out = np.empty((cam_idx.size, 2), dtype=np.float64)
+    z = np.empty(cam_idx.size, dtype=np.float64)
     with np.errstate(divide="ignore", invalid="ignore", over="ignore"):
         for s in range(0, cam_idx.size, chunk):
             c, p = cam_idx[s : s + chunk], pt_idx[s : s + chunk]
             P = np.einsum("nij,nj->ni", R[c], X[p]) + t[c]
+            z[s : s + chunk] = P[:, 2]
             fx, fy, cx, cy, k1, k2, k3, p1, p2 = G[cam_intr[c]].T
             inv_z = 1.0 / P[:, 2]
             u, v = sign * P[:, 0] * inv_z, sign * P[:, 1] * inv_z
@@ -90,4 +98,4 @@ def scene_residuals(scene: Scene, chunk: int = CHUNK) -> np.ndarray:
             yd = v * radial + 2.0 * p2 * uv + p1 * (r2 + 2.0 * vv)
             out[s : s + chunk, 0] = fx * xd + cx - obs[s : s + chunk, 0]
             out[s : s + chunk, 1] = fy * yd + cy - obs[s : s + chunk, 1]
-    return out
+    return out, z

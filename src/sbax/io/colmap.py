@@ -1134,51 +1134,19 @@ def _principal_point(model: CameraModel, params: np.ndarray) -> np.ndarray:
 _BEHIND_CAMERA = float(np.sqrt(np.finfo(np.float64).max))  # COLMAP: squared error DBL_MAX behind the camera
 
 
-def reprojection_errors(scene: Scene, chunk: int = 1 << 20) -> np.ndarray:
+def reprojection_errors(scene: Scene) -> np.ndarray:
     """Each observation's Euclidean reprojection error in pixels ``[q]``, as COLMAP computes it
-    (``CalculateSquaredReprojectionError``): a point less than machine epsilon in front of the
-    camera counts ``sqrt(DBL_MAX)``. COLMAP camera models only; numpy, a chunk at a time."""
+    (``CalculateSquaredReprojectionError``): ‖r‖ of the camera model (:mod:`sbax.projection`), and
+    ``sqrt(DBL_MAX)`` for a point less than machine epsilon in front of the camera. COLMAP camera
+    models only."""
+    from sbax.projection import scene_reprojection
+
     model = CameraModel(scene.camera_model)
     if model.value not in SUPPORTED_MODELS:
         raise ValueError(f"COLMAP reprojection errors need a {', '.join(SUPPORTED_MODELS)} camera; this scene has {model.value}")
-    R = angle_axis_to_rotation_matrix(scene.rotations)
-    t = np.asarray(scene.translations, dtype=np.float64)
-    X = np.asarray(scene.points, dtype=np.float64)
-    obs = np.asarray(scene.observations, dtype=np.float64)
-    intr = np.asarray(scene.intrinsics, dtype=np.float64)
-    cam_intr = np.asarray(scene.camera_intrinsics_index, dtype=np.int64)
-    cam_idx, pt_idx = np.asarray(scene.camera_index, dtype=np.int64), np.asarray(scene.point_index, dtype=np.int64)
-    out = np.empty(cam_idx.size, dtype=np.float64)
-    eps = np.finfo(np.float64).eps
-    for s in range(0, cam_idx.size, chunk):
-        c, p = cam_idx[s : s + chunk], pt_idx[s : s + chunk]
-        P = np.einsum("nij,nj->ni", R[c], X[p]) + t[c]
-        front = P[:, 2] >= eps
-        z = np.where(front, P[:, 2], 1.0)
-        u, v = P[:, 0] / z, P[:, 1] / z
-        K = intr[cam_intr[c]]
-        if model in (CameraModel.SIMPLE_PINHOLE, CameraModel.SIMPLE_RADIAL, CameraModel.RADIAL):
-            fx = fy = K[:, 0]
-            cx, cy = K[:, 1], K[:, 2]
-        else:
-            fx, fy, cx, cy = K[:, 0], K[:, 1], K[:, 2], K[:, 3]
-        r2 = u * u + v * v
-        if model == CameraModel.SIMPLE_RADIAL:
-            radial = K[:, 3] * r2
-        elif model == CameraModel.RADIAL:
-            radial = K[:, 3] * r2 + K[:, 4] * r2 * r2
-        elif model == CameraModel.OPENCV:
-            radial = K[:, 4] * r2 + K[:, 5] * r2 * r2
-        else:
-            radial = np.zeros_like(r2)
-        du, dv = u * radial, v * radial
-        if model == CameraModel.OPENCV:
-            p1, p2 = K[:, 6], K[:, 7]
-            du = du + 2 * p1 * u * v + p2 * (r2 + 2 * u * u)
-            dv = dv + 2 * p2 * u * v + p1 * (r2 + 2 * v * v)
-        err = np.hypot(fx * (u + du) + cx - obs[s : s + chunk, 0], fy * (v + dv) + cy - obs[s : s + chunk, 1])
-        out[s : s + chunk] = np.where(front, err, _BEHIND_CAMERA)
-    return out
+    r, z = scene_reprojection(scene)
+    front = z >= np.finfo(np.float64).eps
+    return np.where(front, np.hypot(r[:, 0], r[:, 1]), _BEHIND_CAMERA)
 
 
 def point_errors(scene: Scene) -> np.ndarray:
