@@ -106,8 +106,11 @@ def add_solve_options(p: argparse.ArgumentParser) -> None:
     p.add_argument("--stba-model", default="full", choices=["full", "split"], help="STBA: the model the step quality is measured against")
     p.add_argument("--coarse-vectors", type=int_in(0, 1024), default=16,
                    help="STBA: coarse vectors per cluster of the two-level step, besides the cluster's own split step")
-    p.add_argument("--two-level-from", default="start", choices=["start", "first-rejection"],
-                   help="STBA: take the two-level step from the start, or the split step until a step is rejected")
+    p.add_argument("--two-level-from", default="adaptive", choices=["start", "first-rejection", "adaptive"],
+                   help="STBA: take the two-level step from the start; or the split step until a step is rejected; or "
+                        "the split step until it achieves less than --min-split-efficiency of LM's model decrease")
+    p.add_argument("--min-split-efficiency", type=float, default=0.99,
+                   help="STBA, --two-level-from adaptive: the lower bound η on the split step's share of LM's model decrease")
     p.add_argument("--split-step", action="store_true", help="STBA: the paper's split step alone (no two-level step, no floor on λ)")
     p.add_argument("--min-lambda", type=NON_NEGATIVE, default=0.0, help="lower bound on the LM damping λ (max trust-region radius 1/λ; STBA Fig. 8 uses 0.1)")
     p.add_argument("--dogleg", default="traditional", choices=["traditional", "subspace"], help="Dog-leg variant")
@@ -172,7 +175,7 @@ def options_from_args(args):
                                                positive_gain_only=args.positive_gain_only))
     stba = StbaOptions(correction=not args.no_correction, seed=args.seed, cluster_solve=args.cluster_solve,
                        recluster=args.recluster, model=args.stba_model, coarse_vectors=None if args.split_step else args.coarse_vectors,
-                       two_level_from=args.two_level_from,
+                       two_level_from=args.two_level_from, min_split_efficiency=args.min_split_efficiency,
                        **({"min_lambda": 0.0} if args.split_step else {}))
     if args.min_lambda > 0:
         tr = replace(tr, max_trust_region_radius=1.0 / args.min_lambda, initial_trust_region_radius=min(tr.initial_trust_region_radius, 1.0 / args.min_lambda))

@@ -99,7 +99,9 @@ class SolverOptions:
                 "max_cluster_size": str(self.clustering.max_cluster_size or "inf"),
                 "correction": str(self.stba.correction),
                 "stba_step": "split" if self.stba.coarse_vectors is None else f"two-level ({self.stba.coarse_vectors} coarse vectors)",
-                "two_level_from": str(self.stba.two_level_from) if self.stba.coarse_vectors is not None else "-",
+                "two_level_from": (str(self.stba.two_level_from) + (f" (split step while η >= {self.stba.min_split_efficiency:g})"
+                                                                     if self.stba.two_level_from == "adaptive" else "")
+                                   if self.stba.coarse_vectors is not None else "-"),
                 "recluster": str(self.stba.recluster)} if self.method == Method.STBA else {}),
             **({"num_clusters": str(self.decomposition.num_clusters or "-"),
                 "max_cluster_size": str(self.decomposition.max_cluster_size or "-"),

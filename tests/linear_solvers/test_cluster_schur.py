@@ -405,3 +405,58 @@ def test_two_level_step_keeps_constant_camera_parameters(ladybug_subset):
     step, summary = solver.solve(lin, damping)
     assert summary.termination == "SUCCESS" and solver.uses_two_level
     assert not step["cameras"][:, 6:].any() and step["cameras"][:, :6].abs().max() > 0
+
+
+@pytest.mark.parametrize("correct", [False, True], ids=["plain", "corrected"])
+@pytest.mark.parametrize("lam", [1e-4, 1e-2, 1.0])
+def test_split_step_efficiency_is_a_lower_bound_on_its_share_of_lm(ladybug_subset, lam, correct):
+    """η (``split_step_efficiency``) has the sign of the share of LM's damped model decrease that the
+    split step really achieves (the exact reduced model, densely, plus the points' own decrease)
+    and, where positive, never exceeds it; the share never exceeds 1;
+    its second number is the step's undamped model decrease as the loop computes it from J."""
+    from sbax.kernels.cluster import physical_point_inverses
+
+    problem, lin, damping = _setup(ladybug_subset, lam=lam)
+    S, b = _exact_system(problem, lin, damping)
+    solver, x = _clustered(problem, lin, damping, LABELS_7)
+    # the full model's decrease = the reduced model's + the points' own, ½ Σ g_pᵀ C_p⁻¹ g_p
+    Cpi, _ = physical_point_inverses(x["V"], solver.phys_order, solver.phys_ptr, x["damp_p"])
+    points_alone = 0.5 * float(np.einsum("pa,pab,pb->", x["g_p"], Cpi, x["g_p"]))
+    lm = 0.5 * b @ np.linalg.solve(S, b) + points_alone
+    solver.correct = correct
+    step, _ = solver.solve(lin, damping)
+    dc = step["cameras"].numpy().reshape(-1)
+    share = (_reduced_model(S, b, dc) + points_alone) / lm
+    eta, undamped = solver.split_step_efficiency(lin, damping, x, dc, step)
+    assert share <= 1.0 + 1e-9 and np.sign(eta) == np.sign(share)
+    if share > 0:  # a step that raises the model has η ≤ 0, above its share (a larger denominator)
+        assert eta <= share + 1e-9
+    Js = lin.j(step)
+    ref = -float(sum(((gl.residuals + 0.5 * y) * y).sum() for gl, y in zip(lin.groups, Js)))
+    assert undamped == pytest.approx(ref, rel=1e-10)
+
+
+def test_split_step_efficiency_of_one_cluster_is_one(ladybug_subset):
+    """With one cluster the split problem is the real one: η = 1 and the step is LM's."""
+    problem, lin, damping = _setup(ladybug_subset, lam=1e-3)
+    solver, x = _clustered(problem, lin, damping, np.zeros(49, dtype=np.int64))
+    step, _ = solver.solve(lin, damping)
+    eta, _ = solver.split_step_efficiency(lin, damping, x, step["cameras"].numpy().reshape(-1), step)
+    assert eta == pytest.approx(1.0, abs=1e-8)
+
+
+def test_adaptive_rule_takes_the_split_step_only_where_the_bound_allows(ladybug_subset):
+    """``min_split_efficiency``: the split step where η reaches it (with its own model change), else
+    the two-level step of the same iteration, which then decreases the exact model more."""
+    problem, lin, damping = _setup(ladybug_subset, lam=1e-2)
+    S, b = _exact_system(problem, lin, damping)
+    decrease = {}
+    for threshold, split in ((0.0, True), (1.0, False)):
+        solver, _ = _clustered(problem, lin, damping, LABELS_7, coarse_vectors=4)
+        solver.min_split_efficiency = threshold
+        step, summary = solver.solve(lin, damping)
+        assert ("split step" in summary.message) == split
+        assert (summary.model_cost_change is not None) == split
+        assert np.isfinite(solver.last_split_efficiency)
+        decrease[split] = _reduced_model(S, b, step["cameras"].numpy().reshape(-1))
+    assert decrease[False] > decrease[True] > 0.0

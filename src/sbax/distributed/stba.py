@@ -504,8 +504,12 @@ class ShardedClusterSchurSolver(LinearSolver):
 
     Interface of :class:`~sbax.linear_solvers.cluster_schur.ClusterSchurSolver` as the STBA
     driver uses it: ``set_clustering(labels)``, ``correct``, ``num_clusters``, ``cam``/``pt``
-    (for the camera graph), ``c_name``, ``num_cameras``.
+    (for the camera graph), ``c_name``, ``num_cameras``. It takes the split step only (the
+    two-level step is local), so the adaptive rule's split steps never end here.
     """
+
+    min_split_efficiency: float | None = None
+    last_split_efficiency = float("inf")
 
     def __init__(self, problem: Problem, evaluator: ShardedEvaluator, shard_of_camera: np.ndarray, *,
                  model: StepModel | str = StepModel.FULL):

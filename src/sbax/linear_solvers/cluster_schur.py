@@ -199,6 +199,9 @@ class ClusterSchurSolver(LinearSolver):
         self.phys_ptr = np.concatenate([[0], np.cumsum(np.bincount(self.pt, minlength=self.num_points))]).astype(np.int64)
         self.used = "dense" if self.cluster_solve == ClusterSolveType.DENSE else ("cholmod" if HAVE_CHOLMOD else "scipy")
         self.correct = False  # apply the steepest-descent correction in the next solve
+        # With the two-level step: take the split step instead where its efficiency bound reaches this (None: never).
+        self.min_split_efficiency: float | None = None
+        self.last_split_efficiency = float("nan")
         self._sparse_key = None
         self._sparse_cache = None
         self._dense_buffer = np.zeros(0)  # the dense clusters' matrices, reused across iterations
@@ -507,7 +510,7 @@ class ClusterSchurSolver(LinearSolver):
         return X, ""
 
     def solve(self, lin, damping, eta: float = 0.1):
-        from sbax.kernels.cluster import physical_point_inverses, point_back_substitute
+        from sbax.kernels.cluster import physical_point_inverses
         from sbax.linear_solvers.cluster_coarse import SharedColumns, two_level_camera_step
 
         fail = lambda why: (None, LinearSolverSummary(LinearSolverTermination.FAILURE, 1, why))  # noqa: E731
@@ -525,18 +528,36 @@ class ClusterSchurSolver(LinearSolver):
         if X is None:
             return fail(why)
         dc, Y = X[:, 0], X[:, 1:]
+        if two_level and shared is None and self.min_split_efficiency is not None:
+            # The split step where it is nearly as good as LM's on the full model (its bound below).
+            taken = self._efficient_split_step(lin, damping, x, dc)
+            if taken is not None:
+                return taken
         if two_level:
             dc, ds, why = two_level_camera_step(self, x, dc, self.coarse_vectors, self.free, Cpi=Cpi, shared=shared, coupling=Y)
         elif shared is not None:
             dc, ds, why = shared.galerkin_step(np.concatenate([dc[:, None], Y], axis=1))
         if dc is None:
             return fail(why)
-        m, D = self.num_cameras, self.D
         g_p = x["g_p"] if ds is None else x["g_p"] + shared.point_coupling(ds)
+        step = self._full_step(lin, x, dc, g_p, ds, shared)
+        if step is None:
+            return fail("a point block C_p is not positive definite")
+        # The two-level (or shared-group) step minimises the full model over its subspace: ρ is measured against that.
+        split_step = not two_level and shared is None
+        model = self.split_model_cost_change(x, dc) if self.model == StepModel.SPLIT and split_step else None
+        return step, LinearSolverSummary(LinearSolverTermination.SUCCESS, 1, f"{self.num_clusters} clusters", model_cost_change=model)
+
+    def _full_step(self, lin, x, dc, g_p, ds=None, shared=None):
+        """The step of every group from the camera step ``dc`` (and the shared groups' ``ds``): the
+        points by Eq. 15; None if a point block C_p is not positive definite."""
+        from sbax.kernels.cluster import point_back_substitute
+
+        m, D = self.num_cameras, self.D
         dp = np.empty((self.num_points, 3))
         if not point_back_substitute(x["W"], x["V"], self.phys_order, self.phys_ptr, self.cam, x["damp_p"], g_p,
                                      dc.reshape(m, D), dp):
-            return fail("a point block C_p is not positive definite")
+            return None
         dev, dtype = lin.cost.device, lin.cost.dtype
         step = self.layout.unflatten(torch.from_numpy(dc).to(dev, dtype))
         step[self.e_name] = torch.from_numpy(dp).to(dev, dtype)
@@ -545,10 +566,43 @@ class ClusterSchurSolver(LinearSolver):
         for n, group in self.problem.parameter_groups.items():  # groups held constant (or not in the residuals)
             if n not in step:
                 step[n] = torch.zeros_like(group.values, device=dev, dtype=dtype)
-        # The two-level (or shared-group) step minimises the full model over its subspace: ρ is measured against that.
-        split_step = not two_level and shared is None
-        model = self.split_model_cost_change(x, dc) if self.model == StepModel.SPLIT and split_step else None
-        return step, LinearSolverSummary(LinearSolverTermination.SUCCESS, 1, f"{self.num_clusters} clusters", model_cost_change=model)
+        return step
+
+    def split_step_efficiency(self, lin, damping, x, dc, step) -> tuple[float, float]:
+        """(η, the step's decrease of the undamped full model) for the split step ``step`` (camera
+        part ``dc``, points by Eq. 15).
+
+        η = m_λ(Δ) / m'_λ(Δ'), the decrease of LM's damped model at the step over the split model's
+        at its own minimiser Δ'. The split problem is the full one with each point copied per cluster
+        (the copies' gradients and damping summing to the point's), so the full model is the split
+        one on the subspace where the copies agree, and min m' ≤ min m: where positive, η is a lower
+        bound on the fraction of LM's model decrease (same λ) that the step achieves (≤ 0: the step
+        raises LM's model)."""
+        from sbax.kernels.cluster import split_model_terms
+
+        m, D = self.num_cameras, self.D
+        chunks = max(1, self.options.num_threads) * 4 if self.num_virtual > 1000 else 1
+        gdp, _ = split_model_terms(x["W"], x["V"], x["r"], self.order, self.vptr, self.vpoint, self.cam, x["damp_p"],
+                                   x["cn_p"], x["g_p"], self.correct, dc.reshape(m, D), chunks)
+        split_decrease = -0.5 * (float(x["g_c"].reshape(-1) @ dc) + gdp)
+        Js = lin.j(step)
+        g_step = float(sum((gl.residuals * y).sum() for gl, y in zip(lin.groups, Js)))
+        curvature = float(sum((y * y).sum() for y in Js))
+        damped = float(sum((damping[n] * step[n] ** 2).sum() for n in damping if n in step))
+        undamped = -(g_step + 0.5 * curvature)
+        return ((undamped - 0.5 * damped) / split_decrease if split_decrease > 0 else 0.0), undamped
+
+    def _efficient_split_step(self, lin, damping, x, dc):
+        """(step, summary) of the split step when its efficiency bound η ≥ ``min_split_efficiency``, else None."""
+        step = self._full_step(lin, x, dc, x["g_p"])
+        if step is None:
+            return None
+        eta, undamped = self.split_step_efficiency(lin, damping, x, dc, step)
+        self.last_split_efficiency = eta
+        if not eta >= self.min_split_efficiency:
+            return None
+        return step, LinearSolverSummary(LinearSolverTermination.SUCCESS, 1, f"{self.num_clusters} clusters (split step, η = {eta:.3f})",
+                                         model_cost_change=undamped)
 
     @property
     def uses_two_level(self) -> bool:

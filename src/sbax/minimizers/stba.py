@@ -42,6 +42,10 @@ class TwoLevelFrom(StrEnum):
     # rejected one on: far from the solution (λ large, the split system nearly exact) the split
     # step is as good and costs about half
     FIRST_REJECTION = "first-rejection"
+    # the split step while it achieves at least ``min_split_efficiency`` of LM's model decrease (a
+    # lower bound measured at each step: ClusterSchurSolver.split_step_efficiency), the two-level
+    # step (which starts from the split one, in the same iteration) from the first step that does not
+    ADAPTIVE = "adaptive"
 
 
 @dataclass(frozen=True, kw_only=True)
@@ -57,7 +61,8 @@ class StbaOptions:
     # The two-level step (sbax.linear_solvers.cluster_coarse): this many coarse vectors per cluster
     # besides its own split step; None: the paper's split step alone.
     coarse_vectors: int | None = 16
-    two_level_from: TwoLevelFrom = TwoLevelFrom.START
+    two_level_from: TwoLevelFrom = TwoLevelFrom.ADAPTIVE
+    min_split_efficiency: float = 0.99  # ``TwoLevelFrom.ADAPTIVE``: the split step's bound η at or above this
     # λ = 1/μ is held at or above this while there are several clusters (the cluster systems of the
     # split problem have gauge directions that only λ holds; measured: see the two-level module).
     min_lambda: float = 1e-6
@@ -84,6 +89,8 @@ class StbaOptions:
             raise ValueError(f"max_dense_cluster_size must be >= 1, got {self.max_dense_cluster_size}")
         if self.coarse_vectors is not None and (int(self.coarse_vectors) != self.coarse_vectors or self.coarse_vectors < 0):
             raise ValueError(f"coarse_vectors must be None or a non-negative integer, got {self.coarse_vectors}")
+        if not 0.0 <= self.min_split_efficiency <= 1.0:
+            raise ValueError(f"min_split_efficiency must be in [0, 1], got {self.min_split_efficiency}")
         if not self.min_lambda >= 0:
             raise ValueError(f"min_lambda must be >= 0, got {self.min_lambda}")
         if not self.min_lambda_for_correction >= 0:
@@ -121,12 +128,17 @@ class StbaDriver:
         self.num_cameras = num
         self.stba = stba
         self.holds_radius = holds_radius
+        self.split_steps_over = False  # TwoLevelFrom.ADAPTIVE: a split step fell short of the efficiency bound
 
     def state_dict(self) -> dict:
-        """The clusterer's memory across iterations (a checkpoint's ``components["clustering"]``)."""
-        return {} if self.clusterer is None else self.clusterer.state_dict()
+        """The clusterer's memory across iterations and whether the split steps are over (a
+        checkpoint's ``components["clustering"]``)."""
+        state = {} if self.clusterer is None else self.clusterer.state_dict()
+        return {**state, "split_steps_over": self.split_steps_over} if self.split_steps_over else state
 
     def load_state_dict(self, state: dict) -> None:
+        state = dict(state)
+        self.split_steps_over = bool(state.pop("split_steps_over", False))
         if self.clusterer is not None and state:
             self.clusterer.load_state_dict(state)
 
@@ -152,6 +164,12 @@ class StbaDriver:
         if self.stba.coarse_vectors is not None and self.stba.two_level_from == TwoLevelFrom.FIRST_REJECTION:
             rejected = any(not r.step_is_successful for r in records[1:])
             self.solver.coarse_vectors = self.stba.coarse_vectors if rejected else None
+        if self.stba.coarse_vectors is not None and self.stba.two_level_from == TwoLevelFrom.ADAPTIVE:
+            # the split step was last tried, and fell short: the two-level step from now on
+            self.split_steps_over = self.split_steps_over or self.solver.last_split_efficiency < self.stba.min_split_efficiency
+            self.solver.min_split_efficiency = None if self.split_steps_over else self.stba.min_split_efficiency
+        else:
+            self.solver.min_split_efficiency = None
         if not self.single and self.stba.min_lambda > 0 and self.holds_radius:
             radius = min(radius, 1.0 / self.stba.min_lambda)
         lam = 1.0 / radius
