@@ -8,6 +8,12 @@ move these costs more than one would guess: reading the diagonal blocks of S fro
 half (the same values to the last bit or two) moved Dog-leg's iteration-1 cost by 5e-10, and
 another CPU's BLAS kernels (CHOLMOD's supernodes, torch's small products) round differently
 again. A different step or a lost term moves them by far more than 1e-7.
+
+Dog-leg amplifies such a difference about 500-fold per iteration on this problem (its step switches
+between the Cauchy point, the Gauss–Newton step and their blend at the radius): measured on an AMD
+EPYC against the Intel-made reference, 2e-12, 1.5e-9, 6.6e-7 and 3.5e-5 at iterations 1–4. Its
+first three costs are held to 1e-7 and the later ones to 1e-3, which a different step (LM's and
+Dog-leg's costs differ by 30 % at iteration 2) or a lost term still fails.
 """
 
 from __future__ import annotations
@@ -21,6 +27,7 @@ from sbax.cli import main
 from tests.conftest import DATA
 
 RTOL = 1e-7
+CHAOTIC = {"dogleg": (3, 1e-3)}  # method: (iterations held to RTOL, the tolerance after them)
 REFERENCE = json.loads((Path(__file__).resolve().parent / "data" / "reference_costs_ladybug49.json").read_text())
 
 
@@ -34,5 +41,6 @@ def test_costs_at_every_iteration_match_decc1a0(method, tmp_path):
     assert main(["solve", str(path), *run["flags"], *REFERENCE["common_flags"], "--report-json", str(report)]) == 0
     costs = [it["cost"] for it in json.loads(report.read_text())["iterations"]]
     assert len(costs) == len(run["costs"])
+    exact, loose = CHAOTIC.get(method, (len(costs), RTOL))
     for iteration, (got, want) in enumerate(zip(costs, run["costs"])):
-        assert got == pytest.approx(want, rel=RTOL), f"{method}, iteration {iteration}"
+        assert got == pytest.approx(want, rel=RTOL if iteration < exact else loose), f"{method}, iteration {iteration}"
