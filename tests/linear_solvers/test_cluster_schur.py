@@ -275,12 +275,15 @@ def test_exact_cluster_blocks_and_right_hand_side(ladybug_subset):
     problem, lin, damping = _setup(ladybug_subset, lam=1e-2)
     S, b = _exact_system(problem, lin, damping)
     solver, x = _clustered(problem, lin, damping, LABELS_7)
+    Sp = solver.reduced_camera_system(lin, damping)[0].toarray()
     _, Se, b_exact = exact_cluster_system(solver, x)
     assert np.allclose(b_exact, b, rtol=1e-10, atol=1e-10 * np.abs(b).max())
-    blocks = solver._dense_matrices(Se)
+    fine = solver._dense_matrices(solver._dense_buffer[: solver.dense_size])
     seen = 0
     for k, g, j, rows in _clusters(solver):
-        Sk = _symmetric(blocks[g][j, : rows.size, : rows.size])
+        Sk = Se.cluster(g, j)
+        # S'_k, in the same matrix, is left as it was
+        assert np.allclose(_symmetric(fine[g][j, : rows.size, : rows.size]), Sp[np.ix_(rows, rows)], rtol=1e-14, atol=0)
         ref = S[np.ix_(rows, rows)]
         assert np.allclose(Sk, ref, rtol=1e-10, atol=1e-9 * np.abs(ref).max())
         seen += rows.size
@@ -331,10 +334,10 @@ def test_subspace_coarse_vectors_give_the_exact_eigenvectors_step(ladybug_subset
     monkeypatch.setattr(cluster_coarse, "FULL_EIGENPROBLEM_MAX_SIZE", 192)
     solver, x = _clustered(problem, lin, damping, labels)
     solver.solve(lin, damping)
-    _, Se, _ = cluster_coarse.exact_cluster_system(solver, x, split=solver._dense_buffer[: solver.dense_size])
-    fine, exact = solver._dense_matrices(solver._dense_buffer[: solver.dense_size]), solver._dense_matrices(Se)
+    _, Se, _ = cluster_coarse.exact_cluster_system(solver, x, assembled=True)
+    fine = solver._dense_matrices(solver._dense_buffer[: solver.dense_size])
     k, g, j, rows = next(c for c in _clusters(solver) if c[3].size == 315)
-    A, B = _symmetric(exact[g][j, :315, :315]), _symmetric(fine[g][j, :315, :315])
+    A, B = Se.cluster(g, j), _symmetric(fine[g][j, :315, :315])
     Z = _top_generalised_eigenvectors(A, fine[g][j, :315, :315], 8)
     assert Z.shape[1] >= 1
     mu_ref = np.linalg.eigvals(np.linalg.solve(B, A)).real.max()

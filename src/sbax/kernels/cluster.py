@@ -255,11 +255,68 @@ def physical_point_inverses(V, order, ptr, damp_p):
     return out, not bad.any()
 
 
+@nb.njit(inline="always")
+def _exact_pair_updates(S, diag, Et, Ft, order, s0, t, cam, cam_base, cam_block, cam_ld):
+    """S_kk −= F_i E_jᵀ for every pair of the (virtual) point's t observations, where S_kk is kept
+    beside its cluster's S'_k: the off-diagonal blocks in the lower block triangle of the same
+    row-major matrix (which S'_k leaves free, see the module docstring), block (j, i) for
+    i < j, and the diagonal blocks in ``diag [m, D, D]``."""
+    D = Et.shape[2]
+    for k1 in range(t):
+        ci = cam[order[s0 + k1]]
+        mat = cam_base[ci]
+        N = cam_ld[ci]
+        bi = cam_block[ci]
+        for k2 in range(k1, t):
+            bj = cam_block[cam[order[s0 + k2]]]
+            if bj == bi:  # the diagonal block (k1 = k2; k1 ≠ k2 is a repeated observation: both halves)
+                for x in range(D):
+                    for y in range(D):
+                        val = Ft[k1, 0, x] * Et[k2, 0, y] + Ft[k1, 1, x] * Et[k2, 1, y] + Ft[k1, 2, x] * Et[k2, 2, y]
+                        diag[ci, x, y] -= val
+                        if k2 != k1:
+                            diag[ci, y, x] -= val
+            elif bj > bi:  # block (j, i) = −E_j F_iᵀ, row-major below the diagonal
+                blk = mat + bj * D * N + bi * D
+                for x in range(D):
+                    for y in range(D):
+                        S[blk + y * N + x] -= Ft[k1, 0, x] * Et[k2, 0, y] + Ft[k1, 1, x] * Et[k2, 1, y] + Ft[k1, 2, x] * Et[k2, 2, y]
+            else:  # observations not sorted by camera: block (i, j) = −F_i E_jᵀ
+                blk = mat + bi * D * N + bj * D
+                for x in range(D):
+                    for y in range(D):
+                        S[blk + x * N + y] -= Ft[k1, 0, x] * Et[k2, 0, y] + Ft[k1, 1, x] * Et[k2, 1, y] + Ft[k1, 2, x] * Et[k2, 2, y]
+
+
+@njit(parallel=True)
+def mirror_cluster_blocks(S, mat_off, sizes, ld, D, diag, cams):
+    """Starts S_kk at S'_k for every dense cluster k (``mat_off[k]``, ``sizes[k]`` cameras, leading
+    dimension ``ld[k]``; its cameras ``cams[c0[k]:…]`` in local order, flattened): the upper block
+    triangle copied, transposed, into the lower one, the diagonal blocks into ``diag [m, D, D]``."""
+    K = mat_off.shape[0]
+    c0 = np.zeros(K + 1, dtype=np.int64)
+    for k in range(K):
+        c0[k + 1] = c0[k] + sizes[k]
+    for k in nb.prange(K):
+        base = mat_off[k]
+        N = ld[k]
+        for bi in range(sizes[k]):
+            cam = cams[c0[k] + bi]
+            for x in range(D):
+                for y in range(D):
+                    diag[cam, x, y] = S[base + (bi * D + x) * N + bi * D + y]
+            for bj in range(bi + 1, sizes[k]):
+                for x in range(D):
+                    for y in range(D):
+                        S[base + (bj * D + y) * N + bi * D + x] = S[base + (bi * D + x) * N + bj * D + y]
+
+
 @njit(parallel=True, fastmath={"contract", "reassoc"})
 def cluster_exact_correction(W, V, r, order, vptr, vpoint, cam, vsplit, damp_p, cn_p, g_p, correct, Cpi, cam_base, cam_block,
-                             cam_ld, rhs_base, chunk_ptr, max_track, S, rhs):
-    """Turns the split cluster matrices in ``S`` (as :func:`cluster_schur_eliminate` left them,
-    same layout and chunks, damping included) into the diagonal cluster blocks
+                             cam_ld, rhs_base, chunk_ptr, max_track, S, diag, rhs):
+    """Turns copies of the split cluster matrices (:func:`mirror_cluster_blocks`: in the lower block
+    triangle of ``S``, the diagonal blocks in ``diag``; as :func:`cluster_schur_eliminate` left them,
+    same chunks, damping included) into the diagonal cluster blocks
     S_kk = B_k − Σ_p E_pk C_p⁻¹ E_pkᵀ of the exact reduced camera system, and adds to ``rhs`` the
     exact Σ_i E_i C_p⁻¹ g_p over all observations (``Cpi [n, 3, 3]``: the physical points' damped
     C_p⁻¹).
@@ -299,7 +356,7 @@ def cluster_exact_correction(W, V, r, order, vptr, vpoint, cam, vsplit, damp_p, 
                 for b in range(3):
                     Ci[a, b] -= Cvi[a, b]  # C_p⁻¹ − C_v⁻¹: the block update subtracts E (C_p⁻¹ − C_v⁻¹) Eᵀ
             _point_factors(Et, Ci, t, Ft)
-            _cluster_pair_updates(S, W, Et, Ft, order, s0, t, cam, cam_base, cam_block, cam_ld, False)
+            _exact_pair_updates(S, diag, Et, Ft, order, s0, t, cam, cam_base, cam_block, cam_ld)
 
 
 @njit(parallel=True, fastmath={"contract", "reassoc"})

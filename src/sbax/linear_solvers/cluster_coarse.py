@@ -161,39 +161,71 @@ def _clusters(solver):
             k += 1
 
 
-def exact_cluster_system(solver, x, Cpi: np.ndarray | None = None, split: np.ndarray | None = None):
-    """(C_p⁻¹ [n, 3, 3], the exact cluster blocks S_kk in the layout of the split ones, the exact
+class ExactBlocks:
+    """The exact reduced system's diagonal cluster blocks S_kk, kept beside the split S'_k in the
+    solver's dense buffer: each cluster matrix is row-major with S'_k in its upper block triangle
+    (the lower triangle LAPACK reads column-major), so its lower block triangle is free and holds
+    S_kk's off-diagonal blocks; S_kk's diagonal blocks are in ``diag [m, D, D]``. No second set of
+    dense cluster matrices (130 MB at 2000 cameras and Γ = 100)."""
+
+    def __init__(self, solver, diag: np.ndarray):
+        self.solver, self.diag = solver, diag
+        self._masks: dict[int, tuple[np.ndarray, np.ndarray]] = {}
+
+    def cluster(self, g: int, j: int) -> np.ndarray:
+        """S_kk [d, d] (full, symmetric) of cluster ``j`` of size class ``g``."""
+        solver, D = self.solver, self.solver.D
+        off, _, P, scal, dims = solver.groups[g]
+        N, d = P * D, int(dims[j])
+        B = solver._dense_buffer[off + j * N * N : off + (j + 1) * N * N].reshape(N, N)[:d, :d]
+        if d not in self._masks:
+            blk = np.arange(d) // D
+            self._masks[d] = (blk[:, None] > blk[None, :], blk[:, None] == blk[None, :])
+        below, on = self._masks[d]
+        full = np.where(below, B, 0.0)
+        full += full.T
+        full[on] = self.diag[scal[j, :d:D] // D].ravel()
+        return full
+
+
+def exact_cluster_system(solver, x, Cpi: np.ndarray | None = None, *, assembled: bool = False):
+    """(C_p⁻¹ [n, 3, 3], the exact cluster blocks S_kk (:class:`ExactBlocks`), the exact
     right-hand side b = −g_c + E C⁻¹ g_p [m·D]) of the current inputs ``x``, or None if a point
-    block C_p is not positive definite. ``split``: the split cluster matrices S' of the same
-    inputs (the solver's dense buffer after its assembly; assembled here if None): S_kk differs
-    from S'_k only by the points that several clusters see (:func:`cluster_exact_correction`).
-    The result's buffer is the solver's, reused across iterations."""
-    from sbax.kernels.cluster import cluster_exact_correction, physical_point_inverses
+    block C_p is not positive definite. ``assembled``: the solver's dense buffer holds the split
+    cluster matrices S' of the same inputs (after its solve; else they are assembled here): S_kk differs from S'_k only by the points that several clusters see
+    (:func:`cluster_exact_correction`), and is written into the buffer's free triangle."""
+    from sbax.kernels.cluster import cluster_exact_correction, mirror_cluster_blocks, physical_point_inverses
 
     m, D = solver.num_cameras, solver.D
     if Cpi is None:
         Cpi, ok = physical_point_inverses(x["V"], solver.phys_order, solver.phys_ptr, x["damp_p"])
         if not ok:
             return None
-    if split is None:
-        assembled = solver._assemble(x)
-        if assembled is None:
+    if not assembled:
+        if solver._assemble(x) is None:
             return None
-        split = assembled[0]
-    if solver._exact_buffer.size < solver.dense_size:
-        solver._exact_buffer = np.empty(max(solver._dense_buffer.size, solver.dense_size))
-    Se = solver._exact_buffer[: solver.dense_size]
-    np.copyto(Se, split[: solver.dense_size])
+    S = solver._dense_buffer[: solver.dense_size]
+    offsets, sizes, lds, cams = [], [], [], []
+    for off, count, P, scal, dims in solver.groups:
+        N = P * D
+        offsets.append(off + np.arange(count, dtype=np.int64) * N * N)
+        sizes.append((dims // D).astype(np.int64))
+        lds.append(np.full(count, N, dtype=np.int64))
+        cams.extend(scal[j, : int(dims[j]) : D] // D for j in range(count))
+    diag = np.empty((m, D, D))
+    if cams:
+        mirror_cluster_blocks(S, np.concatenate(offsets), np.concatenate(sizes), np.concatenate(lds), D, diag,
+                              np.concatenate(cams).astype(np.int64))
     counts = np.bincount(solver.vpoint, minlength=solver.num_points)
     rhs = np.zeros(m * D)
     cluster_exact_correction(x["W"], x["V"], x["r"], solver.order, solver.vptr, solver.vpoint, solver.cam,
                              counts[solver.vpoint] > 1, x["damp_p"], x["cn_p"], x["g_p"], solver.correct, Cpi,
                              solver.cam_base, solver.cam_block, solver.cam_ld, solver.cam_scalar, solver.chunk_ptr,
-                             solver.max_track, Se, rhs)
-    return Cpi, Se, rhs - x["g_c"].reshape(-1)
+                             solver.max_track, S, diag, rhs)
+    return Cpi, ExactBlocks(solver, diag), rhs - x["g_c"].reshape(-1)
 
 
-def coarse_matrix(solver, x, Ucam: np.ndarray, Se: np.ndarray, Cpi: np.ndarray, orthonormal: bool = False) -> np.ndarray:
+def coarse_matrix(solver, x, Ucam: np.ndarray, Se: ExactBlocks, Cpi: np.ndarray, orthonormal: bool = False) -> np.ndarray:
     """UᵀSU [K·nc, K·nc] of the exact reduced camera system S for the coarse vectors ``Ucam``
     [m·D, nc] (each camera's rows of its cluster's nc vectors; cluster k's are columns
     k·nc … k·nc + nc − 1 of U): the cluster blocks densely, the coupling through the points that
@@ -204,14 +236,12 @@ def coarse_matrix(solver, x, Ucam: np.ndarray, Se: np.ndarray, Cpi: np.ndarray, 
     m, D, K = solver.num_cameras, solver.D, solver.num_clusters
     nc = Ucam.shape[1]
     G = np.zeros((K * nc, K * nc))
-    exact_S = solver._dense_matrices(Se)
     for k, g, j, rows in _clusters(solver):
         U = Ucam[rows]
-        d = rows.size
         if orthonormal:
             G[k * nc : (k + 1) * nc, k * nc : (k + 1) * nc] = np.diag((U != 0).any(axis=0).astype(float))
         else:
-            G[k * nc : (k + 1) * nc, k * nc : (k + 1) * nc] = U.T @ _symmetric(exact_S[g][j, :d, :d]) @ U
+            G[k * nc : (k + 1) * nc, k * nc : (k + 1) * nc] = U.T @ Se.cluster(g, j) @ U
     pv_ptr, pv_idx, vcluster, _ = _split_structure(solver)
     chunks = max(1, min(solver.options.num_threads * 4, pv_ptr.size - 1))
     coarse_cross_terms(x["W"], x["V"], solver.order, solver.vptr, solver.vpoint, solver.cam, vcluster, Ucam.reshape(m, D, nc),
@@ -341,7 +371,7 @@ def two_level_camera_step(solver, x, dc: np.ndarray, num_vectors: int, free: np.
     cluster's coarse vectors (with one cluster the span then holds LM's step). Returns ``(None, None, why)`` where the exact system cannot be
     formed (a point block not positive definite)."""
     m, D, K = solver.num_cameras, solver.D, solver.num_clusters
-    system = exact_cluster_system(solver, x, Cpi, solver._dense_buffer[: solver.dense_size])
+    system = exact_cluster_system(solver, x, Cpi, assembled=True)
     if system is None:
         return None, None, "a point block C_p is not positive definite"
     Cpi, Se, b = system
@@ -350,13 +380,12 @@ def two_level_camera_step(solver, x, dc: np.ndarray, num_vectors: int, free: np.
     nc = 1 + int(num_vectors) + ns
     Ucam = np.zeros((m * D, nc))
     fine_S = solver._dense_matrices(solver._dense_buffer[: solver.dense_size])
-    exact_S = solver._dense_matrices(Se)
     threads = torch.get_num_threads()
     torch.set_num_threads(1)  # small dense problems: one thread is fastest (measured; more oversubscribe a busy machine)
     try:
         for k, g, j, rows in _clusters(solver):
             d = rows.size
-            Sk = _symmetric(exact_S[g][j, :d, :d])
+            Sk = Se.cluster(g, j)
             U = np.zeros((d, nc))
             U[:, 0] = dc[rows]
             if has_split[k] and num_vectors > 0:

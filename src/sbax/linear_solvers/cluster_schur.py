@@ -205,7 +205,6 @@ class ClusterSchurSolver(LinearSolver):
         self._sparse_key = None
         self._sparse_cache = None
         self._dense_buffer = np.zeros(0)  # the dense clusters' matrices, reused across iterations
-        self._exact_buffer = np.zeros(0)  # the two-level step's exact cluster blocks S_kk, the same layout
         mask = problem.parameter_groups[self.c_name].constant_mask
         self.free = None if mask is None else ~mask.cpu().numpy().reshape(-1)
         # One cluster until told otherwise; prepared on first use (the loop sets a clustering first).
