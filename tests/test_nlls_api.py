@@ -36,10 +36,11 @@ def test_add_residuals_infers_the_dimension_and_wraps_autodiff():
     assert summary.options_used["linear_solver"] == "dense", "small, nothing to eliminate: a dense Cholesky"
 
 
-@pytest.mark.parametrize(("rows", "used"), [(500, "dense"), (501, "cg")])
-def test_nothing_to_eliminate_is_dense_when_small_and_pcg_when_large(rows, used):
+@pytest.mark.parametrize(("rows", "used"), [(500, "dense"), (501, "sparse-cholesky")])
+def test_nothing_to_eliminate_is_dense_when_small_and_sparse_cholesky_above(rows, used):
     """The default (sparse Schur) on a problem with no eliminated group: dense up to
-    DENSE_MAX_PARAMETERS = 1000 parameters, full-system PCG above, said as the option used."""
+    DENSE_MAX_PARAMETERS = 1000 parameters, a sparse Cholesky of the whole system above, said as
+    the option used."""
     from sbax.linear_solvers import DENSE_MAX_PARAMETERS
 
     assert DENSE_MAX_PARAMETERS == 1000
@@ -49,6 +50,19 @@ def test_nothing_to_eliminate_is_dense_when_small_and_pcg_when_large(rows, used)
     values, summary = solve(p, SolverOptions())
     assert summary.options_used["linear_solver"] == used
     torch.testing.assert_close(values["x"], torch.ones(rows, 2, dtype=torch.float64), rtol=1e-5, atol=1e-5)
+
+
+def test_nothing_to_eliminate_is_pcg_when_large_or_kept_for_ddlm():
+    """Above SPARSE_CHOLESKY_MAX_PARAMETERS (fill-in unknown) and for ddlm's sub-problems
+    (``dense_when_small=False``): full-system PCG, DeepLM's solver."""
+    from types import SimpleNamespace
+
+    from sbax.linear_solvers import SPARSE_CHOLESKY_MAX_PARAMETERS, LinearSolverOptions, options_for
+
+    for n, keep, kind in ((SPARSE_CHOLESKY_MAX_PARAMETERS, True, "sparse-cholesky"), (SPARSE_CHOLESKY_MAX_PARAMETERS + 1, True, "cg"),
+                          (10, False, "cg"), (5000, False, "cg")):
+        problem = SimpleNamespace(eliminate=None, num_parameters=n)
+        assert options_for(problem, LinearSolverOptions(), dense_when_small=keep).type == kind, (n, keep)
 
 
 def test_a_small_solve_runs_on_one_thread_and_gives_the_threads_back():

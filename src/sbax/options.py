@@ -31,6 +31,8 @@ class Method(StrEnum):
 
 
 FIRST_ORDER_METHODS = (Method.SGD, Method.RMSPROP, Method.ADAM)
+#: The linear solvers that factor a sparse matrix (their library and ordering are options).
+SPARSE_FACTORISATIONS = (LinearSolverType.SPARSE_SCHUR, LinearSolverType.SPARSE_CHOLESKY)
 
 
 @dataclass(frozen=True, kw_only=True)
@@ -88,8 +90,8 @@ class SolverOptions:
             "damping_rule": str(tr.damping_rule),
             "linear_solver": str(ls.type),
             "preconditioner": str(ls.preconditioner) if ls.type in (LinearSolverType.ITERATIVE_SCHUR,) else "-",
-            "sparse_library": ls.sparse_library if ls.type == LinearSolverType.SPARSE_SCHUR else "-",
-            "ordering": str(ls.ordering) if ls.type == LinearSolverType.SPARSE_SCHUR else "-",
+            "sparse_library": ls.sparse_library if ls.type in SPARSE_FACTORISATIONS else "-",
+            "ordering": str(ls.ordering) if ls.type in SPARSE_FACTORISATIONS else "-",
             "max_num_iterations": tr.max_num_iterations,
             "function_tolerance": f"{tr.function_tolerance:g}",
             "gradient_tolerance": f"{tr.gradient_tolerance:g}",

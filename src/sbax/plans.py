@@ -115,7 +115,7 @@ def _trust_region_plan(problem, options, given, callbacks, state_callbacks, line
     minimizer = TrustRegionMinimizer(problem, Evaluator(problem, options.evaluator), solver, options.trust_region, callbacks,
                                      before_iteration, state_callbacks=state_callbacks)
     used = {**given, "linear_solver": str(options.linear_solver.type)}
-    components = [solver] if options.linear_solver.type == LinearSolverType.SPARSE_SCHUR else []
+    components = [solver] if options.linear_solver.type in (LinearSolverType.SPARSE_SCHUR, LinearSolverType.SPARSE_CHOLESKY) else []
     return MethodPlan(Method(options.method), options, minimizer, used, components)
 
 

@@ -20,6 +20,8 @@ SOLVERS = [
     LinearSolverOptions(type="iterative-schur", preconditioner="schur-jacobi", r_tolerance=1e-14, max_num_iterations=5000),
     LinearSolverOptions(type="iterative-schur", preconditioner="cluster-jacobi", cluster_size=8, r_tolerance=1e-14, max_num_iterations=5000),
     LinearSolverOptions(type="cg", r_tolerance=1e-14, max_num_iterations=20000),
+    LinearSolverOptions(type="sparse-cholesky"),
+    LinearSolverOptions(type="sparse-cholesky", sparse_library="scipy"),
 ]
 PROBLEMS = [p for p in TINY if "1-1" not in p.name] + [LADYBUG_SUBSET]
 
@@ -44,6 +46,25 @@ def test_step_equals_dense(path, lam, options):
     num = torch.sqrt(sum(((step[k] - ref[k]) ** 2).sum() for k in ref))
     den = torch.sqrt(sum((ref[k] ** 2).sum() for k in ref))
     assert float(num / den) <= 1e-8, summary
+
+
+def test_sparse_cholesky_equals_dense_on_a_pose_graph():
+    """Nothing eliminated, one group used twice by each residual, the first pose constant."""
+    import sys
+    from pathlib import Path
+
+    sys.path.insert(0, str(Path(__file__).resolve().parents[2] / "examples"))
+    import pose_graph
+
+    problem = pose_graph.build_problem(60)
+    lin = Evaluator(problem).linearize(problem.values())
+    for lam in (1e-4, 1.0):
+        damping = _damping(lin, lam)
+        ref, _ = DenseSolver(problem).solve(lin, damping)
+        for library in ("cholmod", "scipy"):
+            step, summary = make_linear_solver(problem, LinearSolverOptions(type="sparse-cholesky", sparse_library=library)).solve(lin, damping)
+            assert step is not None, summary
+            torch.testing.assert_close(step["poses"], ref["poses"], rtol=1e-9, atol=1e-12)
 
 
 def test_shared_intrinsics_schur_equals_dense():

@@ -13,23 +13,33 @@ from sbax.linear_solvers.base import (
 from sbax.linear_solvers.dense import DenseSolver
 from sbax.linear_solvers.iterative import ConjugateGradientsSolver, IterativeSchurSolver
 from sbax.linear_solvers.schur import HAVE_CHOLMOD, SparseSchurSolver
+from sbax.linear_solvers.sparse_cholesky import SparseCholeskySolver
 
 # Up to this many parameters a problem with nothing to eliminate is solved densely: JᵀJ is at most
 # 8 MB and one Cholesky takes well under a millisecond, where PCG needs tens of products per step.
 DENSE_MAX_PARAMETERS = 1000
+# Above DENSE_MAX_PARAMETERS and up to this many, such a problem is factored sparse (CHOLMOD):
+# the pose graph of examples/pose_graph.py (1200 parameters) took 158 PCG iterations a step
+# (0.22 s), one factorisation takes about a millisecond. Beyond it the fill-in of an unstructured
+# problem is unknown, and full-system PCG (DeepLM's solver) keeps memory linear.
+SPARSE_CHOLESKY_MAX_PARAMETERS = 100_000
 
 
 def options_for(problem, options: LinearSolverOptions, *, dense_when_small: bool = True) -> LinearSolverOptions:
     """The options as they apply to ``problem``: a Schur solver asked for where nothing is
     eliminated becomes a dense Cholesky on small problems (up to ``DENSE_MAX_PARAMETERS``
-    parameters; not with ``dense_when_small=False``, which ddlm's sub-problems pass to keep
-    DeepLM's solver) and full-system PCG otherwise (DeepLM's global solver), reported as the
-    option used."""
+    parameters), a sparse Cholesky of the whole system up to ``SPARSE_CHOLESKY_MAX_PARAMETERS``
+    and full-system PCG (DeepLM's global solver) above, reported as the option used. With
+    ``dense_when_small=False`` (ddlm's sub-problems, to keep DeepLM's solver) it is always PCG."""
     from dataclasses import replace
 
     if problem.eliminate is None and options.type in (LinearSolverType.SPARSE_SCHUR, LinearSolverType.ITERATIVE_SCHUR):
-        small = dense_when_small and problem.num_parameters <= DENSE_MAX_PARAMETERS
-        return replace(options, type=LinearSolverType.DENSE if small else LinearSolverType.CG)
+        kind = LinearSolverType.CG
+        if dense_when_small and problem.num_parameters <= DENSE_MAX_PARAMETERS:
+            kind = LinearSolverType.DENSE
+        elif dense_when_small and problem.num_parameters <= SPARSE_CHOLESKY_MAX_PARAMETERS:
+            kind = LinearSolverType.SPARSE_CHOLESKY
+        return replace(options, type=kind)
     return options
 
 
@@ -41,6 +51,8 @@ def make_linear_solver(problem, options: LinearSolverOptions) -> LinearSolver:
         return DenseSolver(problem, options)
     if kind == LinearSolverType.SPARSE_SCHUR:
         return SparseSchurSolver(problem, options)
+    if kind == LinearSolverType.SPARSE_CHOLESKY:
+        return SparseCholeskySolver(problem, options)
     if kind == LinearSolverType.ITERATIVE_SCHUR:
         return IterativeSchurSolver(problem, options)
     if kind == LinearSolverType.CLUSTER_SCHUR:
@@ -52,5 +64,5 @@ def make_linear_solver(problem, options: LinearSolverOptions) -> LinearSolver:
 __all__ = [
     "ConjugateGradientsSolver", "DenseSolver", "HAVE_CHOLMOD", "IterativeSchurSolver", "LinearSolver",
     "LinearSolverOptions", "LinearSolverSummary", "LinearSolverTermination", "LinearSolverType",
-    "DENSE_MAX_PARAMETERS", "OrderingType", "PreconditionerType", "options_for", "SparseSchurSolver", "TangentLayout", "make_linear_solver",
+    "DENSE_MAX_PARAMETERS", "OrderingType", "SPARSE_CHOLESKY_MAX_PARAMETERS", "SparseCholeskySolver", "PreconditionerType", "options_for", "SparseSchurSolver", "TangentLayout", "make_linear_solver",
 ]

@@ -19,6 +19,9 @@ class LinearSolverType(StrEnum):
     SPARSE_SCHUR = "sparse-schur"
     ITERATIVE_SCHUR = "iterative-schur"
     CG = "cg"
+    # JᵀJ + D assembled sparse and factored whole (Ceres's SPARSE_NORMAL_CHOLESKY): problems with
+    # nothing to eliminate (sbax.linear_solvers.sparse_cholesky)
+    SPARSE_CHOLESKY = "sparse-cholesky"
     # STBA's cluster-diagonal Schur solver (sbax.linear_solvers.cluster_schur); it needs a
     # clustering every iteration, so STBA's plan builds it with its driver.
     CLUSTER_SCHUR = "cluster-schur"
