@@ -36,14 +36,14 @@ def test_add_residuals_infers_the_dimension_and_wraps_autodiff():
     assert summary.options_used["linear_solver"] == "dense", "small, nothing to eliminate: a dense Cholesky"
 
 
-@pytest.mark.parametrize(("rows", "used"), [(500, "dense"), (501, "sparse-cholesky")])
+@pytest.mark.parametrize(("rows", "used"), [(32, "dense"), (33, "sparse-cholesky"), (5000, "sparse-cholesky")])
 def test_nothing_to_eliminate_is_dense_when_small_and_sparse_cholesky_above(rows, used):
     """The default (sparse Schur) on a problem with no eliminated group: dense up to
-    DENSE_MAX_PARAMETERS = 1000 parameters, a sparse Cholesky of the whole system above, said as
+    DENSE_MAX_PARAMETERS = 64 parameters, a sparse Cholesky of the whole system above, said as
     the option used."""
     from sbax.linear_solvers import DENSE_MAX_PARAMETERS
 
-    assert DENSE_MAX_PARAMETERS == 1000
+    assert DENSE_MAX_PARAMETERS == 64
     p = sbax.Problem()
     p.add_variable("x", torch.full((rows, 2), 2.0, dtype=torch.float64))
     p.add_residuals(lambda a, d: a * a - d, [("x", list(range(rows)))], data=torch.ones(rows, 2, dtype=torch.float64))

@@ -2,7 +2,7 @@
 
 The output folder follows the output rule of the other commands (:mod:`sbax.io.outputs`),
 checked before any run: ``--output-dir`` is a new folder (in a writable one), an empty folder,
-or a folder of earlier ``sbax bench`` results (it holds ``results.jsonl``, ``evals.jsonl`` or
+or a folder of earlier ``sbax bench`` results (it holds ``results.jsonl``, ``evals.jsonl``, ``api.jsonl`` or
 a ``suite-*.json``, or only the ``data/`` of a first run stopped early); a folder of other
 files is refused, so that the reports never replace a file that is not theirs. The files it
 writes there (and ``BENCHMARKS.md``, ``docs/bench/`` unless ``--no-benchmarks-md``) must be
@@ -18,7 +18,7 @@ from pathlib import Path
 
 #: The files ``sbax bench`` writes in its output folder (besides ``convergence-*.png`` and,
 #: per suite, ``suite-<name>.json``); ``data/`` holds the generated problems.
-BENCH_FILES = ("results.jsonl", "report.md", "profiles.png", "evals.jsonl", "evals.md")
+BENCH_FILES = ("results.jsonl", "report.md", "profiles.png", "evals.jsonl", "evals.md", "api.jsonl", "api.md")
 
 
 def _names(text: str | None) -> list[str] | None:
@@ -31,7 +31,7 @@ def add_bench_parser(sub) -> None:
     from sbax.arguments import AT_LEAST_ONE, POSITIVE
 
     p = sub.add_parser("bench", help="the benchmark suite (sbax against Ceres, side by side)")
-    p.add_argument("--suite", default="quick", help="tiny | quick | full | evals (see sbax.bench.suite.SUITES)")
+    p.add_argument("--suite", default="quick", help="tiny | quick | full | evals | api (see sbax.bench.suite.SUITES)")
     p.add_argument("--output-dir", default="bench-results", help="where the runs' results, logs and reports go")
     p.add_argument("--data-dir", help="the real BAL files (default: $SBAX_BAL_DATA, else ../shared/data/bal beside the project)")
     p.add_argument("--problems", help="comma-separated problem names (default: the suite's)")
@@ -54,6 +54,7 @@ def _list() -> int:
         print(f"           problems: {', '.join(s.problems)}")
         print(f"           solvers:  {', '.join(s.solvers)}")
     print("  evals    residual + Jacobian evaluations per second (micro-benchmark)")
+    print("  api      small problems (Rosenbrock, the pose-graph example) through the API against SciPy least_squares")
     print("problems:")
     for p in PROBLEMS.values():
         print(f"  {p.name:<22s} {p.description}")
@@ -66,7 +67,7 @@ def _list() -> int:
 
 def _is_bench_folder(folder: Path) -> bool:
     """Holds earlier results, or nothing but ``data/`` (a first run stopped before its first result)."""
-    if any((folder / name).is_file() for name in ("results.jsonl", "evals.jsonl")) or any(folder.glob("suite-*.json")):
+    if any((folder / name).is_file() for name in ("results.jsonl", "evals.jsonl", "api.jsonl")) or any(folder.glob("suite-*.json")):
         return True
     return all(p.name == "data" and p.is_dir() for p in folder.iterdir())
 
@@ -88,7 +89,7 @@ def check_bench_outputs(output_dir: str, suite: str, *, report_only: bool = Fals
                   OutputSpec("docs/bench" + why, str(repo_root / "docs" / "bench"), kind="folder")]
     check_outputs(specs, [])  # also refuses an empty path
     folder = Path(os.path.realpath(output_dir))
-    results = folder / ("evals.jsonl" if suite == "evals" else "results.jsonl")
+    results = folder / {"evals": "evals.jsonl", "api": "api.jsonl"}.get(suite, "results.jsonl")
     if report_only and not results.is_file():
         raise ValueError(f"--report-only: {results} does not exist: no results to report")
     if not folder.is_dir():

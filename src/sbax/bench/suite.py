@@ -329,7 +329,8 @@ def run_suite(
     0 when every run produced a record (whatever its status), 2 for an unknown suite,
     problem or solver. ``report_only`` rebuilds the tables and plots from the existing
     ``results.jsonl`` without running anything. ``evals`` is the micro-benchmark suite
-    (:mod:`sbax.bench.evals`).
+    (:mod:`sbax.bench.evals`), ``api`` small problems through the API against SciPy
+    (:mod:`sbax.bench.api`).
     """
     out = Path(output_dir).resolve()
     if command is None:
@@ -345,8 +346,14 @@ def run_suite(
         return run_evals(out, benchmarks_md=benchmarks_md, command=command, report_only=report_only, log=log, data_dir=data_dir,
                          repeats=repeats, problems=tuple(problems or EVAL_PROBLEMS),
                          timeout_s=float(timeout_s or 900.0))  # fmt: skip
+    if suite == "api":
+        from sbax.bench.api import PROBLEMS as API_PROBLEMS
+        from sbax.bench.api import run_api
+
+        return run_api(out, benchmarks_md=benchmarks_md, command=command, report_only=report_only, log=log, repeats=repeats,
+                       problems=tuple(problems or API_PROBLEMS), timeout_s=float(timeout_s or 900.0))
     if suite not in SUITES:
-        log(f"sbax bench: unknown suite {suite!r}; suites: {', '.join([*SUITES, 'evals'])}")
+        log(f"sbax bench: unknown suite {suite!r}; suites: {', '.join([*SUITES, 'evals', 'api'])}")
         return 2
     spec = SUITES[suite]
     chosen_problems = _select(problems, spec.problems)

@@ -15,9 +15,11 @@ from sbax.linear_solvers.iterative import ConjugateGradientsSolver, IterativeSch
 from sbax.linear_solvers.schur import HAVE_CHOLMOD, SparseSchurSolver
 from sbax.linear_solvers.sparse_cholesky import SparseCholeskySolver
 
-# Up to this many parameters a problem with nothing to eliminate is solved densely: JᵀJ is at most
-# 8 MB and one Cholesky takes well under a millisecond, where PCG needs tens of products per step.
-DENSE_MAX_PARAMETERS = 1000
+# Up to this many parameters a problem with nothing to eliminate is solved densely. Measured on the
+# extended Rosenbrock function (LM, 36 iterations, a loaded 2-core machine), ms per linear solve
+# dense / sparse Cholesky: 2 parameters 0.50 / 0.52, 50: 0.56 / 0.50, 100: 0.71 / 0.58,
+# 200: 0.99 / 0.54, 400: 4.2 / 0.53, 1000: 60 / 1.3: below ~50 both are per-call overhead.
+DENSE_MAX_PARAMETERS = 64
 # Above DENSE_MAX_PARAMETERS and up to this many, such a problem is factored sparse (CHOLMOD):
 # the pose graph of examples/pose_graph.py (1200 parameters) took 158 PCG iterations a step
 # (0.22 s), one factorisation takes about a millisecond. Beyond it the fill-in of an unstructured
