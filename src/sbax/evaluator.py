@@ -77,6 +77,14 @@ class Linearization:
         """J x, one ``[q, r]`` per residual group."""
         outs = []
         for gl in self.groups:
+            if gl.residuals.shape[0] < min(COMPILED_MIN_ROWS, self.CHUNK):
+                # one chunk, torch: the sum of the arguments' products (0 + a is a: no zeros to add to)
+                y = None
+                for arg, idx, J in zip(gl.group.arguments, gl.group.indices, gl.jacobians):
+                    part = torch.einsum("qrd,qd->qr", J, x[arg][idx])
+                    y = part if y is None else y + part
+                outs.append(torch.zeros_like(gl.residuals) if y is None else y)
+                continue
             y = torch.zeros_like(gl.residuals)
             for arg, idx, J in zip(gl.group.arguments, gl.group.indices, gl.jacobians):
                 if idx.shape[0] >= COMPILED_MIN_ROWS and self._compiled(J, x[arg], y):
@@ -174,13 +182,15 @@ class Evaluator:
     @staticmethod
     def _evaluate_chunk(rg, values, a, b, jacobians):
         """Residuals (and Jacobians) of rows a:b: from the tables in place when the function can."""
-        data = None if rg.data is None else rg.data[a:b]
+        whole = a == 0 and b == rg.num_residuals  # one chunk: the arrays themselves, no slices
+        data = None if rg.data is None else rg.data if whole else rg.data[a:b]
+        indices = rg.indices if whole else [idx[a:b] for idx in rg.indices]
         fast = getattr(rg.function, "evaluate_indexed", None)
         if fast is not None:
-            out = fast([values[arg] for arg in rg.arguments], [idx[a:b] for idx in rg.indices], data, jacobians)
+            out = fast([values[arg] for arg in rg.arguments], indices, data, jacobians)
             if out is not None:
                 return out
-        args = [values[arg][idx[a:b]] for arg, idx in zip(rg.arguments, rg.indices)]
+        args = [values[arg][idx] for arg, idx in zip(rg.arguments, indices)]
         return rg.function.evaluate(args, data, jacobians)
 
     def _dtype(self):
@@ -188,11 +198,14 @@ class Evaluator:
 
     def cost(self, values: dict[str, torch.Tensor]) -> torch.Tensor:
         """½ Σ ρ(‖r‖²) as a 0-d tensor (NaN or Inf if any residual is not finite)."""
-        total = torch.zeros((), dtype=self._dtype(), device=next(iter(values.values())).device)
+        total = None  # 0 + x is x: the first group's sum starts it (one addition less per call)
         for rg, r in zip(self.problem.residual_groups, self.residuals(values)):
             s = (r * r).sum(1)
             rho = s if rg.loss.is_trivial else rg.loss.evaluate(s)[0]
-            total = total + 0.5 * rho.sum()
+            part = 0.5 * rho.sum()
+            total = part if total is None else total + part
+        if total is None:
+            return torch.zeros((), dtype=self._dtype(), device=next(iter(values.values())).device)
         return total
 
     def _tangent(self, arg: str, values, idx: torch.Tensor, J: torch.Tensor) -> torch.Tensor:
@@ -228,22 +241,25 @@ class Evaluator:
 
     def linearize(self, values: dict[str, torch.Tensor]) -> Linearization:
         groups = []
-        total = torch.zeros((), dtype=self._dtype(), device=next(iter(values.values())).device)
+        total = None  # as in cost(): the first part starts the sum
         for rg in self.problem.residual_groups:
             res_parts, jac_parts = [], [[] for _ in rg.arguments]
             for a, b in self._chunks(rg.num_residuals):
                 r, Js = self._evaluate_chunk(rg, values, a, b, True)
                 s = (r * r).sum(1)
                 if rg.loss.is_trivial:
-                    total = total + 0.5 * s.sum()
+                    part = 0.5 * s.sum()
                 else:
                     rho, rho1, rho2 = rg.loss.evaluate(s)
-                    total = total + 0.5 * rho.sum()
+                    part = 0.5 * rho.sum()
                     sqrt_rho1, scaling, alpha_sq = triggs_correction(s, rho1, rho2)
                     Js = [sqrt_rho1[:, None, None] * (J - alpha_sq[:, None, None] * r[:, :, None] * torch.einsum("qr,qrd->qd", r, J)[:, None, :]) for J in Js]
                     r = scaling[:, None] * r
+                total = part if total is None else total + part
                 for k, (arg, idx, J) in enumerate(zip(rg.arguments, rg.indices, Js)):
                     jac_parts[k].append(self._tangent(arg, values, idx[a:b], J))
                 res_parts.append(r)
             groups.append(GroupLinearization(rg, _cat(res_parts), [_cat(p) for p in jac_parts]))
+        if total is None:
+            total = torch.zeros((), dtype=self._dtype(), device=next(iter(values.values())).device)
         return Linearization(self.problem, groups, total)

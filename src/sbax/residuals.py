@@ -62,11 +62,18 @@ class AutodiffResidual:
     def _call(self, args, data):
         return self.fn(*args, data) if data is not None else self.fn(*args)
 
+    # Up to this many rows × residual dimensions the r backward passes are one: see _evaluate_replicated.
+    REPLICATED_MAX_ROWS = 4096
+
     def evaluate(self, args, data, jacobians: bool = False):
         if not jacobians:
             with torch.no_grad():
                 return self._call(args, data), None
         q = args[0].shape[0]
+        if self.residual_dim > 1 and 0 < q * self.residual_dim <= self.REPLICATED_MAX_ROWS and self._replicate is not False:
+            out = self._evaluate_replicated(args, data)
+            if out is not None:
+                return out
         residuals, blocks = [], [[] for _ in args]
         for start in range(0, max(q, 1), self.chunk_size):
             stop = min(q, start + self.chunk_size)
@@ -86,6 +93,34 @@ class AutodiffResidual:
             for j in range(len(ys)):
                 blocks[j].append(torch.stack([per_dim[k][j] for k in range(self.residual_dim)], 1))
         return torch.cat(residuals), [torch.cat(b) for b in blocks]
+
+    # None: not tried yet; False: the function does not take replicated rows (it holds per-row
+    # tensors of its own), so every call makes one backward pass per residual dimension.
+    _replicate: bool | None = None
+
+    def _evaluate_replicated(self, args, data):
+        """Small inputs: the rows stacked r times (copy k for residual dimension k), one forward
+        and one backward pass of Σ_k Σ_i r[k q + i, k]. Row i of copy k only reaches r[k q + i],
+        so the gradient of copy k is ∂r_i[k]/∂y_i, the same numbers as the pass for dimension k
+        — for ~1 µs of arithmetic, one pass of the autograd engine (~150 µs) instead of r.
+        None when the function does not accept the stacked rows (then never again)."""
+        R, q = self.residual_dim, args[0].shape[0]
+        ys = [a.detach().repeat(R, *([1] * (a.ndim - 1))).requires_grad_(True) for a in args]
+        stacked = data.repeat(R, *([1] * (data.ndim - 1))) if data is not None else None
+        try:
+            with torch.enable_grad():
+                r = self._call(ys, stacked)
+                if r.shape != (R * q, R):
+                    raise ValueError(r.shape)
+                picked = r.view(R, q, R).diagonal(dim1=0, dim2=2)  # [q, R]: copy k's dimension k
+                grads = torch.autograd.grad(picked.sum(), ys, allow_unused=True)
+        except (RuntimeError, ValueError, IndexError):
+            self._replicate = False
+            return None
+        self._replicate = True
+        blocks = [torch.zeros(q, R, y.shape[1], dtype=y.dtype, device=y.device) if g is None else g.view(R, q, -1).transpose(0, 1).contiguous()
+                  for g, y in zip(grads, ys)]
+        return r[:q].detach(), blocks
 
 
 def autodiff_of(function) -> AutodiffResidual:

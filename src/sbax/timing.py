@@ -3,7 +3,6 @@
 from __future__ import annotations
 
 import time
-from contextlib import contextmanager
 
 import torch
 
@@ -19,16 +18,9 @@ class PhaseTimes:
         self.times: dict[str, float] = {}
         self.calls: dict[str, int] = {}
 
-    @contextmanager
-    def phase(self, name: str, device: torch.device | str | None = None):
-        start = time.perf_counter()
-        try:
-            yield
-        finally:
-            if device is not None and torch.device(device).type == "cuda":
-                torch.cuda.synchronize(device)
-            self.times[name] = self.times.get(name, 0.0) + time.perf_counter() - start
-            self.calls[name] = self.calls.get(name, 0) + 1
+    def phase(self, name: str, device: torch.device | str | None = None) -> _Phase:
+        """``with times.phase(name, device): ...`` adds the block's wall time and one call to ``name``."""
+        return _Phase(self, name, device)
 
     def restore(self, saved: dict[str, dict[str, float]]) -> None:
         """Continues from ``to_dict()`` output (a resumed solve adds to the times before it)."""
@@ -37,3 +29,25 @@ class PhaseTimes:
 
     def to_dict(self) -> dict[str, dict[str, float]]:
         return {k: {"time_s": self.times[k], "calls": self.calls[k]} for k in self.times}
+
+
+class _Phase:
+    """One timed block of :meth:`PhaseTimes.phase` (a plain context manager: a generator-based
+    one costs more than a small solve's whole residual evaluation)."""
+
+    __slots__ = ("times", "name", "cuda", "device", "start")
+
+    def __init__(self, times: PhaseTimes, name: str, device) -> None:
+        self.times, self.name, self.device = times, name, device
+        self.cuda = device is not None and (device.type if isinstance(device, torch.device) else torch.device(device).type) == "cuda"
+
+    def __enter__(self) -> _Phase:
+        self.start = time.perf_counter()
+        return self
+
+    def __exit__(self, *exc) -> None:
+        if self.cuda:
+            torch.cuda.synchronize(self.device)
+        t = self.times
+        t.times[self.name] = t.times.get(self.name, 0.0) + time.perf_counter() - self.start
+        t.calls[self.name] = t.calls.get(self.name, 0) + 1

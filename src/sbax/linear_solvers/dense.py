@@ -8,18 +8,29 @@ import torch
 from sbax.linear_solvers.base import LinearSolver, LinearSolverSummary, LinearSolverTermination, TangentLayout
 
 
-def dense_normal_matrix(lin, layout: TangentLayout) -> torch.Tensor:
-    """JᵀJ as a dense matrix, assembled block by block (vectorised)."""
+def normal_positions(problem, layout: TangentLayout) -> list[list[list[torch.Tensor]]]:
+    """Per residual group and argument pair (a, b): where the entries of J_aᵀ J_b ``[q, d_a, d_b]``
+    land in the flattened ``[n, n]`` matrix (they depend only on the index arrays)."""
+    out = []
+    for rg in problem.residual_groups:
+        cols = [layout.scalar_index(arg, idx) for arg, idx in zip(rg.arguments, rg.indices)]
+        out.append([[(ca[:, :, None] * layout.size + cb[:, None, :]).reshape(-1) for cb in cols] for ca in cols])
+    return out
+
+
+def dense_normal_matrix(lin, layout: TangentLayout, positions=None) -> torch.Tensor:
+    """JᵀJ as a dense matrix, assembled block by block (vectorised); ``positions`` from
+    :func:`normal_positions` (computed here when not given)."""
     first = next(iter(lin.problem.parameter_groups.values())).values
     H = torch.zeros(layout.size, layout.size, dtype=first.dtype, device=first.device)
     flat = H.view(-1)
-    for gl in lin.groups:
-        cols = [layout.scalar_index(arg, idx) for arg, idx in zip(gl.group.arguments, gl.group.indices)]
-        for a, (Ja, ca) in enumerate(zip(gl.jacobians, cols)):
-            for b, (Jb, cb) in enumerate(zip(gl.jacobians, cols)):
+    if positions is None:
+        positions = normal_positions(lin.problem, layout)
+    for gl, pos in zip(lin.groups, positions):
+        for a, Ja in enumerate(gl.jacobians):
+            for b, Jb in enumerate(gl.jacobians):
                 blocks = Ja.transpose(1, 2) @ Jb  # [q, da, db]
-                pos = ca[:, :, None] * layout.size + cb[:, None, :]
-                flat.index_add_(0, pos.reshape(-1), blocks.reshape(-1))
+                flat.index_add_(0, pos[a][b], blocks.reshape(-1))
     return H
 
 
@@ -28,9 +39,10 @@ class DenseSolver(LinearSolver):
 
     def __init__(self, problem, options=None):
         self.layout = TangentLayout(problem)
+        self.positions = normal_positions(problem, self.layout)
 
     def solve(self, lin, damping, eta: float = 0.1):
-        H = dense_normal_matrix(lin, self.layout)
+        H = dense_normal_matrix(lin, self.layout, self.positions)
         H.diagonal().add_(self.layout.flatten(damping))
         g = self.layout.flatten(lin.gradient)
         L, info = torch.linalg.cholesky_ex(H)

@@ -56,11 +56,13 @@ class TrustRegionStrategy:
     def step_is_invalid(self) -> None:
         self.step_rejected(0.0)
 
-    def _scaled_diagonal(self, lin, scaling):
-        """D̃² = clamp(S² diag(JᵀJ))."""
+    def _scaled_diagonal(self, lin, scaling, squared=None):
+        """D̃² = clamp(S² diag(JᵀJ)); ``squared``: S² when the caller has it."""
         cn = lin.jacobian_column_norms_squared()
         o = self.options
-        return {n: torch.clamp(cn[n] * scaling[n] ** 2, o.min_lm_diagonal, o.max_lm_diagonal) for n in cn}
+        if squared is None:
+            squared = {n: scaling[n] ** 2 for n in cn}
+        return {n: torch.clamp(cn[n] * squared[n], o.min_lm_diagonal, o.max_lm_diagonal) for n in cn}
 
 
 class LevenbergMarquardtStrategy(TrustRegionStrategy):
@@ -69,8 +71,9 @@ class LevenbergMarquardtStrategy(TrustRegionStrategy):
         self.decrease_factor = 2.0
 
     def compute_step(self, lin, scaling) -> StepResult:
-        diag = self._scaled_diagonal(lin, scaling)
-        damping = {n: diag[n] / (self.radius * scaling[n] ** 2) for n in diag}
+        squared = {n: scaling[n] ** 2 for n in scaling}
+        diag = self._scaled_diagonal(lin, scaling, squared)
+        damping = {n: diag[n] / (self.radius * squared[n]) for n in diag}
         step, summary = self.linear_solver.solve(lin, damping, eta=self.options.eta)
         return StepResult(step, summary)
 

@@ -170,7 +170,11 @@ class TrustRegionMinimizer:
         self.times = PhaseTimes()
 
     def _device(self):
-        return next(iter(self.problem.parameter_groups.values())).values.device
+        if self._device_cache is None:
+            self._device_cache = next(iter(self.problem.parameter_groups.values())).values.device
+        return self._device_cache
+
+    _device_cache: torch.device | None = None
 
     def _cost(self, values) -> float:
         with self.times.phase("residual_evaluation", self._device()):
