@@ -102,7 +102,9 @@ class AutodiffResidual:
         """Small inputs: the rows stacked r times (copy k for residual dimension k), one forward
         and one backward pass of Σ_k Σ_i r[k q + i, k]. Row i of copy k only reaches r[k q + i],
         so the gradient of copy k is ∂r_i[k]/∂y_i, the same numbers as the pass for dimension k
-        — for ~1 µs of arithmetic, one pass of the autograd engine (~150 µs) instead of r.
+        — for ~1 µs of arithmetic, one pass of the autograd engine (~150 µs) instead of r. (Bit
+        for bit with arithmetic; torch's vectorised sin, cos, atan2 may round the last rows of an
+        array by their scalar tail, so those can differ from the other path in the last bit.)
         None when the function does not accept the stacked rows (then never again)."""
         R, q = self.residual_dim, args[0].shape[0]
         ys = [a.detach().repeat(R, *([1] * (a.ndim - 1))).requires_grad_(True) for a in args]

@@ -1,0 +1,46 @@
+"""AutodiffResidual's one-pass path for small inputs against its pass per residual dimension."""
+
+from __future__ import annotations
+
+import torch
+
+from sbax.residuals import AutodiffResidual
+
+
+def _per_dimension(f: AutodiffResidual) -> AutodiffResidual:
+    g = AutodiffResidual(f.fn, residual_dim=f.residual_dim, argument_dims=f.argument_dims)
+    g._replicate = False  # never stacked: one backward pass per residual dimension
+    return g
+
+
+def test_one_backward_pass_gives_every_jacobian_block():
+    gen = torch.Generator().manual_seed(0)
+    x = torch.randn(40, 3, generator=gen, dtype=torch.float64)
+    y = torch.randn(40, 2, generator=gen, dtype=torch.float64)
+    data = torch.randn(40, 3, generator=gen, dtype=torch.float64)
+    f = AutodiffResidual(lambda a, b, d: torch.cat([a[:, :2] * b - d[:, :2], (a * a).sum(1, keepdim=True) * b[:, :1] - d[:, 2:]], 1),
+                         residual_dim=3, argument_dims=(3, 2))
+    r, J = f.evaluate([x, y], data, jacobians=True)
+    assert f._replicate is True
+    r_ref, J_ref = _per_dimension(f).evaluate([x, y], data, jacobians=True)
+    torch.testing.assert_close(r, r_ref, rtol=0, atol=0)
+    for a, b in zip(J, J_ref):
+        assert a.shape == b.shape and a.is_contiguous()
+        torch.testing.assert_close(a, b, rtol=0, atol=0)
+
+
+def test_a_function_holding_per_row_tensors_falls_back():
+    target = torch.arange(10.0, dtype=torch.float64).reshape(5, 2)
+    f = AutodiffResidual(lambda a: a * a - target, residual_dim=2, argument_dims=(2,))
+    x = torch.ones(5, 2, dtype=torch.float64)
+    r, (J,) = f.evaluate([x], None, jacobians=True)
+    assert f._replicate is False
+    torch.testing.assert_close(r, x * x - target)
+    torch.testing.assert_close(J, 2 * torch.eye(2, dtype=torch.float64).expand(5, 2, 2))
+
+
+def test_an_unused_argument_has_zero_blocks():
+    f = AutodiffResidual(lambda a, b: torch.cat([a, 2 * a], 1), residual_dim=2, argument_dims=(1, 1))
+    _, (ja, jb) = f.evaluate([torch.ones(3, 1, dtype=torch.float64), torch.ones(3, 1, dtype=torch.float64)], None, jacobians=True)
+    torch.testing.assert_close(ja[:, :, 0], torch.tensor([[1.0, 2.0]] * 3, dtype=torch.float64))
+    assert torch.equal(jb, torch.zeros(3, 2, 1, dtype=torch.float64))
