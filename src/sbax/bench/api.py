@@ -317,7 +317,7 @@ def run_api(out: Path, *, benchmarks_md: bool = True, command: str | None = None
             if rec["status"] == "ok":
                 s = rec["solvers"]
                 log(f"  {rec['problem']:<26s} sbax {s['sbax']['median_s']:.4f} s ({s['sbax']['iterations']} it)  "
-                    + "  ".join(f"{_LABELS[v]} {s[v]['median_s']:.4f} s ({s[v]['iterations']} it, sbax / it {rec['ratio_' + v]:.2f}×)"
+                    + "  ".join(f"{_LABELS[v]} {s[v]['median_s']:.4f} s ({s[v]['iterations']} it, sbax / this {rec['ratio_' + v]:.2f}×)"
                                 for v in SCIPY_VARIANTS))
         meta = {"suite": "api", "run_id": run_id, "command": command, "started": started.isoformat(timespec="seconds"),
                 "elapsed_s": time.perf_counter() - t_start, "timing_repeats": n_rep, "threads": threads,
