@@ -98,3 +98,60 @@ def test_demo_runs_and_solves(tmp_path):
     report = json.loads((tmp_path / "d.json").read_text())
     assert report["termination_type"] == "CONVERGENCE"
     assert report["final_cost"] < 0.01 * report["initial_cost"]
+
+
+def _choices(parser, path=()):
+    """(command, option) → choices of every option of ``parser`` and its subcommands that has them."""
+    import argparse
+
+    found = {}
+    for action in parser._actions:
+        if isinstance(action, argparse._SubParsersAction):
+            for name, sub in action.choices.items():
+                found |= _choices(sub, (*path, name))
+        elif action.choices is not None:
+            found[(" ".join(path), action.option_strings[0])] = list(action.choices)
+    return found
+
+
+def test_every_enum_backed_option_offers_exactly_its_enums_values():
+    from sbax.cli import build_parser
+    from sbax.clustering import ClusteringType
+    from sbax.clustering.graph import EdgeWeighting
+    from sbax.decomposition.descriptors import DescriptorType
+    from sbax.decomposition.partition import SeparatorRule
+    from sbax.enums import (
+        DampingRule,
+        DoglegType,
+        LinearSolverType,
+        Method,
+        OrderingType,
+        PreconditionerType,
+        RotationUpdate,
+    )
+    from sbax.execution import ExecutorType
+    from sbax.linear_solvers.cluster_schur import ClusterSolveType, StepModel
+    from sbax.minimizers.stba import ReclusterRule, TwoLevelFrom
+    from sbax.synth import SceneKind
+    from sbax.viz.scene_data import Colouring
+
+    person_named_solvers = [t for t in LinearSolverType if t is not LinearSolverType.CLUSTER_SCHUR]
+    enum_backed = {
+        ("solve", "--method"): Method, ("solve", "--descriptor"): DescriptorType,
+        ("solve", "--separator-rule"): SeparatorRule, ("solve", "--executor"): ExecutorType,
+        ("solve", "--clustering"): ClusteringType, ("solve", "--cluster-solve"): ClusterSolveType,
+        ("solve", "--edge-weighting"): EdgeWeighting, ("solve", "--recluster"): ReclusterRule,
+        ("solve", "--stba-model"): StepModel, ("solve", "--two-level-from"): TwoLevelFrom,
+        ("solve", "--dogleg"): DoglegType, ("solve", "--linear-solver"): person_named_solvers,
+        ("solve", "--preconditioner"): PreconditionerType, ("solve", "--ordering"): OrderingType,
+        ("solve", "--damping"): DampingRule, ("solve", "--rotation-update"): RotationUpdate,
+        ("check-jacobians", "--rotation-update"): RotationUpdate, ("synth", "--kind"): SceneKind,
+        ("view", "--color"): Colouring, ("plot-scene", "--color"): Colouring,
+    }
+    no_enum = {("solve", "--sparse-library"), ("solve", "--dtype"), ("solve", "--verbose"), ("warm-up", "--verbose"),
+               ("convert", "--format")}
+    choices = _choices(build_parser())
+    assert set(choices) == set(enum_backed) | no_enum, "an option with choices is neither enum-backed nor listed as not"
+    for option, enum in enum_backed.items():
+        offered = choices[option]
+        assert len(offered) == len(set(offered)) and set(offered) == {m.value for m in enum}, option

@@ -10,10 +10,41 @@ import math
 import re
 from dataclasses import replace
 
-from sbax.execution import DEFAULT_START_TIMEOUT_S, DEFAULT_TASK_TIMEOUT_S
+from sbax.enums import (
+    DampingRule,
+    DoglegType,
+    LinearSolverType,
+    Method,
+    OrderingType,
+    PreconditionerType,
+    RotationUpdate,
+)
+from sbax.execution import DEFAULT_START_TIMEOUT_S, DEFAULT_TASK_TIMEOUT_S, ExecutorType
 
 MAX_SEED = 2**63 - 1
 MAX_THREADS = 1024
+
+#: The linear solvers a person may name; cluster-schur is STBA's own, built by its plan.
+LINEAR_SOLVERS = [t.value for t in LinearSolverType if t is not LinearSolverType.CLUSTER_SCHUR]
+
+# The values of the enums that live in modules importing numba or torch (sbax.clustering,
+# sbax.decomposition, sbax.minimizers.stba, sbax.linear_solvers.cluster_schur): written out
+# here so that building the parser imports no solver; tests/test_cli.py checks them against
+# ClusteringType, EdgeWeighting, DescriptorType, SeparatorRule, ReclusterRule, TwoLevelFrom,
+# StepModel and ClusterSolveType.
+CLUSTERINGS = ["stochastic", "fixed", "louvain", "kmeans", "ncut"]
+EDGE_WEIGHTINGS = ["covisible", "jaccard"]
+DESCRIPTORS = ["rigid", "similarity"]
+SEPARATOR_RULES = ["points", "paper"]
+RECLUSTER_RULES = ["every-iteration", "after-rejection", "after-success"]
+TWO_LEVEL_FROM = ["start", "first-rejection", "adaptive"]
+STEP_MODELS = ["full", "split"]
+CLUSTER_SOLVES = ["dense", "cholmod"]
+
+
+def values(enum) -> list[str]:
+    """An enum's values, in order: the ``choices`` of the option it backs."""
+    return [m.value for m in enum]
 
 
 def float_in(low: float | None = None, high: float | None = None, *, above: bool = False):
@@ -71,81 +102,117 @@ class ArgumentParser(argparse.ArgumentParser):
 
 
 def add_solve_options(p: argparse.ArgumentParser) -> None:
-    p.add_argument("--method", default="lm", choices=["lm", "dogleg", "stba", "ddlm", "sgd", "rmsprop", "adam"],
+    p.add_argument("--method", default="lm", choices=values(Method),
                    help="ddlm: DeepLM's stochastic domain decomposition; sgd/rmsprop/adam: torch.optim baselines")
     p.add_argument("--max-cluster-size", type=COUNT, default=None,
                    help="STBA: Γ, the largest camera cluster (default 100; 0: one cluster); ddlm: the largest block")
     p.add_argument("--num-clusters", type=AT_LEAST_ONE, default=None,
                    help="ddlm: clusters including the separators (default 17 = 16 blocks + separators, as DeepLM)")
-    p.add_argument("--global-reinit", action="store_true", help="ddlm: rigid block descriptors with the separators (Eq. 5)")
-    p.add_argument("--descriptor", default="rigid", choices=["rigid", "similarity"], help="ddlm: the block descriptor")
+    p.add_argument("--global-reinit", action="store_true",
+                   help="ddlm: rigid block descriptors with the separators (Eq. 5)")
+    p.add_argument("--descriptor", default="rigid", choices=DESCRIPTORS, help="ddlm: the block descriptor")
     p.add_argument("--max-epochs", type=COUNT, default=20, help="ddlm: epochs at most")
-    p.add_argument("--inner-iterations", type=AT_LEAST_ONE, default=1, help="ddlm: accepted LM steps per sub-problem and epoch (DeepLM: 1)")
-    p.add_argument("--inner-retries", type=COUNT, default=3, help="ddlm: rejected inner steps tried again per sub-problem and epoch (DeepLM: 0)")
-    p.add_argument("--acceleration-depth", type=COUNT, default=2, help="ddlm: epochs spanning the secant extrapolation after each epoch (0: none, as DeepLM)")
-    p.add_argument("--separator-rule", default="points", choices=["points", "paper"],
-                   help="ddlm: points: a point seen from two blocks is a separator, cameras stay in blocks; paper: one random end of every cut edge (DeepLM Sec. 3.4)")
-    p.add_argument("--executor", default="local", choices=["local", "ray"], help="ddlm: where sub-problems run; stba with ray: the observations sharded over Ray actors")
-    p.add_argument("--address", default=None, help="--executor ray: HOST:PORT of a running Ray cluster (default: start a local one)")
+    p.add_argument("--inner-iterations", type=AT_LEAST_ONE, default=1,
+                   help="ddlm: accepted LM steps per sub-problem and epoch (DeepLM: 1)")
+    p.add_argument("--inner-retries", type=COUNT, default=3,
+                   help="ddlm: rejected inner steps tried again per sub-problem and epoch (DeepLM: 0)")
+    p.add_argument("--acceleration-depth", type=COUNT, default=2,
+                   help="ddlm: epochs spanning the secant extrapolation after each epoch (0: none, as DeepLM)")
+    p.add_argument("--separator-rule", default="points", choices=SEPARATOR_RULES,
+                   help="ddlm: points: a point seen from two blocks is a separator, cameras stay in blocks; "
+                        "paper: one random end of every cut edge (DeepLM Sec. 3.4)")
+    p.add_argument("--executor", default="local", choices=values(ExecutorType),
+                   help="ddlm: where sub-problems run; stba with ray: the observations sharded over Ray actors")
+    p.add_argument("--address", default=None,
+                   help="--executor ray: HOST:PORT of a running Ray cluster (default: start a local one)")
     p.add_argument("--workers", type=int_in(1, MAX_THREADS), default=1,
-                   help="ddlm: sub-problems solved at once; --executor ray without --address: CPUs of the local Ray (stba: its shards)")
+                   help="ddlm: sub-problems solved at once; "
+                        "--executor ray without --address: CPUs of the local Ray (stba: its shards)")
     p.add_argument("--start-timeout", type=POSITIVE, default=DEFAULT_START_TIMEOUT_S, metavar="SECONDS",
-                   help="--executor ray: fail when the cluster does not answer, or no worker runs a task, within this time")
+                   help="--executor ray: fail when the cluster does not answer, or no worker runs a task, "
+                        "within this time")
     p.add_argument("--task-timeout", type=NON_NEGATIVE, default=DEFAULT_TASK_TIMEOUT_S, metavar="SECONDS",
                    help="--executor ray: fail when no task finishes within this time (0: no limit)")
     p.add_argument("--learning-rate", type=POSITIVE, default=1e-3, help="sgd/rmsprop/adam")
-    p.add_argument("--clustering", default="stochastic", choices=["stochastic", "fixed", "louvain", "kmeans", "ncut"], help="STBA")
+    p.add_argument("--clustering", default="stochastic", choices=CLUSTERINGS, help="STBA")
     p.add_argument("--no-correction", action="store_true", help="STBA: no steepest-descent correction (STBA*)")
-    p.add_argument("--cluster-solve", default="dense", choices=["dense", "cholmod"], help="STBA: dense Cholesky per cluster, or CHOLMOD")
-    p.add_argument("--edge-weighting", default="covisible", choices=["covisible", "jaccard"], help="STBA camera graph (jaccard: public code)")
+    p.add_argument("--cluster-solve", default="dense", choices=CLUSTER_SOLVES,
+                   help="STBA: dense Cholesky per cluster, or CHOLMOD")
+    p.add_argument("--edge-weighting", default="covisible", choices=EDGE_WEIGHTINGS,
+                   help="STBA camera graph (jaccard: public code)")
     p.add_argument("--local-softmax", action="store_true", help="STBA SGC: per-cluster softmax (public code)")
-    p.add_argument("--complementary", action="store_true", help="STBA SGC: first merge the pairs the last clustering cut (public code)")
-    p.add_argument("--positive-gain-only", action="store_true", help="STBA SGC: merge only while the modularity rises (Louvain's stop)")
-    p.add_argument("--recluster", default="every-iteration", choices=["every-iteration", "after-rejection", "after-success"],
-                   help="STBA: when to draw a new clustering (after-success: the public code's, with each new linearisation)")
-    p.add_argument("--stba-model", default="full", choices=["full", "split"], help="STBA: the model the step quality is measured against")
+    p.add_argument("--complementary", action="store_true",
+                   help="STBA SGC: first merge the pairs the last clustering cut (public code)")
+    p.add_argument("--positive-gain-only", action="store_true",
+                   help="STBA SGC: merge only while the modularity rises (Louvain's stop)")
+    p.add_argument("--recluster", default="every-iteration", choices=RECLUSTER_RULES,
+                   help="STBA: when to draw a new clustering "
+                        "(after-success: the public code's, with each new linearisation)")
+    p.add_argument("--stba-model", default="full", choices=STEP_MODELS,
+                   help="STBA: the model the step quality is measured against")
     p.add_argument("--coarse-vectors", type=int_in(0, 1024), default=16,
                    help="STBA: coarse vectors per cluster of the two-level step, besides the cluster's own split step")
-    p.add_argument("--two-level-from", default="adaptive", choices=["start", "first-rejection", "adaptive"],
+    p.add_argument("--two-level-from", default="adaptive", choices=TWO_LEVEL_FROM,
                    help="STBA: take the two-level step from the start; or the split step until a step is rejected; or "
                         "the split step until it achieves less than --min-split-efficiency of LM's model decrease")
     p.add_argument("--min-split-efficiency", type=float, default=0.99,
-                   help="STBA, --two-level-from adaptive: the lower bound η on the split step's share of LM's model decrease")
-    p.add_argument("--split-step", action="store_true", help="STBA: the paper's split step alone (no two-level step, no floor on λ)")
-    p.add_argument("--min-lambda", type=NON_NEGATIVE, default=0.0, help="lower bound on the LM damping λ (max trust-region radius 1/λ; STBA Fig. 8 uses 0.1)")
-    p.add_argument("--dogleg", default="traditional", choices=["traditional", "subspace"], help="Dog-leg variant")
-    p.add_argument("--linear-solver", default="sparse-schur", choices=["dense", "sparse-schur", "iterative-schur", "cg"],
-                   help="the damped normal equations: dense (small problems), sparse Schur (CHOLMOD), iterative Schur (PCG on the reduced camera system), cg (full-system PCG)")
-    p.add_argument("--preconditioner", default="schur-jacobi", choices=["identity", "jacobi", "schur-jacobi", "cluster-jacobi"],
+                   help="STBA, --two-level-from adaptive: the lower bound η on the split step's share of LM's model "
+                        "decrease")
+    p.add_argument("--split-step", action="store_true",
+                   help="STBA: the paper's split step alone (no two-level step, no floor on λ)")
+    p.add_argument("--min-lambda", type=NON_NEGATIVE, default=0.0,
+                   help="lower bound on the LM damping λ (max trust-region radius 1/λ; STBA Fig. 8 uses 0.1)")
+    p.add_argument("--dogleg", default="traditional", choices=values(DoglegType), help="Dog-leg variant")
+    p.add_argument("--linear-solver", default="sparse-schur", choices=LINEAR_SOLVERS,
+                   help="the damped normal equations: dense (small problems), sparse Schur (CHOLMOD), "
+                        "iterative Schur (PCG on the reduced camera system), cg (full-system PCG)")
+    p.add_argument("--preconditioner", default="schur-jacobi", choices=values(PreconditionerType),
                    help="PCG preconditioner (iterative-schur, cg)")
-    p.add_argument("--ordering", default="default", choices=["amd", "metis", "nesdis", "natural", "default"], help="CHOLMOD ordering (default: the better of AMD and METIS)")
+    p.add_argument("--ordering", default="default", choices=values(OrderingType),
+                   help="CHOLMOD ordering (default: the better of AMD and METIS)")
     p.add_argument("--sparse-library", default="cholmod", choices=["cholmod", "scipy"],
-                   help="sparse Schur factorisation: CHOLMOD (scikit-sparse), or SciPy's SuperLU where CHOLMOD is not installed")
-    p.add_argument("--damping", default="ceres", choices=["ceres", "stba-paper"], help="LM damping rule")
-    p.add_argument("--loss", default="trivial", help="robust loss on each squared residual norm: trivial | huber:S | cauchy:S | soft_l1:S | tukey:S (S: the scale, pixels)")
+                   help="sparse Schur factorisation: CHOLMOD (scikit-sparse), "
+                        "or SciPy's SuperLU where CHOLMOD is not installed")
+    p.add_argument("--damping", default="ceres", choices=values(DampingRule), help="LM damping rule")
+    p.add_argument("--loss", default="trivial",
+                   help="robust loss on each squared residual norm: "
+                        "trivial | huber:S | cauchy:S | soft_l1:S | tukey:S (S: the scale, pixels)")
     p.add_argument("--max-iterations", type=COUNT, default=50, help="max_num_iterations (ddlm: see --max-epochs)")
     p.add_argument("--max-time", type=NON_NEGATIVE, default=1e9, help="max_solver_time_in_seconds")
-    p.add_argument("--function-tolerance", type=NON_NEGATIVE, default=1e-6, help="stop when |cost change| / cost <= this")
-    p.add_argument("--gradient-tolerance", type=NON_NEGATIVE, default=1e-10, help="stop when max |projected gradient| <= this")
-    p.add_argument("--parameter-tolerance", type=NON_NEGATIVE, default=1e-8, help="stop when |step| <= this (|x| + this)")
-    p.add_argument("--max-linear-iterations", type=AT_LEAST_ONE, default=500, help="PCG iterations per linear solve at most")
-    p.add_argument("--rotation-update", default="additive", choices=["additive", "manifold"],
+    p.add_argument("--function-tolerance", type=NON_NEGATIVE, default=1e-6,
+                   help="stop when |cost change| / cost <= this")
+    p.add_argument("--gradient-tolerance", type=NON_NEGATIVE, default=1e-10,
+                   help="stop when max |projected gradient| <= this")
+    p.add_argument("--parameter-tolerance", type=NON_NEGATIVE, default=1e-8,
+                   help="stop when |step| <= this (|x| + this)")
+    p.add_argument("--max-linear-iterations", type=AT_LEAST_ONE, default=500,
+                   help="PCG iterations per linear solve at most")
+    p.add_argument("--rotation-update", default="additive", choices=values(RotationUpdate),
                    help="angle-axis update: additive (Ceres's BAL example) or on the SO(3) manifold")
     p.add_argument("--fix-intrinsics", action="store_true", help="refine 6-dof poses only")
     p.add_argument("--refine-principal-point", action="store_true", help="COLMAP models: refine cx, cy too")
     p.add_argument("--seed", type=SEED, default=0, help="seed of every random choice (clusterings, decompositions)")
     p.add_argument("--device", default="cpu", help="cpu | cuda | cuda:N")
-    p.add_argument("--dtype", default="float64", choices=["float64", "float32"], help="floating-point type of the solve")
+    p.add_argument("--dtype", default="float64", choices=["float64", "float32"],
+                   help="floating-point type of the solve")
     p.add_argument("--threads", type=THREADS, default=2, help="threads of the compiled kernels, torch and CHOLMOD")
-    p.add_argument("--output", help="write the refined problem here (in the input's format unless the suffix or an existing folder's model says otherwise; without a suffix, a folder: an existing one, or a new one when the input is a COLMAP model)")
-    p.add_argument("--overwrite", action="store_true", help="allow --output to name the input (it is replaced atomically)")
+    p.add_argument("--output",
+                   help="write the refined problem here (in the input's format unless the suffix or an existing "
+                        "folder's model says otherwise; without a suffix, a folder: an existing one, or a new one "
+                        "when the input is a COLMAP model)")
+    p.add_argument("--overwrite", action="store_true",
+                   help="allow --output to name the input (it is replaced atomically)")
     p.add_argument("--report-json", help="write the solver summary as JSON")
     p.add_argument("--log-csv", help="write the per-iteration table as CSV")
-    p.add_argument("--checkpoint", metavar="DIR", help="keep the solver state in DIR (atomically) to --resume a killed solve")
-    p.add_argument("--checkpoint-every", type=AT_LEAST_ONE, default=1, metavar="N", help="write the checkpoint every N iterations")
+    p.add_argument("--checkpoint", metavar="DIR",
+                   help="keep the solver state in DIR (atomically) to --resume a killed solve")
+    p.add_argument("--checkpoint-every", type=AT_LEAST_ONE, default=1, metavar="N",
+                   help="write the checkpoint every N iterations")
     p.add_argument("--resume", metavar="DIR", help="continue the solve checkpointed in DIR (same input and options)")
-    p.add_argument("--no-progress", action="store_true", help="no progress line (it shows only on a terminal anyway)")
-    p.add_argument("--verbose", type=int, default=2, choices=[0, 1, 2], help="0: silent, 1: the final report, 2: also the per-iteration table")
+    p.add_argument("--no-progress", action="store_true",
+                   help="no progress line (it shows only on a terminal anyway)")
+    p.add_argument("--verbose", type=int, default=2, choices=[0, 1, 2],
+                   help="0: silent, 1: the final report, 2: also the per-iteration table")
 
 
 def options_from_args(args):
@@ -171,14 +238,17 @@ def options_from_args(args):
 
     clustering = ClusteringOptions(
         clustering_type=args.clustering, complementary=args.complementary, edge_weighting=args.edge_weighting,
-        stochastic=StochasticClusteringOptions(max_cluster_size=(100 if args.max_cluster_size is None else args.max_cluster_size) or None, local_softmax=args.local_softmax,
-                                               positive_gain_only=args.positive_gain_only))
+        stochastic=StochasticClusteringOptions(
+            max_cluster_size=(100 if args.max_cluster_size is None else args.max_cluster_size) or None,
+            local_softmax=args.local_softmax, positive_gain_only=args.positive_gain_only))
     stba = StbaOptions(correction=not args.no_correction, seed=args.seed, cluster_solve=args.cluster_solve,
-                       recluster=args.recluster, model=args.stba_model, coarse_vectors=None if args.split_step else args.coarse_vectors,
+                       recluster=args.recluster, model=args.stba_model,
+                       coarse_vectors=None if args.split_step else args.coarse_vectors,
                        two_level_from=args.two_level_from, min_split_efficiency=args.min_split_efficiency,
                        **({"min_lambda": 0.0} if args.split_step else {}))
     if args.min_lambda > 0:
-        tr = replace(tr, max_trust_region_radius=1.0 / args.min_lambda, initial_trust_region_radius=min(tr.initial_trust_region_radius, 1.0 / args.min_lambda))
+        tr = replace(tr, max_trust_region_radius=1.0 / args.min_lambda,
+                     initial_trust_region_radius=min(tr.initial_trust_region_radius, 1.0 / args.min_lambda))
     from sbax.decomposition import DecompositionOptions
     from sbax.minimizers.first_order import FirstOrderOptions
 
@@ -189,10 +259,12 @@ def options_from_args(args):
     decomposition = DecompositionOptions(
         num_clusters=num_clusters, max_cluster_size=args.max_cluster_size or None, clustering=clustering_dd,
         global_reinit=args.global_reinit, descriptor=args.descriptor, max_num_epochs=args.max_epochs,
-        inner_iterations=args.inner_iterations, inner_retries=args.inner_retries, acceleration_depth=args.acceleration_depth,
-        separator_rule=args.separator_rule, function_tolerance=args.function_tolerance, seed=args.seed)
-    execution = ExecutionOptions(num_threads=args.threads, executor=args.executor, num_workers=args.workers, address=args.address,
-                                 start_timeout_s=args.start_timeout, task_timeout_s=args.task_timeout or None)
+        inner_iterations=args.inner_iterations, inner_retries=args.inner_retries,
+        acceleration_depth=args.acceleration_depth, separator_rule=args.separator_rule,
+        function_tolerance=args.function_tolerance, seed=args.seed)
+    execution = ExecutionOptions(num_threads=args.threads, executor=args.executor, num_workers=args.workers,
+                                 address=args.address, start_timeout_s=args.start_timeout,
+                                 task_timeout_s=args.task_timeout or None)
     return SolverOptions(method=args.method, trust_region=tr, linear_solver=ls, execution=execution,
                          clustering=clustering, stba=stba, decomposition=decomposition,
                          first_order=FirstOrderOptions(learning_rate=args.learning_rate))

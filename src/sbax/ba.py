@@ -9,21 +9,16 @@ group for the Schur solvers.
 from __future__ import annotations
 
 from dataclasses import dataclass, replace
-from enum import StrEnum
 
 import numpy as np
 import torch
 
 from sbax.cameras import ReprojectionError, principal_point_columns
+from sbax.enums import RotationUpdate as RotationUpdate
 from sbax.io.scene import CameraModel, Scene
 from sbax.losses import LossFunction, TrivialLoss
 from sbax.manifolds import AngleAxisManifold, Euclidean
 from sbax.problem import Problem
-
-
-class RotationUpdate(StrEnum):
-    ADDITIVE = "additive"  # ω + δ, as BAL and Ceres's bundle_adjuster
-    MANIFOLD = "manifold"  # Log(Exp(ω) Exp(δ))
 
 
 @dataclass(frozen=True, kw_only=True)

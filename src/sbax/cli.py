@@ -32,9 +32,12 @@ from sbax.arguments import (
     int_in,
     options_from_args,
     solve_arguments,
+    values,
 )
 from sbax.diagnostics import require_observations, scene_statistics
+from sbax.enums import RotationUpdate
 from sbax.errors import ExecutionError, SbaxInputError
+from sbax.synth import SceneKind
 
 log = logging.getLogger("sbax")
 
@@ -485,7 +488,7 @@ def cmd_convert(args) -> int:
 def cmd_demo(args) -> int:
     """The embedded default: a seeded synthetic scene, perturbed, solved, and compared."""
     from sbax.io.outputs import OutputSpec, check_outputs
-    from sbax.synth import SceneKind, SynthSpec, generate_scene, perturb_scene
+    from sbax.synth import SynthSpec, generate_scene, perturb_scene
 
     if args.report_json:
         check_outputs([OutputSpec("--report-json", args.report_json)], [])
@@ -548,14 +551,14 @@ def build_parser() -> argparse.ArgumentParser:
     p = sub.add_parser("check-jacobians", help="analytic vs autodiff vs finite differences")
     p.add_argument("path", help=PATH_HELP)
     p.add_argument("--max-residuals", type=AT_LEAST_ONE, default=2000, help="compare on a seeded sample of this many residuals")
-    p.add_argument("--rotation-update", default="additive", choices=["additive", "manifold"], help="as in sbax solve")
+    p.add_argument("--rotation-update", default="additive", choices=values(RotationUpdate), help="as in sbax solve")
     p.add_argument("--fd-tolerance", type=POSITIVE, default=1e-5, help="largest relative difference to finite differences that passes")
     p.add_argument("--seed", type=SEED, default=0, help="seed of the residual sample")
     p.set_defaults(func=cmd_check_jacobians)
 
     p = sub.add_parser("synth", help="write a seeded synthetic scene (BAL)")
     p.add_argument("--spec", help="a named spec (see sbax.synth.NAMED_SPECS)")
-    p.add_argument("--kind", default="community", choices=["sequential", "community"],
+    p.add_argument("--kind", default="community", choices=values(SceneKind),
                    help="sequential: a street or corridor; community: landmarks seen by a community of photographers")
     p.add_argument("--cameras", type=AT_LEAST_ONE, default=100, help="cameras generated")
     p.add_argument("--points", type=AT_LEAST_ONE, default=10000, help="points generated")

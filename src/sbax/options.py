@@ -8,27 +8,16 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass, field
-from enum import StrEnum
 
 from sbax.clustering import ClusteringOptions
 from sbax.decomposition.minimizer import DecompositionOptions
+from sbax.enums import Method as Method
 from sbax.evaluator import EvaluatorOptions
 from sbax.execution import DEFAULT_START_TIMEOUT_S, DEFAULT_TASK_TIMEOUT_S, ExecutorType
 from sbax.linear_solvers.base import LinearSolverOptions, LinearSolverType
 from sbax.minimizers.first_order import FirstOrderOptions
 from sbax.minimizers.options import TrustRegionOptions, TrustRegionStrategyType
 from sbax.minimizers.stba import StbaOptions
-
-
-class Method(StrEnum):
-    LM = "lm"
-    DOGLEG = "dogleg"
-    STBA = "stba"
-    DDLM = "ddlm"  # DeepLM's stochastic domain decomposition
-    SGD = "sgd"  # first-order baselines (torch.optim), DeepLM Fig. 8
-    RMSPROP = "rmsprop"
-    ADAM = "adam"
-
 
 FIRST_ORDER_METHODS = (Method.SGD, Method.RMSPROP, Method.ADAM)
 

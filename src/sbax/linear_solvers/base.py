@@ -13,36 +13,15 @@ from typing import cast
 
 import torch
 
-
-class LinearSolverType(StrEnum):
-    DENSE = "dense"
-    SPARSE_SCHUR = "sparse-schur"
-    ITERATIVE_SCHUR = "iterative-schur"
-    CG = "cg"
-    # STBA's cluster-diagonal Schur solver (sbax.linear_solvers.cluster_schur); it needs a
-    # clustering every iteration, so STBA's plan builds it with its driver.
-    CLUSTER_SCHUR = "cluster-schur"
-
-
-class PreconditionerType(StrEnum):
-    IDENTITY = "identity"
-    JACOBI = "jacobi"
-    SCHUR_JACOBI = "schur-jacobi"
-    CLUSTER_JACOBI = "cluster-jacobi"
+from sbax.enums import LinearSolverType as LinearSolverType
+from sbax.enums import OrderingType as OrderingType
+from sbax.enums import PreconditionerType as PreconditionerType
 
 
 class LinearSolverTermination(StrEnum):
     SUCCESS = "SUCCESS"
     NO_CONVERGENCE = "NO_CONVERGENCE"
     FAILURE = "FAILURE"  # e.g. not positive definite: the step is invalid
-
-
-class OrderingType(StrEnum):
-    AMD = "amd"
-    METIS = "metis"
-    NESDIS = "nesdis"
-    NATURAL = "natural"
-    DEFAULT = "default"  # CHOLMOD's own choice
 
 
 @dataclass(frozen=True, kw_only=True)

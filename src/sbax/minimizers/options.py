@@ -3,27 +3,11 @@
 from __future__ import annotations
 
 from dataclasses import dataclass
-from enum import StrEnum
 
-
-class TrustRegionStrategyType(StrEnum):
-    LEVENBERG_MARQUARDT = "levenberg-marquardt"
-    DOGLEG = "dogleg"
-
-
-class DoglegType(StrEnum):
-    TRADITIONAL = "traditional"
-    SUBSPACE = "subspace"
-
-
-class StepAcceptance(StrEnum):
-    MODEL_RATIO = "model-ratio"  # Ceres: valid only if the model decreases; accept when ρ > min_relative_decrease
-    COST_DECREASE = "cost-decrease"  # STBA Algorithm 1: accept any step that lowers the cost
-
-
-class DampingRule(StrEnum):
-    CERES = "ceres"  # μ ← μ / max(1/3, 1 − (2ρ − 1)³) on success; μ ← μ/v, v ← 2v on failure
-    STBA_PAPER = "stba-paper"  # λ ← λ/3 on any decrease, λ ← 3λ otherwise (STBA, Algorithm 1)
+from sbax.enums import DampingRule as DampingRule
+from sbax.enums import DoglegType as DoglegType
+from sbax.enums import StepAcceptance as StepAcceptance
+from sbax.enums import TrustRegionStrategyType as TrustRegionStrategyType
 
 
 @dataclass(frozen=True, kw_only=True)

@@ -8,13 +8,12 @@ from __future__ import annotations
 import argparse
 from pathlib import Path
 
-from sbax.arguments import COUNT, SEED, float_in, int_in
+from sbax.arguments import COUNT, SEED, float_in, int_in, values
 from sbax.diagnostics import require_observations
 from sbax.io._text import atomic_output
+from sbax.viz.scene_data import Colouring
 
 DPI = int_in(10, 1200)
-
-COLOURINGS = ["error", "track-length", "cluster"]
 
 
 def _output(path: str, suffix: str, inputs: list[str]) -> Path:
@@ -114,7 +113,7 @@ def _add_scene_arguments(p: argparse.ArgumentParser, max_points: int) -> None:
     p.add_argument("path", help="a scene (BAL, Bundler .out, COLMAP folder, libmv .bin)")
     p.add_argument("--compare", metavar="OTHER", help="a second scene drawn beside the first (before/after)")
     p.add_argument("--names", nargs="+", help="titles of the scenes (default: the file name, or before/after)")
-    p.add_argument("--color", default="error", choices=COLOURINGS,
+    p.add_argument("--color", default="error", choices=values(Colouring),
                    help="points coloured by mean reprojection error (px), track length, or camera cluster")
     p.add_argument("--max-points", type=COUNT, default=max_points, help="decimate larger scenes to this many points (0: all)")
     p.add_argument("--seed", type=SEED, default=0, help="seed of the decimation sample")
