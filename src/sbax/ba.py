@@ -48,9 +48,8 @@ def problem_from_scene(scene: Scene, options: BundleAdjustmentOptions | None = N
     cam_idx = torch.as_tensor(scene.camera_index, dtype=torch.int64, device=dev)
     pt_idx = torch.as_tensor(scene.point_index, dtype=torch.int64, device=dev)
     obs = tensor(scene.observations)
-    merged = scene.camera_model == CameraModel.SNAVELY and scene.intrinsics.shape[0] == scene.num_cameras and np.array_equal(
-        scene.camera_intrinsics_index, np.arange(scene.num_cameras)
-    )
+    merged = (scene.camera_model == CameraModel.SNAVELY and scene.intrinsics.shape[0] == scene.num_cameras
+              and np.array_equal(scene.camera_intrinsics_index, np.arange(scene.num_cameras)))
     p = scene.intrinsics.shape[1]
     if merged:
         cams = np.concatenate([scene.rotations, scene.translations, scene.intrinsics], axis=1)
@@ -59,13 +58,15 @@ def problem_from_scene(scene: Scene, options: BundleAdjustmentOptions | None = N
             mask[:, 6:] = True
         if options.fixed_cameras:
             mask[list(options.fixed_cameras)] = True
-        problem.add_parameter_group("cameras", tensor(cams), constant_mask=mask if mask.any() else None, manifold=manifold)
+        problem.add_parameter_group("cameras", tensor(cams), constant_mask=mask if mask.any() else None,
+                                    manifold=manifold)
     else:
         poses = np.concatenate([scene.rotations, scene.translations], axis=1)
         mask = torch.zeros(poses.shape, dtype=torch.bool, device=dev)
         if options.fixed_cameras:
             mask[list(options.fixed_cameras)] = True
-        problem.add_parameter_group("poses", tensor(poses), constant_mask=mask if mask.any() else None, manifold=manifold)
+        problem.add_parameter_group("poses", tensor(poses), constant_mask=mask if mask.any() else None,
+                                    manifold=manifold)
         imask = torch.zeros((scene.intrinsics.shape[0], p), dtype=torch.bool, device=dev)
         if not options.refine_intrinsics:
             imask[:] = True
@@ -74,18 +75,21 @@ def problem_from_scene(scene: Scene, options: BundleAdjustmentOptions | None = N
         fixed = scene.extras.get("intrinsics_fixed")  # columns a camera's own model lacks (several COLMAP models)
         if fixed is not None and np.shape(fixed) == tuple(imask.shape):
             imask |= torch.as_tensor(np.asarray(fixed, dtype=bool), device=dev)
-        problem.add_parameter_group("intrinsics", tensor(scene.intrinsics), constant_mask=imask if imask.any() else None)
+        problem.add_parameter_group("intrinsics", tensor(scene.intrinsics),
+                                    constant_mask=imask if imask.any() else None)
     problem.add_parameter_group(
         "points", tensor(scene.points),
         constant_mask=torch.ones((scene.num_points, 3), dtype=torch.bool, device=dev) if options.fix_points else None,
     )
     function = ReprojectionError(scene.camera_model, merged_camera=merged)
     if merged:
-        problem.add_residual_group("reprojection", function, ["cameras", "points"], [cam_idx, pt_idx], data=obs, loss=options.loss)
+        problem.add_residual_group("reprojection", function, ["cameras", "points"], [cam_idx, pt_idx], data=obs,
+                                   loss=options.loss)
     else:
         intr_idx = torch.as_tensor(scene.camera_intrinsics_index, dtype=torch.int64, device=dev)[cam_idx]
         problem.add_residual_group(
-            "reprojection", function, ["poses", "intrinsics", "points"], [cam_idx, intr_idx, pt_idx], data=obs, loss=options.loss
+            "reprojection", function, ["poses", "intrinsics", "points"], [cam_idx, intr_idx, pt_idx], data=obs,
+            loss=options.loss
         )
     problem.set_eliminated_group("points")
     return problem
@@ -97,8 +101,10 @@ def scene_with_values(scene: Scene, values: dict[str, torch.Tensor]) -> Scene:
     points = to_np(values["points"])
     if "cameras" in values:
         cams = to_np(values["cameras"])
-        return replace(scene, rotations=cams[:, :3].copy(), translations=cams[:, 3:6].copy(), intrinsics=cams[:, 6:].copy(), points=points, extras=dict(scene.extras))
+        return replace(scene, rotations=cams[:, :3].copy(), translations=cams[:, 3:6].copy(),
+                       intrinsics=cams[:, 6:].copy(), points=points, extras=dict(scene.extras))
     poses = to_np(values["poses"])
     return replace(
-        scene, rotations=poses[:, :3].copy(), translations=poses[:, 3:6].copy(), intrinsics=to_np(values["intrinsics"]), points=points, extras=dict(scene.extras)
+        scene, rotations=poses[:, :3].copy(), translations=poses[:, 3:6].copy(), intrinsics=to_np(values["intrinsics"]),
+        points=points, extras=dict(scene.extras)
     )

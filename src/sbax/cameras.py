@@ -75,8 +75,10 @@ def distort_and_project(P: torch.Tensor, g: torch.Tensor, sign: float, jacobians
     dpred_dP = torch.stack([dpx_dP, dpy_dP], 1)
     one = torch.ones_like(u)
     r4 = r2 * r2
-    dpx_dg = torch.stack([xd, zero, one, zero, fx * u * r2, fx * u * r4, fx * u * r4 * r2, fx * 2.0 * uv, fx * (r2 + 2.0 * uu)], -1)
-    dpy_dg = torch.stack([zero, yd, zero, one, fy * v * r2, fy * v * r4, fy * v * r4 * r2, fy * (r2 + 2.0 * vv), fy * 2.0 * uv], -1)
+    dpx_dg = torch.stack([xd, zero, one, zero, fx * u * r2, fx * u * r4, fx * u * r4 * r2, fx * 2.0 * uv,
+                          fx * (r2 + 2.0 * uu)], -1)
+    dpy_dg = torch.stack([zero, yd, zero, one, fy * v * r2, fy * v * r4, fy * v * r4 * r2, fy * (r2 + 2.0 * vv),
+                          fy * 2.0 * uv], -1)
     return pred, dpred_dP, torch.stack([dpx_dg, dpy_dg], 1)
 
 
@@ -91,7 +93,8 @@ class ReprojectionError:
     >>> import torch
     >>> f = ReprojectionError(CameraModel.SNAVELY, merged_camera=True)
     >>> cam = torch.tensor([[0, 0, 0, 0, 0, -10, 500, 0, 0]], dtype=torch.float64)
-    >>> r, _ = f.evaluate([cam, torch.tensor([[1.0, 2.0, 0.0]], dtype=torch.float64)], torch.zeros(1, 2, dtype=torch.float64))
+    >>> point = torch.tensor([[1.0, 2.0, 0.0]], dtype=torch.float64)
+    >>> r, _ = f.evaluate([cam, point], torch.zeros(1, 2, dtype=torch.float64))
     >>> r.tolist()
     [[50.0, 100.0]]
     """
@@ -171,15 +174,15 @@ class ReprojectionError:
             ci, pi = (np_(i) for i in indices)
             jcam = torch.empty(rows, 2, 6 + p, dtype=torch.float64)
             jc = jcam.numpy()
-            reprojection_kernel(cam, ci, 0, cam, ci, 6, pt, pi, np_(data), _gen_to_model(self.model), self.sign, jacobians,
-                                r.numpy(), jc, 0, jc, 6, p, jpt.numpy())
+            reprojection_kernel(cam, ci, 0, cam, ci, 6, pt, pi, np_(data), _gen_to_model(self.model), self.sign,
+                                jacobians, r.numpy(), jc, 0, jc, 6, p, jpt.numpy())
             return r, ([jcam, jpt] if jacobians else None)
         pose, intr, pt = (np_(t) for t in tables)
         ci, ii, pi = (np_(i) for i in indices)
         jpose = torch.empty(rows, 2, 6, dtype=torch.float64)
         jintr = torch.empty(rows, 2, p, dtype=torch.float64)
-        reprojection_kernel(pose, ci, 0, intr, ii, 0, pt, pi, np_(data), _gen_to_model(self.model), self.sign, jacobians,
-                            r.numpy(), jpose.numpy(), 0, jintr.numpy(), 0, p, jpt.numpy())
+        reprojection_kernel(pose, ci, 0, intr, ii, 0, pt, pi, np_(data), _gen_to_model(self.model), self.sign,
+                            jacobians, r.numpy(), jpose.numpy(), 0, jintr.numpy(), 0, p, jpt.numpy())
         return r, ([jpose, jintr, jpt] if jacobians else None)
 
     def evaluate_indexed(self, tables, indices, data, jacobians: bool = False):

@@ -117,7 +117,8 @@ def read_checkpoint(directory: str | os.PathLike, fingerprint: dict[str, str] | 
     try:
         payload = torch.load(io.BytesIO(body), map_location="cpu", weights_only=True)
     except Exception as exc:  # torch, pickle and zip errors vary
-        raise SbaxInputError(str(path), f"not a readable sbax checkpoint ({type(exc).__name__}: {_first_line(exc)})") from None
+        raise SbaxInputError(str(path),
+                             f"not a readable sbax checkpoint ({type(exc).__name__}: {_first_line(exc)})") from None
     try:
         _check_payload(payload)
         state = TrustRegionState.from_dict(payload["state"])
@@ -127,7 +128,8 @@ def read_checkpoint(directory: str | os.PathLike, fingerprint: dict[str, str] | 
     if fingerprint is not None:
         differ = [key for key in sorted(set(saved) | set(fingerprint)) if saved.get(key) != fingerprint.get(key)]
         if differ:
-            what = "; ".join(f"{key} was {_short(saved.get(key))}, now {_short(fingerprint.get(key))}" for key in differ[:4])
+            what = "; ".join(f"{key} was {_short(saved.get(key))}, now {_short(fingerprint.get(key))}"
+                             for key in differ[:4])
             more = f" (and {len(differ) - 4} more)" if len(differ) > 4 else ""
             raise SbaxInputError(str(path), f"the checkpoint belongs to another solve: {what}{more}")
     try:
@@ -151,7 +153,8 @@ def _verified_body(path: Path) -> bytes:
 
     data = read_bytes(path)  # a regular file only
     if not data.startswith(MAGIC):
-        hint = "written by an sbax without checksums, or not a checkpoint" if data[:2] == b"PK" else "no sbax checkpoint header"
+        hint = ("written by an sbax without checksums, or not a checkpoint" if data[:2] == b"PK"
+                else "no sbax checkpoint header")
         raise SbaxInputError(str(path), f"not a readable sbax checkpoint ({hint})")
     end = data.find(b"\n", len(MAGIC), len(MAGIC) + 128)
     parts = data[len(MAGIC):end].split(b" ") if end > 0 else []
@@ -159,9 +162,12 @@ def _verified_body(path: Path) -> bytes:
         raise SbaxInputError(str(path), "damaged checkpoint: the checksum line is not 'sha256 <digest> <length>'")
     body = data[end + 1:]
     if len(body) != int(parts[2]):
-        raise SbaxInputError(str(path), f"damaged checkpoint: {len(body)} bytes of state, the header says {int(parts[2])} (truncated?)")
+        raise SbaxInputError(str(path),
+                             f"damaged checkpoint: {len(body)} bytes of state, "
+                             f"the header says {int(parts[2])} (truncated?)")
     if hashlib.sha256(body).hexdigest().encode() != parts[1]:
-        raise SbaxInputError(str(path), "damaged checkpoint: the SHA-256 of the state does not match the one stored with it")
+        raise SbaxInputError(str(path),
+                             "damaged checkpoint: the SHA-256 of the state does not match the one stored with it")
     return body
 
 
@@ -191,7 +197,8 @@ def _check_tensors(name: str, tensors, *, positive: bool = False) -> None:
 
 def _check_payload(payload) -> None:
     """Every field's type and range, before anything is built from it (ValueError / TypeError)."""
-    if not isinstance(payload, dict) or not isinstance(payload.get("state"), dict) or not isinstance(payload.get("fingerprint"), dict):
+    if (not isinstance(payload, dict) or not isinstance(payload.get("state"), dict)
+            or not isinstance(payload.get("fingerprint"), dict)):
         raise ValueError("expected {'state': ..., 'fingerprint': ...}")
     if not all(isinstance(k, str) and isinstance(v, str) for k, v in payload["fingerprint"].items()):
         raise ValueError("the fingerprint must map strings to strings")
@@ -212,7 +219,8 @@ def _check_payload(payload) -> None:
         raise ValueError(f"scaling has groups {sorted(d['scaling'])}, values {sorted(d['values'])}")
     for key, t in d["scaling"].items():
         if t.shape != d["values"][key].shape:
-            raise ValueError(f"scaling[{key!r}] has shape {tuple(t.shape)}, values[{key!r}] {tuple(d['values'][key].shape)}")
+            raise ValueError(f"scaling[{key!r}] has shape {tuple(t.shape)}, values[{key!r}] "
+                             f"{tuple(d['values'][key].shape)}")
     strategy = d.get("strategy")
     if not isinstance(strategy, dict) or not _is_float(strategy.get("radius")):
         raise ValueError(f"strategy must hold a float radius, found {strategy!r}"[:200])
@@ -230,16 +238,19 @@ def _check_payload(payload) -> None:
     if records[-1]["cost"] != d["cost"] or records[0]["cost"] != d["initial_cost"]:
         raise ValueError("the records' costs disagree with the stored cost or initial cost")
     for key in ("phase_times", "components"):
-        if not isinstance(d.get(key), dict) or not all(isinstance(k, str) and isinstance(v, dict) for k, v in d[key].items()):
+        if (not isinstance(d.get(key), dict) or not all(isinstance(k, str)
+                                                        and isinstance(v, dict) for k, v in d[key].items())):
             raise ValueError(f"{key} must be a dict of dicts")
     for phase in d["phase_times"].values():
-        if not all(isinstance(v, (int, float)) and not isinstance(v, bool) and math.isfinite(v) and v >= 0 for v in phase.values()):
+        if (not all(isinstance(v, (int, float)) and not isinstance(v, bool) and math.isfinite(v)
+                    and v >= 0 for v in phase.values())):
             raise ValueError("phase_times must hold finite non-negative numbers")
     clustering = d["components"].get("clustering", {})
     labels = clustering.get("labels")
     if labels is not None and (not isinstance(labels, list) or not all(_is_int(v) and v >= 0 for v in labels)):
         raise ValueError("components['clustering']['labels'] must be a list of non-negative integers")
-    if clustering.get("iteration") is not None and (not _is_int(clustering["iteration"]) or clustering["iteration"] < 0):
+    iteration = clustering.get("iteration")
+    if iteration is not None and (not _is_int(iteration) or iteration < 0):
         raise ValueError("components['clustering']['iteration'] must be a non-negative integer")
 
 
@@ -274,19 +285,23 @@ def _check_fits(state: TrustRegionState, problem) -> None:
         raise ValueError(f"the state has parameter groups {sorted(state.values)}, the problem {sorted(groups)}")
     for name, group in groups.items():
         if tuple(state.values[name].shape) != tuple(group.values.shape):
-            raise ValueError(f"values[{name!r}] has shape {tuple(state.values[name].shape)}, the problem's {tuple(group.values.shape)}")
+            raise ValueError(f"values[{name!r}] has shape {tuple(state.values[name].shape)}, the problem's "
+                             f"{tuple(group.values.shape)}")
     labels = state.components.get("clustering", {}).get("labels")
     if labels is not None and "cameras" in groups and len(labels) != groups["cameras"].values.shape[0]:
-        raise ValueError(f"the saved clustering has {len(labels)} labels for {groups['cameras'].values.shape[0]} cameras")
+        raise ValueError(f"the saved clustering has {len(labels)} labels for {groups['cameras'].values.shape[0]} "
+                         "cameras")
     first = next(iter(groups.values())).values
     rtol = COST_RTOL.get(first.dtype, 1e-4)
     evaluator = Evaluator(problem)
     restored = {n: v.to(device=first.device, dtype=first.dtype) for n, v in state.values.items()}
-    for what, stored, values in (("cost", state.cost, restored), ("initial cost", state.initial_cost, problem.values())):
+    for what, stored, values in (("cost", state.cost, restored),
+                                 ("initial cost", state.initial_cost, problem.values())):
         cost = float(evaluator.cost(values))
         if not math.isfinite(cost) or abs(cost - stored) > rtol * max(abs(stored), 1e-300):
             raise ValueError(f"the stored {what} {stored:.9e} is not the {what} of the stored values ({cost:.9e})"
-                             if what == "cost" else f"the stored initial cost {stored:.9e} is not the problem's ({cost:.9e})")
+                             if what == "cost"
+                             else f"the stored initial cost {stored:.9e} is not the problem's ({cost:.9e})")
 
 
 def _short(value: str | None) -> str:

@@ -120,14 +120,16 @@ def run_solve(scene, args, *, input_path: str | None, progress=None, meter=None)
     checkpoint_dir = getattr(args, "checkpoint", None) or getattr(args, "resume", None)
     checkpointer, resume = None, None
     if checkpoint_dir and str(args.method) not in ("lm", "dogleg", "stba"):
-        raise ValueError(f"--checkpoint/--resume: the trust-region methods (lm, dogleg, stba) checkpoint, --method {args.method} does not")
+        raise ValueError("--checkpoint/--resume: the trust-region methods (lm, dogleg, stba) checkpoint, --method "
+                         f"{args.method} does not")
     if checkpoint_dir:
         from sbax.checkpoint import Checkpointer, read_checkpoint
 
         fingerprint = _checkpoint_fingerprint(problem, options, args)
         if args.resume:
             resume = read_checkpoint(args.resume, fingerprint, problem=problem, options=options.trust_region)
-            print(f"sbax: resuming {args.resume} at iteration {resume.iteration}, cost {resume.cost:.9e} (verified)", file=sys.stderr)
+            print(f"sbax: resuming {args.resume} at iteration {resume.iteration}, cost {resume.cost:.9e} (verified)",
+                  file=sys.stderr)
             if args.verbose >= 2:
                 from sbax.summary import format_iteration
 
@@ -145,7 +147,8 @@ def run_solve(scene, args, *, input_path: str | None, progress=None, meter=None)
     finally:
         if checkpointer is not None:
             checkpointer.close()  # the last state reached, also after Ctrl-C
-    summary.problem_info = {"num_cameras": scene.num_cameras, "num_points": scene.num_points, "num_observations": scene.num_observations}
+    summary.problem_info = {"num_cameras": scene.num_cameras, "num_points": scene.num_points,
+                            "num_observations": scene.num_observations}
     if input_path is not None:
         summary.problem_info["input"] = str(input_path)
     if resume is not None:
@@ -196,7 +199,8 @@ def _scene_output(flag: str, path: str, like_input: str | None = None, fmt: str 
     input_is_model = like_input is not None and Path(like_input).is_dir()
     if fmt is not None:
         like = fmt
-    elif target.is_dir():  # a model folder is replaced in its own format (else the old one shadows it), a new one in the input's
+    elif target.is_dir():
+        # a model folder is replaced in its own format (else the old one shadows it), a new one in the input's
         holds_model = any((target / name).exists() for name in ("cameras.txt", "cameras.bin"))
         like = str(target) if holds_model else (like_input if input_is_model else None)
     elif not target.suffix:
@@ -255,7 +259,8 @@ def _check_outputs(args):
     check_outputs(specs, [args.path], may_replace=("--output",) if args.overwrite else (),
                   replace_hint={"--output": "pass --overwrite to replace it (atomically)"})
     if args.resume and args.checkpoint and os.path.realpath(args.resume) != os.path.realpath(args.checkpoint):
-        log.warning("--resume %s and --checkpoint %s differ: new checkpoints go to %s", args.resume, args.checkpoint, args.checkpoint)
+        log.warning("--resume %s and --checkpoint %s differ: new checkpoints go to %s", args.resume, args.checkpoint,
+                    args.checkpoint)
     return fmt
 
 
@@ -314,7 +319,8 @@ def cmd_solve(args) -> int:
             if summary.usable:
                 writes.append(("--output", args.output, lambda: save_scene(args.output, refined, like=fmt)))
             else:
-                progress.print(f"sbax: not writing {args.output}: the solution is not usable ({summary.message})", sys.stderr)
+                progress.print(f"sbax: not writing {args.output}: the solution is not usable ({summary.message})",
+                               sys.stderr)
                 code = 1
         if args.report_json:
             report = _report(summary)
@@ -333,7 +339,8 @@ def cmd_solve(args) -> int:
     if summary.termination_type == TerminationType.USER_INTERRUPT:
         name, status = _interrupt_status(summary.message)
         kept = [p for p in (args.output, args.report_json, args.checkpoint or args.resume) if p]
-        print(f"sbax: interrupted ({name}); the best point reached is kept{' in ' + ', '.join(kept) if kept else ''}", file=sys.stderr)
+        print(f"sbax: interrupted ({name}); the best point reached is kept{' in ' + ', '.join(kept) if kept else ''}",
+              file=sys.stderr)
         return status
     if failures:
         return 2
@@ -403,7 +410,8 @@ def cmd_check_jacobians(args) -> int:
     ok = True
     print(f"{'group':<14s}{'argument':<12s}{'analytic/autodiff':>20s}{'analytic/FD':>16s}{'autodiff/FD':>16s}")
     for r in rows:
-        print(f"{r.group:<14s}{r.argument:<12s}{r.analytic_vs_autodiff:>20.3e}{r.analytic_vs_finite_differences:>16.3e}{r.autodiff_vs_finite_differences:>16.3e}")
+        print(f"{r.group:<14s}{r.argument:<12s}{r.analytic_vs_autodiff:>20.3e}"
+              f"{r.analytic_vs_finite_differences:>16.3e}{r.autodiff_vs_finite_differences:>16.3e}")
         ok = ok and r.analytic_vs_autodiff <= 1e-10 and r.analytic_vs_finite_differences <= args.fd_tolerance
     print("OK" if ok else "MISMATCH")
     return 0 if ok else 1
@@ -437,7 +445,8 @@ def cmd_synth(args) -> int:
     t0 = time.perf_counter()
     scene = generate_scene(spec)
     save_scene(args.output, scene, like=fmt)
-    print(f"{spec.name}: {scene.num_cameras} cameras, {scene.num_points} points, {scene.num_observations} observations -> {args.output} ({time.perf_counter() - t0:.1f} s)")
+    print(f"{spec.name}: {scene.num_cameras} cameras, {scene.num_points} points, {scene.num_observations} observations "
+          f"-> {args.output} ({time.perf_counter() - t0:.1f} s)")
     return 0
 
 
@@ -451,7 +460,8 @@ def cmd_perturb(args) -> int:
     check_outputs([spec_out], [args.path], replace_hint={"--output": "perturb never overwrites its input"})
     scene = load_scene(args.path)
     _check_model("--output", args.output, fmt, scene.camera_model)
-    out = perturb_scene(scene, point_sigma=args.point_sigma, camera_sigma=args.camera_sigma, rotation_sigma=args.rotation_sigma, seed=args.seed)
+    out = perturb_scene(scene, point_sigma=args.point_sigma, camera_sigma=args.camera_sigma,
+                        rotation_sigma=args.rotation_sigma, seed=args.seed)
     save_scene(args.output, out, like=fmt)
     print(f"perturbed {args.path} -> {args.output}")
     return 0
@@ -493,10 +503,12 @@ def cmd_demo(args) -> int:
     if args.report_json:
         check_outputs([OutputSpec("--report-json", args.report_json)], [])
 
-    spec = SynthSpec(kind=SceneKind.COMMUNITY, num_cameras=args.cameras, num_points=args.points, seed=args.seed, num_landmarks=4)
+    spec = SynthSpec(kind=SceneKind.COMMUNITY, num_cameras=args.cameras, num_points=args.points, seed=args.seed,
+                     num_landmarks=4)
     truth = generate_scene(spec)
     scene = perturb_scene(truth, point_sigma=0.05, camera_sigma=0.05, rotation_sigma=0.002, seed=args.seed + 1)
-    print(f"sbax demo: {spec.name}: {scene.num_cameras} cameras, {scene.num_points} points, {scene.num_observations} observations,")
+    print(f"sbax demo: {spec.name}: {scene.num_cameras} cameras, {scene.num_points} points, "
+          f"{scene.num_observations} observations,")
     print("perturbed (points and camera centres sigma 0.05, rotations 0.002 rad); solving with LM + sparse Schur:\n")
     solve_args = solve_arguments(max_iterations=args.max_iterations, threads=args.threads)
     refined, summary = run_solve(scene, solve_args, input_path=None)
@@ -528,7 +540,8 @@ def build_parser() -> argparse.ArgumentParser:
 
     parser = ArgumentParser(prog="sbax", description="Large-scale bundle adjustment and nonlinear least squares.",
                                      formatter_class=HelpFormatter)
-    parser.add_argument("--version", action="version", version=version_line(), help="print the version (and commit) and exit")
+    parser.add_argument("--version", action="version", version=version_line(),
+                        help="print the version (and commit) and exit")
     sub = parser.add_subparsers(dest="command", required=True)
 
     p = sub.add_parser("info", help="sizes, camera model, initial cost, track-length statistics")
@@ -544,15 +557,18 @@ def build_parser() -> argparse.ArgumentParser:
     p = sub.add_parser("plot", help="convergence curves (cost against time and iteration) of solver reports, as PNG")
     p.add_argument("reports", nargs="+", metavar="REPORT.json", help="files written by sbax solve --report-json")
     p.add_argument("--output", required=True, help="the PNG to write")
-    p.add_argument("--label", action="append", help="a legend label per report, in order (default: input, method, solver)")
+    p.add_argument("--label", action="append",
+                   help="a legend label per report, in order (default: input, method, solver)")
     p.add_argument("--title", help="the figure's title")
     p.set_defaults(func=cmd_plot)
 
     p = sub.add_parser("check-jacobians", help="analytic vs autodiff vs finite differences")
     p.add_argument("path", help=PATH_HELP)
-    p.add_argument("--max-residuals", type=AT_LEAST_ONE, default=2000, help="compare on a seeded sample of this many residuals")
+    p.add_argument("--max-residuals", type=AT_LEAST_ONE, default=2000,
+                   help="compare on a seeded sample of this many residuals")
     p.add_argument("--rotation-update", default="additive", choices=values(RotationUpdate), help="as in sbax solve")
-    p.add_argument("--fd-tolerance", type=POSITIVE, default=1e-5, help="largest relative difference to finite differences that passes")
+    p.add_argument("--fd-tolerance", type=POSITIVE, default=1e-5,
+                   help="largest relative difference to finite differences that passes")
     p.add_argument("--seed", type=SEED, default=0, help="seed of the residual sample")
     p.set_defaults(func=cmd_check_jacobians)
 
@@ -562,24 +578,30 @@ def build_parser() -> argparse.ArgumentParser:
                    help="sequential: a street or corridor; community: landmarks seen by a community of photographers")
     p.add_argument("--cameras", type=AT_LEAST_ONE, default=100, help="cameras generated")
     p.add_argument("--points", type=AT_LEAST_ONE, default=10000, help="points generated")
-    p.add_argument("--pixel-noise", type=NON_NEGATIVE, default=0.5, help="standard deviation of the observation noise, pixels")
-    p.add_argument("--outlier-fraction", type=float_in(0.0, 1.0), default=0.0, help="fraction of observations made gross outliers")
-    p.add_argument("--seed", dest="seed_override", type=SEED, default=None, help="the generator's seed (default: the spec's, or 0)")
+    p.add_argument("--pixel-noise", type=NON_NEGATIVE, default=0.5,
+                   help="standard deviation of the observation noise, pixels")
+    p.add_argument("--outlier-fraction", type=float_in(0.0, 1.0), default=0.0,
+                   help="fraction of observations made gross outliers")
+    p.add_argument("--seed", dest="seed_override", type=SEED, default=None,
+                   help="the generator's seed (default: the spec's, or 0)")
     p.add_argument("--output", required=True, help="the BAL file to write")
     p.set_defaults(func=cmd_synth)
 
     p = sub.add_parser("perturb", help="Gaussian noise on points and camera centres")
     p.add_argument("path", help=PATH_HELP)
     p.add_argument("--point-sigma", type=NON_NEGATIVE, required=True, help="standard deviation of the noise on points")
-    p.add_argument("--camera-sigma", type=NON_NEGATIVE, required=True, help="standard deviation of the noise on camera centres")
-    p.add_argument("--rotation-sigma", type=NON_NEGATIVE, default=0.0, help="standard deviation of the noise on rotations, radians")
+    p.add_argument("--camera-sigma", type=NON_NEGATIVE, required=True,
+                   help="standard deviation of the noise on camera centres")
+    p.add_argument("--rotation-sigma", type=NON_NEGATIVE, default=0.0,
+                   help="standard deviation of the noise on rotations, radians")
     p.add_argument("--seed", type=SEED, default=0, help="the noise's seed")
     p.add_argument("--output", required=True, help="the file to write (never the input)")
     p.set_defaults(func=cmd_perturb)
 
     p = sub.add_parser("convert", help="convert a scene between BAL, Bundler, COLMAP (text or binary) and PLY")
     p.add_argument("input", metavar="IN", help=PATH_HELP)
-    p.add_argument("output", metavar="OUT", help=f"the scene to write: {SCENE_OUTPUTS} (or a new one with --format colmap)")
+    p.add_argument("output", metavar="OUT",
+                   help=f"the scene to write: {SCENE_OUTPUTS} (or a new one with --format colmap)")
     p.add_argument("--format", default="auto", choices=["auto", "bal", "bundler", "colmap", "colmap-binary", "ply"],
                    help="OUT's format; auto: from OUT (an existing folder's model, else the suffix)")
     p.add_argument("--overwrite", action="store_true", help="allow replacing an existing OUT (atomically; never IN)")
@@ -588,13 +610,16 @@ def build_parser() -> argparse.ArgumentParser:
     p = sub.add_parser("demo", help="the embedded default: a synthetic scene, perturbed and solved")
     p.add_argument("--cameras", type=AT_LEAST_ONE, default=60, help="cameras of the synthetic scene")
     p.add_argument("--points", type=AT_LEAST_ONE, default=6000, help="points of the synthetic scene")
-    p.add_argument("--seed", type=int_in(0, MAX_SEED - 1), default=0, help="the scene's seed (the perturbation uses seed + 1)")
+    p.add_argument("--seed", type=int_in(0, MAX_SEED - 1), default=0,
+                   help="the scene's seed (the perturbation uses seed + 1)")
     p.add_argument("--max-iterations", type=COUNT, default=50, help="max_num_iterations of the solve")
     p.add_argument("--threads", type=THREADS, default=2, help="threads of the solve")
     p.add_argument("--report-json", help="write the solver summary as JSON")
     p.set_defaults(func=cmd_demo)
 
-    p = sub.add_parser("warm-up", help="compile every CPU kernel into numba's cache (the set-up runs it), printing how long it took")
+    p = sub.add_parser("warm-up",
+                       help="compile every CPU kernel into numba's cache "
+                            "(the set-up runs it), printing how long it took")
     p.add_argument("--verbose", type=int, default=1, choices=[0, 1], help="1: one line per solver plan compiled")
     p.set_defaults(func=cmd_warm_up)
 

@@ -7,7 +7,8 @@ Drawn with matplotlib's Agg backend into a PNG; no display is needed.
 
 >>> import json, tempfile, os
 >>> d = tempfile.mkdtemp()
->>> report = {"iterations": [{"iteration": 0, "cost": 10.0, "time_s": 0.1}, {"iteration": 1, "cost": 2.0, "time_s": 0.3}]}
+>>> report = {"iterations": [{"iteration": 0, "cost": 10.0, "time_s": 0.1},
+...                            {"iteration": 1, "cost": 2.0, "time_s": 0.3}]}
 >>> _ = open(os.path.join(d, "r.json"), "w").write(json.dumps(report))
 >>> plot_reports([os.path.join(d, "r.json")], os.path.join(d, "curves.png")).name
 'curves.png'
@@ -74,13 +75,16 @@ def read_curve(path: str | os.PathLike, label: str | None = None) -> Curve:
     except json.JSONDecodeError as exc:
         raise SbaxInputError(path, f"not JSON: {exc.msg}", line=exc.lineno) from None
     if not isinstance(report, dict) or not isinstance(report.get("iterations"), list):
-        raise SbaxInputError(path, "not a solver report: expected an object with an 'iterations' list (sbax solve --report-json)")
+        raise SbaxInputError(path,
+                             "not a solver report: expected an object with an 'iterations' list "
+                             "(sbax solve --report-json)")
     iterations, times, costs = [], [], []
     for k, it in enumerate(report["iterations"]):
         try:
             i, t, c = int(it["iteration"]), _number(it["time_s"]), _number(it["cost"])
         except (KeyError, TypeError, ValueError) as exc:
-            raise SbaxInputError(path, f"iterations[{k}]: expected iteration, time_s and cost ({type(exc).__name__}: {exc})") from None
+            raise SbaxInputError(path, f"iterations[{k}]: expected iteration, time_s and cost "
+                                       f"({type(exc).__name__}: {exc})") from None
         if math.isfinite(c) and c > 0 and math.isfinite(t):
             iterations.append(i)
             times.append(t)

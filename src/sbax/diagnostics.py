@@ -82,7 +82,8 @@ def scene_diagnostics(scene: Scene, residual_norms: np.ndarray | None = None, *,
             median = float(np.median(r[finite]))
             limit = max(outlier_factor * median, outlier_min_px)
             big = int((r[finite] > limit).sum())
-            add("outliers", big, f"{big} observations have a residual above {limit:.3g} ({outlier_factor:g} x the median "
+            add("outliers", big,
+                f"{big} observations have a residual above {limit:.3g} ({outlier_factor:g} x the median "
                                  f"{median:.3g}): likely outliers, consider --loss cauchy:S or huber:S")
     return out
 
@@ -124,7 +125,8 @@ def scene_statistics(scene) -> dict:
         "track_length": {"min": int(tracks.min()), "median": float(np.median(tracks)), "mean": float(tracks.mean()),
                          "max": int(tracks.max())} if scene.num_points else {},
         "observations_per_camera": {"min": int(per_cam.min()), "median": float(np.median(per_cam)),
-                                    "mean": float(per_cam.mean()), "max": int(per_cam.max())} if scene.num_cameras else {},
+                                    "mean": float(per_cam.mean()), "max": int(per_cam.max())}
+                                   if scene.num_cameras else {},
     }
     colmap_mean = colmap_mean_error(scene)
     if colmap_mean is not None:

@@ -147,7 +147,8 @@ def solve_error_table(errors: dict, num_observations: int) -> str:
     before = ErrorMeasure.from_dict(errors, num_observations, "initial_")
     after = ErrorMeasure.from_dict(errors, num_observations)
     rows = [f"{'Reprojection error (px):':<26} {'initial':>12} {'final':>12}"]
-    for name, a, b in (("mean (of ‖r‖)", before.mean_px, after.mean_px), ("RMS per observation", before.rms_px, after.rms_px),
+    for name, a, b in (("mean (of ‖r‖)", before.mean_px, after.mean_px),
+                       ("RMS per observation", before.rms_px, after.rms_px),
                        ("median", before.median_px, after.median_px)):
         rows.append(f"  {name:<24} {a:>12.6g} {b:>12.6g}")
     if after.num_nonfinite:
@@ -157,5 +158,6 @@ def solve_error_table(errors: dict, num_observations: int) -> str:
     return "\n".join(rows)
 
 
-__all__ = ["COLMAP_MEAN", "MEAN", "MEDIAN", "RMS", "ErrorMeasure", "colmap_mean_error", "colmap_mean_line", "error_measure",
-           "info_error_lines", "observation_errors", "scene_error_measure", "solve_error_table", "solve_errors"]
+__all__ = ["COLMAP_MEAN", "MEAN", "MEDIAN", "RMS", "ErrorMeasure", "colmap_mean_error", "colmap_mean_line",
+           "error_measure", "info_error_lines", "observation_errors", "scene_error_measure", "solve_error_table",
+           "solve_errors"]

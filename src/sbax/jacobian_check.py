@@ -25,7 +25,8 @@ def _relative(a: torch.Tensor, b: torch.Tensor) -> float:
     return float((a - b).abs().max()) / (scale if scale > 0 else 1.0)
 
 
-def compare_jacobians(problem: Problem, *, max_residuals: int = 2000, step: float = 1e-6, seed: int = 0) -> list[JacobianComparison]:
+def compare_jacobians(problem: Problem, *, max_residuals: int = 2000, step: float = 1e-6,
+                      seed: int = 0) -> list[JacobianComparison]:
     """Checks every residual group on a seeded sample of at most ``max_residuals`` residuals.
 
     Finite differences are central, with a step relative to each parameter's magnitude,

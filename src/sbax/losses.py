@@ -128,7 +128,8 @@ class TukeyLoss(LossFunction):
         return f"tukey:{self.scale:g}"
 
 
-_LOSSES = {"huber": HuberLoss, "cauchy": CauchyLoss, "soft_l1": SoftLOneLoss, "softl1": SoftLOneLoss, "tukey": TukeyLoss}
+_LOSSES = {"huber": HuberLoss, "cauchy": CauchyLoss, "soft_l1": SoftLOneLoss, "softl1": SoftLOneLoss,
+           "tukey": TukeyLoss}
 
 
 def parse_loss(spec: str) -> LossFunction:

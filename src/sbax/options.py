@@ -87,9 +87,11 @@ class SolverOptions:
             **({"clustering": str(self.clustering.clustering_type),
                 "max_cluster_size": str(self.clustering.max_cluster_size or "inf"),
                 "correction": str(self.stba.correction),
-                "stba_step": "split" if self.stba.coarse_vectors is None else f"two-level ({self.stba.coarse_vectors} coarse vectors)",
-                "two_level_from": (str(self.stba.two_level_from) + (f" (split step while η >= {self.stba.min_split_efficiency:g})"
-                                                                     if self.stba.two_level_from == "adaptive" else "")
+                "stba_step": ("split" if self.stba.coarse_vectors is None
+                              else f"two-level ({self.stba.coarse_vectors} coarse vectors)"),
+                "two_level_from": (str(self.stba.two_level_from)
+                                   + (f" (split step while η >= {self.stba.min_split_efficiency:g})"
+                                      if self.stba.two_level_from == "adaptive" else "")
                                    if self.stba.coarse_vectors is not None else "-"),
                 "recluster": str(self.stba.recluster)} if self.method == Method.STBA else {}),
             **({"num_clusters": str(self.decomposition.num_clusters or "-"),

@@ -82,15 +82,16 @@ class MethodPlan:
             close()
 
 
-def make_plan(problem: Problem, options: SolverOptions, *, callbacks=None, state_callbacks=None, resumable: bool = False,
-              linear_solver=None, before_iteration=None) -> MethodPlan:
+def make_plan(problem: Problem, options: SolverOptions, *, callbacks=None, state_callbacks=None,
+              resumable: bool = False, linear_solver=None, before_iteration=None) -> MethodPlan:
     """The plan of ``options.method`` for ``problem`` (validated options; see the module's docstring).
 
     ``resumable``: the caller checkpoints or resumes, which only the trust-region methods can.
     ``linear_solver`` / ``before_iteration`` replace the plan's own (tests, experiments)."""
     method = Method(options.method)
     if resumable and method not in RESUMABLE_METHODS:
-        raise ValueError(f"--checkpoint / --resume work with the trust-region methods (lm, dogleg, stba), not with --method {method}")
+        raise ValueError("--checkpoint / --resume work with the trust-region methods "
+                         f"(lm, dogleg, stba), not with --method {method}")
     given = options.given()
     if method in FIRST_ORDER_METHODS:
         return _first_order_plan(problem, options, given, callbacks)
@@ -108,12 +109,13 @@ def with_method_rewrites(options: SolverOptions) -> SolverOptions:
     return options
 
 
-def _trust_region_plan(problem, options, given, callbacks, state_callbacks, linear_solver, before_iteration) -> MethodPlan:
+def _trust_region_plan(problem, options, given, callbacks, state_callbacks, linear_solver,
+                       before_iteration) -> MethodPlan:
     """LM and Dog-leg: the loop with the evaluator and the linear solver the options name."""
     options = replace(options, linear_solver=options_for(problem, options.linear_solver))
     solver = linear_solver or make_linear_solver(problem, options.linear_solver)
-    minimizer = TrustRegionMinimizer(problem, Evaluator(problem, options.evaluator), solver, options.trust_region, callbacks,
-                                     before_iteration, state_callbacks=state_callbacks)
+    minimizer = TrustRegionMinimizer(problem, Evaluator(problem, options.evaluator), solver, options.trust_region,
+                                     callbacks, before_iteration, state_callbacks=state_callbacks)
     used = {**given, "linear_solver": str(options.linear_solver.type)}
     components = [solver] if options.linear_solver.type == LinearSolverType.SPARSE_SCHUR else []
     return MethodPlan(Method(options.method), options, minimizer, used, components)
@@ -121,7 +123,8 @@ def _trust_region_plan(problem, options, given, callbacks, state_callbacks, line
 
 def _stba_plan(problem, options, given, callbacks, state_callbacks, before_iteration) -> MethodPlan:
     """STBA: the loop, the cluster-diagonal solver and the clustering hook; sharded with ``--executor ray``."""
-    options = replace(options, linear_solver=replace(options_for(problem, options.linear_solver), type=LinearSolverType.CLUSTER_SCHUR))
+    options = replace(options, linear_solver=replace(options_for(problem, options.linear_solver),
+                                                     type=LinearSolverType.CLUSTER_SCHUR))
     holds_radius = options.trust_region.strategy == TrustRegionStrategyType.LEVENBERG_MARQUARDT
     closers: list[Callable[[], None]] = []
     executor = None
@@ -165,7 +168,8 @@ def _ddlm_plan(problem, options, given, callbacks) -> MethodPlan:
 def _first_order_plan(problem, options, given, callbacks) -> MethodPlan:
     """The torch.optim baselines (DeepLM Fig. 8) on the problem's cost."""
     tr = options.trust_region
-    minimizer = FirstOrderMinimizer(problem, Evaluator(problem, options.evaluator), str(options.method), options.first_order,
+    minimizer = FirstOrderMinimizer(problem, Evaluator(problem, options.evaluator), str(options.method),
+                                    options.first_order,
                                     tr.max_num_iterations, tr.max_solver_time_in_seconds, callbacks)
     used = {**given, "linear_solver": "-", "learning_rate": f"{options.first_order.learning_rate:g}"}
     return MethodPlan(Method(options.method), options, minimizer, used)

@@ -70,7 +70,8 @@ class Problem:
         self.eliminate: str | None = None  # the group a Schur solver eliminates (points in BA)
 
     # -- building -----------------------------------------------------------------------
-    def add_parameter_group(self, name, values, *, constant_mask=None, manifold: Manifold | None = None) -> ParameterGroup:
+    def add_parameter_group(self, name, values, *, constant_mask=None,
+                            manifold: Manifold | None = None) -> ParameterGroup:
         if name in self.parameter_groups:
             raise ValueError(f"parameter group {name!r} already exists")
         if values.ndim != 2:
@@ -83,7 +84,8 @@ class Problem:
         self.parameter_groups[name] = group
         return group
 
-    def add_residual_group(self, name, function, arguments, indices, *, data=None, loss: LossFunction | None = None) -> ResidualGroup:
+    def add_residual_group(self, name, function, arguments, indices, *, data=None,
+                           loss: LossFunction | None = None) -> ResidualGroup:
         arguments = tuple(arguments)
         indices = tuple(torch.as_tensor(i, dtype=torch.int64) for i in indices)
         if len(arguments) != len(indices):
@@ -97,9 +99,11 @@ class Problem:
             if idx.ndim != 1 or idx.shape[0] != q:
                 raise ValueError(f"residual group {name!r}: index array {k} must be [{q}], got {tuple(idx.shape)}")
             if q and (int(idx.min()) < 0 or int(idx.max()) >= group.num_blocks):
-                raise ValueError(f"residual group {name!r}: index array {k} out of range for {arg!r} ({group.num_blocks} blocks)")
+                raise ValueError(f"residual group {name!r}: index array {k} out of range for {arg!r} "
+                                 f"({group.num_blocks} blocks)")
             if dims is not None and dims[k] != group.block_size:
-                raise ValueError(f"residual group {name!r}: argument {k} expects size {dims[k]}, {arg!r} has {group.block_size}")
+                raise ValueError(f"residual group {name!r}: argument {k} expects size {dims[k]}, "
+                                 f"{arg!r} has {group.block_size}")
         if data is not None and data.shape[0] != q:
             raise ValueError(f"residual group {name!r}: data has {data.shape[0]} rows, expected {q}")
         group = ResidualGroup(name, function, arguments, indices, data, loss or TrivialLoss())

@@ -91,7 +91,8 @@ class Progress:
 
         def callback(record) -> None:
             total = f"/{self.max_num_iterations}" if self.max_num_iterations is not None else ""
-            self.update(f"iteration {record.iteration}{total}  cost {record.cost:.6e}  radius {record.trust_region_radius:.1e}")
+            self.update(f"iteration {record.iteration}{total}  cost {record.cost:.6e}  radius "
+                        f"{record.trust_region_radius:.1e}")
 
         return callback
 

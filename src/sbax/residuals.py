@@ -75,7 +75,8 @@ class AutodiffResidual:
             with torch.enable_grad():
                 r = self._call(ys, chunk_data)
                 if r.shape != (stop - start, self.residual_dim):
-                    raise ValueError(f"residual function returned shape {tuple(r.shape)}, expected {(stop - start, self.residual_dim)}")
+                    raise ValueError(f"residual function returned shape {tuple(r.shape)}, expected "
+                                     f"{(stop - start, self.residual_dim)}")
                 per_dim = []
                 for k in range(self.residual_dim):
                     grads = torch.autograd.grad(
@@ -91,5 +92,6 @@ class AutodiffResidual:
 def autodiff_of(function) -> AutodiffResidual:
     """The autodiff twin of an analytic residual function that has a differentiable ``residual``."""
     return AutodiffResidual(
-        lambda *a: function.residual(a[:-1], a[-1]), residual_dim=function.residual_dim, argument_dims=function.argument_dims
+        lambda *a: function.residual(a[:-1], a[-1]), residual_dim=function.residual_dim,
+        argument_dims=function.argument_dims
     )

@@ -73,7 +73,8 @@ def right_jacobian_inverse(omega: torch.Tensor) -> torch.Tensor:
     small = theta2 < 1e-8
     t2 = torch.where(small, torch.ones_like(theta2), theta2)
     theta = torch.sqrt(t2)
-    coef = torch.where(small, 1.0 / 12.0 + theta2 / 720.0, 1.0 / t2 - (1.0 + torch.cos(theta)) / (2.0 * theta * torch.sin(theta)))
+    coef = torch.where(small, 1.0 / 12.0 + theta2 / 720.0,
+                       1.0 / t2 - (1.0 + torch.cos(theta)) / (2.0 * theta * torch.sin(theta)))
     K = skew(omega)
     eye = torch.eye(3, dtype=omega.dtype, device=omega.device)
     return eye + 0.5 * K + coef * (K @ K)
@@ -97,7 +98,8 @@ def log_map(R: torch.Tensor) -> torch.Tensor:
     sin_theta = torch.sin(theta)
     small = theta < 1e-6
     near_pi = theta > np.pi - 1e-3
-    scale = torch.where(small, 0.5 + theta**2 / 12.0, theta / (2.0 * torch.where(small | near_pi, torch.ones_like(sin_theta), sin_theta)))
+    safe_sin = torch.where(small | near_pi, torch.ones_like(sin_theta), sin_theta)
+    scale = torch.where(small, 0.5 + theta**2 / 12.0, theta / (2.0 * safe_sin))
     out = vee * scale[..., None]
     if near_pi.any():
         # θ ≈ π: axis from the largest diagonal of (R + I)/2 = a aᵀ, sign from vee.

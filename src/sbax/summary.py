@@ -47,7 +47,8 @@ class IterationSummary:
 
 
 TABLE_HEADER = (
-    "iter      cost      cost_change  |gradient|   |step|    tr_ratio  tr_radius  ls_iter  iter_time  total_time  clusters"
+    "iter      cost      cost_change  |gradient|   |step|    tr_ratio  tr_radius "
+    " ls_iter  iter_time  total_time  clusters"
 )
 
 
@@ -178,7 +179,8 @@ def gradient_tolerance_reached(norm: float, tolerance: float) -> str:
 
 
 def function_tolerance_reached(cost_change: float, cost: float, tolerance: float) -> str:
-    return f"Function tolerance reached. |cost_change|/cost: {abs(cost_change) / max(cost, 1e-300):.6e} <= {tolerance:.6e}"
+    return ("Function tolerance reached. |cost_change|/cost: "
+            f"{abs(cost_change) / max(cost, 1e-300):.6e} <= {tolerance:.6e}")
 
 
 def max_iterations_reached(count: int, unit: str = "iterations") -> str:

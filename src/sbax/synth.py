@@ -840,10 +840,12 @@ def _perturbed(scene: Scene, point_sigma: float, camera_sigma: float, rotation_s
                 q = quaternion_product(angle_axis_to_quaternion(delta), angle_axis_to_quaternion(scene.rotations))
                 rotations = quaternion_to_angle_axis(q)
             if not np.isfinite(rotations).all():
-                raise ValueError("the perturbed camera rotations are not finite: rotation_sigma is too large for this scene")
+                raise ValueError("the perturbed camera rotations are not finite: "
+                                 "rotation_sigma is too large for this scene")
             R = angle_axis_to_rotation_matrix(rotations)
         translations = -np.einsum("mij,mj->mi", R, centre)
-    for name, values, sigma in (("points", points, "point_sigma"), ("camera translations", translations, "camera_sigma"),
+    for name, values, sigma in (("points", points, "point_sigma"),
+                                ("camera translations", translations, "camera_sigma"),
                                 ("camera rotations", rotations, "rotation_sigma")):
         if not np.all(np.isfinite(values)):
             raise ValueError(f"the perturbed {name} are not finite: {sigma} is too large for this scene")

@@ -2,8 +2,9 @@
 
 Only this package imports ``ray`` (the core reaches it through
 :func:`sbax.plans.make_executor` and ``--executor ray``). :class:`RayExecutor` runs
-independent tasks (:mod:`sbax.distributed.executor`); :func:`build_distributed_stba` builds the sharded evaluator, solver and
-clustering driver with which STBA's plan (:mod:`sbax.plans`) runs over Ray actors (:mod:`sbax.distributed.stba`).
+independent tasks (:mod:`sbax.distributed.executor`); :func:`build_distributed_stba` builds the
+sharded evaluator, solver and clustering driver with which STBA's plan (:mod:`sbax.plans`) runs
+over Ray actors (:mod:`sbax.distributed.stba`).
 """
 
 from sbax.distributed.executor import RayExecutor

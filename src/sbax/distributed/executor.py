@@ -76,7 +76,8 @@ class RayExecutor:
 
     def __init__(self, num_workers: int = 1, address: str | None = None, *, cpus_per_task: int = 1,
                  max_retries: int = 3, object_store_memory: int | None = None,
-                 start_timeout_s: float = DEFAULT_START_TIMEOUT_S, task_timeout_s: float | None = DEFAULT_TASK_TIMEOUT_S):
+                 start_timeout_s: float = DEFAULT_START_TIMEOUT_S,
+                 task_timeout_s: float | None = DEFAULT_TASK_TIMEOUT_S):
         if num_workers < 1:
             raise ValueError(f"num_workers must be >= 1, got {num_workers}")
         if cpus_per_task < 1:

@@ -51,7 +51,8 @@ def import_ray():
     try:
         import ray
     except ImportError as exc:
-        raise RuntimeError("--executor ray needs the 'ray' package: pip install 'sbax[ray]' (or pip install ray)") from exc
+        raise RuntimeError("--executor ray needs the 'ray' package: "
+                           "pip install 'sbax[ray]' (or pip install ray)") from exc
     # Imported before the variable was set (by the caller): Ray's constant already holds the
     # default, which would turn 127.0.0.1 into the machine's address. Keep the variable's meaning.
     constants = getattr(getattr(ray, "_private", None), "ray_constants", None)
@@ -150,7 +151,8 @@ def _ray_failure(ray, exc: BaseException, what: str, retries: int = 0) -> Execut
     return ExecutionError(f"{what} failed: {happened}{again}" + (f" ({first[:200]})" if first else ""))
 
 
-def wait_results(refs: list, *, what: str, task_timeout_s: float | None = DEFAULT_TASK_TIMEOUT_S, retries: int = 0) -> list:
+def wait_results(refs: list, *, what: str, task_timeout_s: float | None = DEFAULT_TASK_TIMEOUT_S,
+                 retries: int = 0) -> list:
     """``ray.get(refs)`` that never waits for ever: an :class:`~sbax.errors.ExecutionError` when
     ``task_timeout_s`` seconds pass with no task of ``refs`` finished (so some task ran that long,
     or no worker runs them), or when Ray reports a worker, actor or node that died (after its

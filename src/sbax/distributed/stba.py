@@ -213,7 +213,8 @@ class ShardWorker:
         p.add_parameter_group(data.point_group, torch.zeros(data.num_points, 3, dtype=data.dtype),
                               constant_mask=None if data.point_mask is None else _copy_tensor(data.point_mask),
                               manifold=data.point_manifold)
-        index_of = {data.camera_group: _copy_tensor(data.camera_index), data.point_group: _copy_tensor(data.point_index)}
+        index_of = {data.camera_group: _copy_tensor(data.camera_index),
+                    data.point_group: _copy_tensor(data.point_index)}
         p.add_residual_group(data.residual_name, data.function, data.arguments, [index_of[a] for a in data.arguments],
                              data=None if data.data is None else _copy_tensor(data.data), loss=data.loss)
         p.set_eliminated_group(data.point_group)
@@ -291,7 +292,8 @@ class ShardWorker:
         zero_p = torch.zeros(self.problem.parameter_groups[self.e_name].values.shape, dtype=gl.residuals.dtype)
         u = lin.j({self.c_name: dc_t, self.e_name: zero_p})
         z = lin.jt(u)[self.e_name]
-        out = {"ok": True, "why": "", "dc": dc.reshape(m_s, D), "z_p": z.numpy(), "num_clusters": self.solver.num_clusters}
+        out = {"ok": True, "why": "", "dc": dc.reshape(m_s, D), "z_p": z.numpy(),
+               "num_clusters": self.solver.num_clusters}
         if self.solver.model == StepModel.SPLIT:
             out["split_model"] = self.solver.split_model_cost_change(x, dc)
         return out
@@ -301,7 +303,8 @@ class ShardWorker:
         self._ensure(key, box)
         lin = self.lin
         dtype = lin.groups[0].residuals.dtype
-        y = lin.j({self.c_name: torch.from_numpy(np.array(dc)).to(dtype), self.e_name: torch.from_numpy(np.array(dp)).to(dtype)})
+        y = lin.j({self.c_name: torch.from_numpy(np.array(dc)).to(dtype),
+                   self.e_name: torch.from_numpy(np.array(dp)).to(dtype)})
         return -float(sum(((gl.residuals + 0.5 * yy) * yy).sum() for gl, yy in zip(lin.groups, y)))
 
 
@@ -343,7 +346,8 @@ class RayShards:
         register_torch()
         self.max_restarts = int(max_restarts)
         self.task_timeout_s = task_timeout_s
-        actor = ray.remote(num_cpus=cpus_per_shard, max_restarts=max_restarts, max_task_retries=max_restarts)(ShardWorker)
+        actor = ray.remote(num_cpus=cpus_per_shard, max_restarts=max_restarts,
+                           max_task_retries=max_restarts)(ShardWorker)
         # The references are kept: a restarted actor is built again from the same objects.
         self._data = [ray.put(d) for d in datas]
         self.actors = [actor.options(scheduling_strategy="SPREAD").remote(ref, options) for ref in self._data]
@@ -397,11 +401,13 @@ def make_shards(problem: Problem, shard_of_camera: np.ndarray) -> tuple[list[Sha
     a 3-d eliminated point argument) by the shard of their camera."""
     e_name = problem.eliminate
     if e_name is None or len(problem.residual_groups) != 1:
-        raise ValueError("distributed STBA needs one residual group and an eliminated (point) group (BAL-style problems)")
+        raise ValueError("distributed STBA needs one residual group and an eliminated "
+                         "(point) group (BAL-style problems)")
     rg = problem.residual_groups[0]
     others = [n for n in problem.parameter_groups if n != e_name]
     if len(rg.arguments) != 2 or e_name not in rg.arguments or len(others) != 1 or others[0] not in rg.arguments:
-        raise ValueError("distributed STBA needs one camera-side argument per residual and 3-d points (BAL-style problems)")
+        raise ValueError("distributed STBA needs one camera-side argument per residual and 3-d points "
+                         "(BAL-style problems)")
     c_name = others[0]
     cg, pg = problem.parameter_groups[c_name], problem.parameter_groups[e_name]
     cam = rg.indices[rg.arguments.index(c_name)].cpu().numpy()
@@ -425,7 +431,8 @@ def make_shards(problem: Problem, shard_of_camera: np.ndarray) -> tuple[list[Sha
         local_pt = np.cumsum(mark, dtype=np.int64) - 1
         shards.append(Shard(cams, pts, int(rows.size)))
         datas.append(ShardData(
-            camera_group=c_name, point_group=e_name, camera_shape=(int(cams.size), cg.block_size), num_points=int(pts.size),
+            camera_group=c_name, point_group=e_name, camera_shape=(int(cams.size), cg.block_size),
+            num_points=int(pts.size),
             camera_mask=None if cmask is None else cmask[cams], point_mask=None if pmask is None else pmask[pts],
             camera_manifold=cg.manifold, point_manifold=pg.manifold, residual_name=rg.name, function=rg.function,
             arguments=tuple(rg.arguments), camera_index=local_cam[cam[rows]], point_index=local_pt[pt[rows]],
@@ -571,10 +578,12 @@ class ShardedClusterSchurSolver(LinearSolver):
             model = math.fsum(p["split_model"] for p in parts)
         else:
             dp_np = dp.numpy()
-            model = math.fsum(ev.backend.call("model_change", [(lin.key, box, dc[cams].numpy(), dp_np[s.points])
-                                                               for s, box, cams in zip(ev.shards, lin.boxes, ev._cams)]))
+            tasks = [(lin.key, box, dc[cams].numpy(), dp_np[s.points])
+                     for s, box, cams in zip(ev.shards, lin.boxes, ev._cams)]
+            model = math.fsum(ev.backend.call("model_change", tasks))
         step = {self.c_name: dc, self.e_name: dp}
-        return step, LinearSolverSummary(LinearSolverTermination.SUCCESS, 1, f"{self.num_clusters} clusters over {len(ev.shards)} shards",
+        return step, LinearSolverSummary(LinearSolverTermination.SUCCESS, 1,
+                                         f"{self.num_clusters} clusters over {len(ev.shards)} shards",
                                          model_cost_change=model)
 
 
@@ -598,7 +607,8 @@ class DistributedStba:
 
     def used_options(self) -> dict[str, object]:
         """What the sharded solve ran with, for the summary's options used."""
-        return {"linear_solver": "cluster-schur", "executor": "ray" if isinstance(self.backend, RayShards) else "local-shards",
+        return {"linear_solver": "cluster-schur",
+                "executor": "ray" if isinstance(self.backend, RayShards) else "local-shards",
                 "num_shards": len(self.shards), "sparse_library": self.solver.used,
                 "stba_step": "split"}  # the two-level step (sbax.linear_solvers.cluster_coarse) is local only
 
@@ -611,7 +621,8 @@ def build_distributed_stba(problem: Problem, options, num_shards: int, *, backen
     from sbax.minimizers import TrustRegionStrategyType
 
     if options.trust_region.strategy != TrustRegionStrategyType.LEVENBERG_MARQUARDT:
-        raise ValueError("distributed STBA runs the Levenberg–Marquardt strategy (Dog-leg needs products with J on the driver)")
+        raise ValueError("distributed STBA runs the Levenberg–Marquardt strategy "
+                         "(Dog-leg needs products with J on the driver)")
     rg = problem.residual_groups[0] if problem.residual_groups else None
     if problem.eliminate is None or rg is None:
         raise ValueError("distributed STBA needs a BAL-style problem (one residual group, eliminated points)")

@@ -47,7 +47,8 @@ def _open_regular(path: Path) -> tuple[int, int]:
         os.close(fd)
         if stat.S_ISDIR(info.st_mode):
             raise SbaxInputError(str(path), "is a directory, expected a file")
-        raise SbaxInputError(str(path), f"is {_file_kind(info.st_mode)}, not a regular file: only regular files are read")
+        raise SbaxInputError(str(path),
+                             f"is {_file_kind(info.st_mode)}, not a regular file: only regular files are read")
     if hasattr(os, "O_NONBLOCK"):
         os.set_blocking(fd, True)
     return fd, info.st_size
@@ -98,7 +99,8 @@ def read_bytes(path: str | os.PathLike, *, limit=None) -> bytes:
                     return head
                 if size > justified:
                     raise SbaxInputError(str(path), f"the file has {size} bytes, more than its header can justify "
-                                                    f"({justified} bytes at most); is it truncated at the top or padded?")
+                                                    f"({justified} bytes at most); "
+                                                    "is it truncated at the top or padded?")
             return head + raw.read(max(0, size - len(head))) if size > len(head) else head
     except SbaxInputError:
         raise

@@ -44,7 +44,8 @@ def read_bal(path: str | os.PathLike) -> Scene:
     if values.size < 3:
         if values.size < len(data.split()[:3]):
             fail(values.size, "expected a number in the header 'num_cameras num_points num_observations'")
-        raise SbaxInputError(path, "empty or truncated header: expected 'num_cameras num_points num_observations'", line=1)
+        raise SbaxInputError(path, "empty or truncated header: expected 'num_cameras num_points num_observations'",
+                             line=1)
     header = values[:3]
     if not np.all(np.isfinite(header)) or np.any(header != np.round(header)) or np.any(header < 0):
         fail(int(np.argmax(~np.isfinite(header) | (header != np.round(header)) | (header < 0))),
@@ -107,7 +108,9 @@ def _justified_size(path: str, head: bytes) -> int | None:
     tokens = head.split(None, 3)[:3]
     if len(tokens) < 3:
         if len(head) >= PREFIX_BYTES:
-            raise SbaxInputError(path, f"no header 'num_cameras num_points num_observations' in the first {PREFIX_BYTES} bytes")
+            raise SbaxInputError(path,
+                                 "no header 'num_cameras num_points num_observations' "
+                                 f"in the first {PREFIX_BYTES} bytes")
         return None
     try:
         m, n, q = (to_float(t) for t in tokens)

@@ -61,7 +61,9 @@ def read_bundler(path: str | os.PathLike) -> Scene:
     if not first.strip().startswith(b"# Bundle file"):
         raise SbaxInputError(path, "expected the header line '# Bundle file v0.3'", line=1)
     if first.strip() != _HEADER:
-        raise SbaxInputError(path, f"unsupported Bundler version {first.strip()[14:].decode('latin-1')!r}, expected v0.3", line=1)
+        raise SbaxInputError(path,
+                             f"unsupported Bundler version {first.strip()[14:].decode('latin-1')!r}, expected v0.3",
+                             line=1)
     body = b" " * len(first) + data[len(first) :]  # same lines and offsets, header blanked
     starts = token_starts(body)
     values, bad = parse_tokens(body, starts)
@@ -82,7 +84,8 @@ def read_bundler(path: str | os.PathLike) -> Scene:
     m, n = int(header[0]), int(header[1])
     if 2 + _CAMERA * m + 7 * n > size:
         where = "camera" if 2 + _CAMERA * m > size else "point"
-        raise SbaxInputError(path, f"truncated: the header says {m} cameras and {n} points, the file ends in the {where} "
+        raise SbaxInputError(path,
+                             f"truncated: the header says {m} cameras and {n} points, the file ends in the {where} "
                                    f"block after {size} numbers", line=locate_token(body, starts, size - 1)[0])
     # Points have variable length: find where each starts, from the line layout when the file
     # has Bundler's (X, RGB and track on three lines each), else with a loop over points.

@@ -172,7 +172,9 @@ class _Part:
 
     def error(self, i: int, message: str) -> SbaxInputError:
         w = int(self.where[i])
-        return SbaxInputError(self.path, message, offset=w) if self.binary else SbaxInputError(self.path, message, line=w)
+        if self.binary:
+            return SbaxInputError(self.path, message, offset=w)
+        return SbaxInputError(self.path, message, line=w)
 
 
 @dataclass
@@ -275,7 +277,8 @@ def _to_int(path: str, token: bytes, line: int, what: str, low: int, high: int) 
     try:
         value = to_int(token)
     except ValueError:
-        raise SbaxInputError(path, f"{what} must be an integer (found {token.decode('latin-1')[:40]!r})", line=line) from None
+        raise SbaxInputError(path, f"{what} must be an integer (found {token.decode('latin-1')[:40]!r})",
+                             line=line) from None
     if not low <= value < high:
         raise SbaxInputError(path, f"{what} {value} is out of range [{low}, {high})", line=line)
     return value
@@ -285,7 +288,8 @@ def _to_float(path: str, token: bytes, line: int, what: str) -> float:
     try:
         return to_float(token)
     except ValueError:
-        raise SbaxInputError(path, f"{what} must be a number (found {token.decode('latin-1')[:40]!r})", line=line) from None
+        raise SbaxInputError(path, f"{what} must be a number (found {token.decode('latin-1')[:40]!r})",
+                             line=line) from None
 
 
 def _read_cameras_text(path: str) -> _Cameras:
@@ -359,7 +363,8 @@ def _read_images_text(path: str) -> _Images:
     head, bad = parse_tokens(blob)
     if bad is not None:
         row = bad // 9
-        raise SbaxInputError(path, f"expected a number in the image line (found {blob.split()[bad].decode('latin-1')[:40]!r})",
+        found = blob.split()[bad].decode("latin-1")[:40]
+        raise SbaxInputError(path, f"expected a number in the image line (found {found!r})",
                              line=int(image_line_no[row]))
     head = head.reshape(m, 9)
     for col, what in ((0, "IMAGE_ID"), (8, "CAMERA_ID")):
@@ -438,7 +443,8 @@ def _read_points_text(path: str) -> _Points:
         if mask.any():
             raise out.error(int(np.argmax(mask)), message)
     if bad_track.any():
-        raise out.error(int(point_of_elem[int(np.argmax(bad_track))]), "IMAGE_ID and POINT2D_IDX must be non-negative 32-bit integers")
+        raise out.error(int(point_of_elem[int(np.argmax(bad_track))]),
+                        "IMAGE_ID and POINT2D_IDX must be non-negative 32-bit integers")
     out.ids = ids.astype(np.int64)
     out.xyz = np.ascontiguousarray(head[:, 1:4])
     out.rgb = rgb.astype(np.uint8)
@@ -479,7 +485,8 @@ class _Tokens:
 
     def end(self, what: str) -> None:
         if self.pos != len(self.parts):
-            raise SbaxInputError(self.path, f"{len(self.parts) - self.pos} unexpected values after {what}", line=self.line)
+            raise SbaxInputError(self.path, f"{len(self.parts) - self.pos} unexpected values after {what}",
+                                 line=self.line)
 
 
 def _check_pose(values, error, what: str) -> None:
@@ -515,7 +522,8 @@ def _read_rigs_text(path: str) -> _Rigs:
             kind, sid = tok.sensor_type("SENSOR_TYPE"), tok.integer("SENSOR_ID")
             has_pose = tok.take()
             if has_pose not in (b"0", b"1"):
-                raise SbaxInputError(path, f"HAS_POSE must be 0 or 1 (found {has_pose.decode('latin-1')[:40]!r})", line=n)
+                raise SbaxInputError(path, f"HAS_POSE must be 0 or 1 (found {has_pose.decode('latin-1')[:40]!r})",
+                                     line=n)
             sensors.append((kind, sid, tok.pose(f"the sensor_from_rig of {kind} {sid}") if has_pose == b"1" else None))
         tok.end(f"the rig's {num} sensors")
         out.records.append(ColmapRig(rig_id, ref, tuple(sensors)))
@@ -560,7 +568,8 @@ class _Bin:
 
     def need(self, offset: int, nbytes: int, what: str) -> None:
         if offset + nbytes > self.size:
-            raise SbaxInputError(self.path, f"truncated: {what} needs {nbytes} bytes, {self.size - offset} left", offset=offset)
+            raise SbaxInputError(self.path, f"truncated: {what} needs {nbytes} bytes, {self.size - offset} left",
+                                 offset=offset)
 
     def unpack(self, fmt: str, offset: int, what: str) -> tuple:
         self.need(offset, struct.calcsize(fmt), what)
@@ -575,7 +584,8 @@ class _Bin:
 
     def end(self, offset: int, what: str) -> None:
         if offset != self.size:
-            raise SbaxInputError(self.path, f"{self.size - offset} unexpected bytes after the last {what}", offset=offset)
+            raise SbaxInputError(self.path, f"{self.size - offset} unexpected bytes after the last {what}",
+                                 offset=offset)
 
 
 def _read_cameras_bin(path: str) -> _Cameras:
@@ -678,7 +688,8 @@ def _read_points_bin(path: str) -> _Points:
     raw = np.frombuffer(buf, dtype=np.uint8)
     head = raw[starts[:, None] + np.arange(51)].view(_POINT_HEAD)[:, 0] if n else np.empty(0, _POINT_HEAD)
     elems = ragged_index(starts + 51, lengths, 8)
-    track = raw[elems[:, None] + np.arange(8)].view("<i4").astype(np.int64) if elems.size else np.empty((0, 2), np.int64)
+    track = (raw[elems[:, None] + np.arange(8)].view("<i4").astype(np.int64) if elems.size
+             else np.empty((0, 2), np.int64))
     out = _Points(path, starts, binary=True)
     if np.any(head["id"] >= np.uint64(2**63)):
         raise out.error(int(np.argmax(head["id"] >= np.uint64(2**63))), "POINT3D_ID does not fit in int64")
@@ -697,7 +708,8 @@ def _read_points_bin(path: str) -> _Points:
 
 def _sensor_type_bin(b: _Bin, code: int, offset: int, what: str) -> str:
     if code not in SENSOR_TYPES:
-        raise SbaxInputError(b.path, f"{what}: unknown sensor type {code} (known: -1 INVALID, 0 CAMERA, 1 IMU)", offset=offset)
+        raise SbaxInputError(b.path, f"{what}: unknown sensor type {code} (known: -1 INVALID, 0 CAMERA, 1 IMU)",
+                             offset=offset)
     return SENSOR_TYPES[code]
 
 
@@ -807,7 +819,8 @@ class _Links:
     sensor_t: np.ndarray  # [m, 3]
 
 
-def _link_images(rigs: list[ColmapRig], frames: list[ColmapFrame], image_ids: np.ndarray, camera_ids: np.ndarray) -> _Links:
+def _link_images(rigs: list[ColmapRig], frames: list[ColmapFrame], image_ids: np.ndarray,
+                 camera_ids: np.ndarray) -> _Links:
     """Checks the model as COLMAP ≥ 3.12 needs it (unique ids, each frame's rig and sensors known,
     every image in exactly one frame, under its own camera) and links each image to its frame."""
     rig_index: dict[int, int] = {}
@@ -828,10 +841,12 @@ def _link_images(rigs: list[ColmapRig], frames: list[ColmapFrame], image_ids: np
         frame_ids.add(frame.frame_id)
         r = rig_index.get(frame.rig_id)
         if r is None:
-            raise _LinkError("frame", i, f"frame {frame.frame_id} belongs to rig {frame.rig_id}, which is not in the rigs")
+            raise _LinkError("frame", i,
+                             f"frame {frame.frame_id} belongs to rig {frame.rig_id}, which is not in the rigs")
         for kind, sid, did in frame.data_ids:
             if (kind, sid) not in sensors[r]:
-                raise _LinkError("frame", i, f"frame {frame.frame_id}: sensor {kind} {sid} is not in rig {frame.rig_id}")
+                raise _LinkError("frame", i,
+                                 f"frame {frame.frame_id}: sensor {kind} {sid} is not in rig {frame.rig_id}")
             if kind == "CAMERA":
                 if did in image_frame:
                     raise _LinkError("frame", i, f"image {did} is in frame {frames[image_frame[did][0]].frame_id} "
@@ -847,8 +862,9 @@ def _link_images(rigs: list[ColmapRig], frames: list[ColmapFrame], image_ids: np
         i, sid = hit
         frame = frames[i]
         if sid != camera_id:
-            raise _LinkError("image", j, f"image {image_id} uses camera {camera_id}, but frame {frame.frame_id} lists it "
-                                         f"under camera {sid}")
+            raise _LinkError("image", j,
+                             f"image {image_id} uses camera {camera_id}, "
+                                         f"but frame {frame.frame_id} lists it under camera {sid}")
         pose = sensors[rig_index[frame.rig_id]][("CAMERA", sid)]
         links.frame_index[j] = i
         if pose == "ref":
@@ -933,19 +949,19 @@ def _common_model(cams: _Cameras) -> tuple[CameraModel, np.ndarray, np.ndarray |
         for i, name in enumerate(models):
             if name == "OPENCV":
                 raise cams.error(i, f"camera {cams.ids[i]} is OPENCV, which cannot share a scene with {beside}: sbax "
-                                    "refines one camera model per scene, and OPENCV's fx, fy and p1, p2 have no place in "
-                                    "SIMPLE_PINHOLE/SIMPLE_RADIAL/RADIAL (OPENCV mixes with PINHOLE only)")
+                                    "refines one camera model per scene, and OPENCV's fx, fy and p1, p2 have no place "
+                                    "in SIMPLE_PINHOLE/SIMPLE_RADIAL/RADIAL (OPENCV mixes with PINHOLE only)")
             if name == "PINHOLE" and params[i][0] != params[i][1]:
                 raise cams.error(i, f"camera {cams.ids[i]} is PINHOLE with fx {float(params[i][0])!r} != fy "
-                                    f"{float(params[i][1])!r}, which cannot share a scene with {beside}: sbax refines one "
-                                    "camera model per scene, and these have one focal length (PINHOLE joins them only "
-                                    "with fx == fy)")
+                                    f"{float(params[i][1])!r}, which cannot share a scene with {beside}: sbax refines "
+                                    "one camera model per scene, and these have one focal length "
+                                    "(PINHOLE joins them only with fx == fy)")
         target = _BY_TERMS[max(_RADIAL_TERMS[models[i]] for i in single)]
         pinhole = [int(cams.ids[i]) for i, name in enumerate(models) if name == "PINHOLE"]
         if pinhole:
             log.warning("%s: PINHOLE camera%s %s (fx == fy) refined with fx = fy held equal, beside %s", cams.path,
-                        "s" if len(pinhole) > 1 else "", ", ".join(map(str, pinhole[:5])) + (", ..." if len(pinhole) > 5 else ""),
-                        beside)
+                        "s" if len(pinhole) > 1 else "",
+                        ", ".join(map(str, pinhole[:5])) + (", ..." if len(pinhole) > 5 else ""), beside)
     else:  # PINHOLE and OPENCV
         target = "OPENCV"
     rows = [_embed(name, p, target) for name, p in zip(models, params)]
@@ -961,7 +977,8 @@ def _own_model_params(scene: Scene, model: CameraModel) -> tuple[list[str], list
     own = _extra(scene, "colmap_camera_models", k)
     fits = own is not None and all(
         name == model.value or (model.value == "OPENCV" and name == "PINHOLE")
-        or (model.value in _RADIAL_TERMS and name in ("PINHOLE", *_RADIAL_TERMS) and _RADIAL_TERMS.get(name, 0) <= _RADIAL_TERMS[model.value])
+        or (model.value in _RADIAL_TERMS and name in ("PINHOLE", *_RADIAL_TERMS)
+            and _RADIAL_TERMS.get(name, 0) <= _RADIAL_TERMS[model.value])
         for name in own)
     if not fits:
         return [model.value] * k, list(K)
@@ -976,9 +993,9 @@ def _own_model_params(scene: Scene, model: CameraModel) -> tuple[list[str], list
         _, lacks = _embed(name, np.zeros(NUM_INTRINSICS[CameraModel(name)]), model.value)
         if np.any(row[lacks] != 0):
             camera = ids[i] if ids is not None else i + 1
-            raise ValueError(f"camera {camera} is {name}, but its values as {model.value}, {row.tolist()}, are not 0 where "
-                             f"{name} has no parameter (extras['intrinsics_fixed'] not honoured?): it cannot be written "
-                             f"as {name}")
+            raise ValueError(f"camera {camera} is {name}, but its values as {model.value}, {row.tolist()}, are not 0 "
+                             f"where {name} has no parameter (extras['intrinsics_fixed'] not honoured?): "
+                             f"it cannot be written as {name}")
         if model.value == "OPENCV" or name != "PINHOLE":
             out.append(row[: NUM_INTRINSICS[CameraModel(name)]].copy())
         else:  # PINHOLE from f, cx, cy
@@ -998,7 +1015,8 @@ def _assemble(cams: _Cameras, imgs: _Images, pts: _Points, source: str,
     cam_index, found = _lookup(cam_sorted, cam_order, imgs.camera_ids)
     if not found.all():
         i = int(np.argmin(found))
-        raise imgs.error(i, f"image {imgs.ids[i]} uses camera {imgs.camera_ids[i]}, which is not in {Path(cams.path).name}")
+        raise imgs.error(i, f"image {imgs.ids[i]} uses camera {imgs.camera_ids[i]}, "
+                            f"which is not in {Path(cams.path).name}")
     norms = np.linalg.norm(imgs.qvecs, axis=1)
     bad = ~(np.isfinite(norms) & (norms > 0)) | ~np.all(np.isfinite(imgs.tvecs), axis=1)
     if bad.any():
@@ -1021,24 +1039,28 @@ def _assemble(cams: _Cameras, imgs: _Images, pts: _Points, source: str,
     img_index, found = _lookup(img_sorted, img_order, pts.image_ids)
     if not found.all():
         e = int(np.argmin(found))
-        raise pts.error(int(point_of_elem[e]), f"point {pts.ids[point_of_elem[e]]} is seen in image {pts.image_ids[e]}, "
-                                               f"which is not in {Path(imgs.path).name}")
+        raise pts.error(int(point_of_elem[e]),
+                        f"point {pts.ids[point_of_elem[e]]} is seen in image {pts.image_ids[e]}, "
+                        f"which is not in {Path(imgs.path).name}")
     num_kp = np.diff(imgs.offsets)
     out_of_range = (pts.point2d_idx < 0) | (pts.point2d_idx >= num_kp[img_index])
     if out_of_range.any():
         e = int(np.argmax(out_of_range))
-        raise pts.error(int(point_of_elem[e]), f"point {pts.ids[point_of_elem[e]]}: POINT2D_IDX {pts.point2d_idx[e]} is out of "
-                                               f"range for image {pts.image_ids[e]}, which has {num_kp[img_index[e]]} keypoints")
+        raise pts.error(int(point_of_elem[e]),
+                        f"point {pts.ids[point_of_elem[e]]}: POINT2D_IDX {pts.point2d_idx[e]} is out of range for "
+                        f"image {pts.image_ids[e]}, which has {num_kp[img_index[e]]} keypoints")
     g = imgs.offsets[img_index] + pts.point2d_idx
     mismatch = imgs.point3d_ids[g] != pts.ids[point_of_elem]
     if mismatch.any():
         e = int(np.argmax(mismatch))
-        raise pts.error(int(point_of_elem[e]), f"point {pts.ids[point_of_elem[e]]} lists keypoint {pts.point2d_idx[e]} of image "
-                                               f"{pts.image_ids[e]}, but that keypoint says POINT3D_ID {imgs.point3d_ids[g[e]]}")
+        raise pts.error(int(point_of_elem[e]),
+                        f"point {pts.ids[point_of_elem[e]]} lists keypoint {pts.point2d_idx[e]} of image "
+                        f"{pts.image_ids[e]}, but that keypoint says POINT3D_ID {imgs.point3d_ids[g[e]]}")
     uses = np.bincount(g, minlength=imgs.point3d_ids.size)
     if np.any(uses > 1):
         e = int(np.argmax(uses[g] > 1))
-        raise pts.error(int(point_of_elem[e]), f"keypoint {pts.point2d_idx[e]} of image {pts.image_ids[e]} appears twice in tracks")
+        raise pts.error(int(point_of_elem[e]),
+                        f"keypoint {pts.point2d_idx[e]} of image {pts.image_ids[e]} appears twice in tracks")
     orphan = (imgs.point3d_ids != -1) & (uses == 0)
     if orphan.any():
         j = int(np.argmax(orphan))
@@ -1046,7 +1068,9 @@ def _assemble(cams: _Cameras, imgs: _Images, pts: _Points, source: str,
         where = imgs.points_where if imgs.points_where is not None else imgs.where
         message = (f"image {imgs.ids[i]} keypoint {j - imgs.offsets[i]} says POINT3D_ID {imgs.point3d_ids[j]}, "
                    f"but no track in {Path(pts.path).name} lists it")
-        raise SbaxInputError(imgs.path, message, offset=int(where[i])) if imgs.binary else SbaxInputError(imgs.path, message, line=int(where[i]))
+        if imgs.binary:
+            raise SbaxInputError(imgs.path, message, offset=int(where[i]))
+        raise SbaxInputError(imgs.path, message, line=int(where[i]))
     extras = {
         "colmap_source": source,
         "colmap_camera_ids": cams.ids,
@@ -1143,7 +1167,8 @@ def reprojection_errors(scene: Scene) -> np.ndarray:
 
     model = CameraModel(scene.camera_model)
     if model.value not in SUPPORTED_MODELS:
-        raise ValueError(f"COLMAP reprojection errors need a {', '.join(SUPPORTED_MODELS)} camera; this scene has {model.value}")
+        raise ValueError(f"COLMAP reprojection errors need a {', '.join(SUPPORTED_MODELS)} camera; "
+                         f"this scene has {model.value}")
     r, z = scene_reprojection(scene)
     front = z >= np.finfo(np.float64).eps
     return np.where(front, np.hypot(r[:, 0], r[:, 1]), _BEHIND_CAMERA)
@@ -1166,7 +1191,8 @@ def _scene_to_model(scene: Scene, recompute_errors: bool = True) -> tuple[_Camer
         raise ValueError(f"COLMAP stores {', '.join(SUPPORTED_MODELS)} cameras; this scene has {model.value}")
     k, m, n, q = scene.intrinsics.shape[0], scene.num_cameras, scene.num_points, scene.num_observations
     if scene.intrinsics.shape[1] != NUM_INTRINSICS[model]:
-        raise ValueError(f"{model.value} has {NUM_INTRINSICS[model]} intrinsics, the scene has {scene.intrinsics.shape[1]}")
+        raise ValueError(f"{model.value} has {NUM_INTRINSICS[model]} intrinsics, the scene has "
+                         f"{scene.intrinsics.shape[1]}")
     cams = _Cameras("", np.zeros(k, np.int64), binary=False)
     ids = _extra(scene, "colmap_camera_ids", k)
     cams.ids = np.asarray(ids, dtype=np.int64) if ids is not None else np.arange(1, k + 1, dtype=np.int64)
@@ -1300,9 +1326,10 @@ def _scene_frames(scene: Scene, imgs: _Images) -> _RigModel | None:
     if apart.any():
         j = int(np.argmax(apart))
         frame = frames[links.frame_index[j]]
-        raise ValueError(f"frame {frame.frame_id} of rig {frame.rig_id}: images {imgs.ids[ref[j]]} and {imgs.ids[j]} were "
-                         f"refined apart ({angle[j]:.1e} rad, {dist[j]:.1e} in translation) but share one rig pose in COLMAP; "
-                         "sbax refines each image on its own and does not keep a rig rigid, so it cannot write them as one frame")
+        raise ValueError(f"frame {frame.frame_id} of rig {frame.rig_id}: images {imgs.ids[ref[j]]} and {imgs.ids[j]} "
+                         f"were refined apart ({angle[j]:.1e} rad, {dist[j]:.1e} in translation) but share one rig "
+                         "pose in COLMAP; sbax refines each image on its own and does not keep a rig rigid, so it "
+                         "cannot write them as one frame")
     out = list(frames)
     for i in np.flatnonzero(changed).tolist():
         j = int(chosen[i])
@@ -1314,7 +1341,8 @@ def _check_rig_model(rig_model: _RigModel) -> None:
     """The ids fit COLMAP's types (u32 rig, frame and sensor ids, u64 data ids) and the records are whole."""
     rigs, frames = rig_model
     for rig in rigs:
-        ids = [rig.rig_id] + ([rig.ref_sensor[1]] if rig.ref_sensor is not None else []) + [sid for _, sid, _ in rig.sensors]
+        ref = [rig.ref_sensor[1]] if rig.ref_sensor is not None else []
+        ids = [rig.rig_id] + ref + [sid for _, sid, _ in rig.sensors]
         if any(not 0 <= int(v) < _U32 for v in ids):
             raise ValueError(f"rig {rig.rig_id}: COLMAP stores rig and sensor ids as unsigned 32-bit integers")
         if rig.ref_sensor is None and rig.sensors:
@@ -1328,7 +1356,8 @@ def _check_rig_model(rig_model: _RigModel) -> None:
         if not (0 <= frame.frame_id < _U32 and 0 <= frame.rig_id < _U32):
             raise ValueError(f"frame {frame.frame_id}: COLMAP stores frame and rig ids as unsigned 32-bit integers")
         if len(frame.qvec) != 4 or len(frame.tvec) != 3:
-            raise ValueError(f"frame {frame.frame_id}: rig_from_world is a quaternion (4 numbers) and a translation (3)")
+            raise ValueError(f"frame {frame.frame_id}: "
+                             "rig_from_world is a quaternion (4 numbers) and a translation (3)")
         for kind, sid, did in frame.data_ids:
             if kind not in _SENSOR_CODES or not 0 <= sid < _U32 or not 0 <= did < _U64:
                 raise ValueError(f"frame {frame.frame_id}: a data id is (sensor type, u32 sensor id, u64 data id)")
@@ -1351,7 +1380,8 @@ def _frame_text_line(frame: ColmapFrame) -> str:
     return " ".join(parts) + "\n"
 
 
-def _text_files(cams: _Cameras, imgs: _Images, pts: _Points, rig_model: _RigModel | None = None) -> list[tuple[str, object]]:
+def _text_files(cams: _Cameras, imgs: _Images, pts: _Points,
+                rig_model: _RigModel | None = None) -> list[tuple[str, object]]:
     """The model's files as ``(name, writer)`` pairs; ``writer(binary_file)`` writes one."""
     if pts.ids.size and pts.ids.max() >= _MAX_EXACT:
         raise ValueError("point ids must be below 2**53 to be written as text")
@@ -1371,7 +1401,8 @@ def _text_files(cams: _Cameras, imgs: _Images, pts: _Points, rig_model: _RigMode
         f.write(f"# Number of images: {m}, mean observations per image: {mean!r}\n".encode())
         kp = np.column_stack([imgs.xy, imgs.point3d_ids.astype(np.float64)])
         for i in range(m):  # a loop over images; each keypoint line is formatted in C
-            head = "%d %r %r %r %r %r %r %r %d " % (imgs.ids[i], *imgs.qvecs[i].tolist(), *imgs.tvecs[i].tolist(), imgs.camera_ids[i])
+            head = "%d %r %r %r %r %r %r %r %d " % (imgs.ids[i], *imgs.qvecs[i].tolist(), *imgs.tvecs[i].tolist(),
+                                                    imgs.camera_ids[i])
             f.write(head.encode() + imgs.names[i].encode("utf-8", "surrogateescape") + b"\n")
             rows = kp[imgs.offsets[i] : imgs.offsets[i + 1]]
             f.write((" ".join(["%r %r %d"] * rows.shape[0]) % tuple(rows.ravel().tolist())).encode() + b"\n")
@@ -1393,13 +1424,15 @@ def _text_files(cams: _Cameras, imgs: _Images, pts: _Points, rig_model: _RigMode
     rigs, frames = rig_model
 
     def rigs_txt(f):
-        f.write(b"# Rig calib list with one line of data per calib:\n#   RIG_ID, NUM_SENSORS, REF_SENSOR_TYPE, REF_SENSOR_ID, "
+        f.write(b"# Rig calib list with one line of data per calib:\n"
+                b"#   RIG_ID, NUM_SENSORS, REF_SENSOR_TYPE, REF_SENSOR_ID, "
                 b"SENSORS[] as (SENSOR_TYPE, SENSOR_ID, HAS_POSE, [QW, QX, QY, QZ, TX, TY, TZ])\n")
         f.write(f"# Number of rigs: {len(rigs)}\n".encode())
         f.write("".join(_rig_text_line(rig) for rig in rigs).encode())
 
     def frames_txt(f):
-        f.write(b"# Frame list with one line of data per frame:\n#   FRAME_ID, RIG_ID, RIG_FROM_WORLD[QW, QX, QY, QZ, TX, TY, TZ], "
+        f.write(b"# Frame list with one line of data per frame:\n"
+                b"#   FRAME_ID, RIG_ID, RIG_FROM_WORLD[QW, QX, QY, QZ, TX, TY, TZ], "
                 b"NUM_DATA_IDS, DATA_IDS[] as (SENSOR_TYPE, SENSOR_ID, DATA_ID)\n")
         f.write(f"# Number of frames: {len(frames)}\n".encode())
         f.write("".join(_frame_text_line(frame) for frame in frames).encode())
@@ -1407,7 +1440,8 @@ def _text_files(cams: _Cameras, imgs: _Images, pts: _Points, rig_model: _RigMode
     return [("rigs.txt", rigs_txt), *files[:1], ("frames.txt", frames_txt), *files[1:]]
 
 
-def _binary_files(cams: _Cameras, imgs: _Images, pts: _Points, rig_model: _RigModel | None = None) -> list[tuple[str, object]]:
+def _binary_files(cams: _Cameras, imgs: _Images, pts: _Points,
+                  rig_model: _RigModel | None = None) -> list[tuple[str, object]]:
     """The model's files as ``(name, writer)`` pairs, as :func:`_text_files`."""
     _check_int32(cams.ids, "camera ids")
     _check_int32(imgs.ids, "image ids")
@@ -1423,7 +1457,8 @@ def _binary_files(cams: _Cameras, imgs: _Images, pts: _Points, rig_model: _RigMo
         kp = np.empty(imgs.point3d_ids.size, dtype=_KEYPOINT)
         kp["x"], kp["y"], kp["id"] = imgs.xy[:, 0], imgs.xy[:, 1], imgs.point3d_ids
         for i in range(imgs.ids.size):
-            f.write(struct.pack("<i4d3di", imgs.ids[i], *imgs.qvecs[i].tolist(), *imgs.tvecs[i].tolist(), imgs.camera_ids[i]))
+            f.write(struct.pack("<i4d3di", imgs.ids[i], *imgs.qvecs[i].tolist(), *imgs.tvecs[i].tolist(),
+                                imgs.camera_ids[i]))
             f.write(imgs.names[i].encode("utf-8", "surrogateescape") + b"\0")
             f.write(struct.pack("<Q", imgs.offsets[i + 1] - imgs.offsets[i]))
             f.write(kp[imgs.offsets[i] : imgs.offsets[i + 1]].tobytes())
@@ -1431,7 +1466,8 @@ def _binary_files(cams: _Cameras, imgs: _Images, pts: _Points, rig_model: _RigMo
     def points(f):
         n = pts.ids.size
         head = np.empty(n, dtype=_POINT_HEAD)
-        head["id"], head["xyz"], head["rgb"], head["error"], head["length"] = pts.ids, pts.xyz, pts.rgb, pts.errors, pts.lengths
+        head["id"], head["xyz"], head["rgb"] = pts.ids, pts.xyz, pts.rgb
+        head["error"], head["length"] = pts.errors, pts.lengths
         sizes = 51 + 8 * pts.lengths
         starts = (8 + np.cumsum(sizes) - sizes).astype(np.int64)
         out = np.empty(8 + int(sizes.sum()), dtype=np.uint8)
@@ -1529,7 +1565,8 @@ def model_file_names(binary: bool = False) -> tuple[str, ...]:
     return tuple(name + ext for name in ("rigs", "cameras", "frames", "images", "points3D"))
 
 
-def write_colmap(folder: str | os.PathLike, scene: Scene, binary: bool = False, *, recompute_errors: bool = True) -> None:
+def write_colmap(folder: str | os.PathLike, scene: Scene, binary: bool = False, *,
+                 recompute_errors: bool = True) -> None:
     """Writes ``scene`` as a COLMAP sparse model in ``folder`` (created if needed): the scene's
     poses, points and intrinsics, with ids, names and untracked keypoints from ``extras`` when
     they still fit, and the rigs and frames read with it, each frame's pose derived from its
@@ -1554,9 +1591,9 @@ def write_colmap(folder: str | os.PathLike, scene: Scene, binary: bool = False, 
         found = [n for n in other if os.path.lexists(folder / n)]
         if found:
             kind, mine = ("text", "binary") if binary else ("binary", "text")
-            raise ValueError(f"{folder} holds a COLMAP {kind} model ({found[0]}); a {mine} one beside it would leave two, "
-                             f"and COLMAP (which prefers binary) or sbax (text) would read the old one: write it as {kind} "
-                             "or into another folder")
+            raise ValueError(f"{folder} holds a COLMAP {kind} model ({found[0]}); a {mine} one beside it would leave "
+                             "two, and COLMAP (which prefers binary) or sbax (text) would read the old one: write it "
+                             f"as {kind} or into another folder")
         _replace_model(folder, files, remove=() if rig_model is not None else ("rigs" + ext, "frames" + ext))
         return
     folder.parent.mkdir(parents=True, exist_ok=True)

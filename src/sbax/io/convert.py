@@ -22,7 +22,8 @@ and subtracted).
 >>> import numpy as np
 >>> from sbax.io.scene import CameraModel, Scene
 >>> s = Scene(CameraModel.SNAVELY, np.zeros((1, 3)), np.array([[0.0, 0.0, -5.0]]), np.array([[500.0, 0.1, 0.0]]),
-...           np.zeros(1, np.int64), np.zeros((1, 3)), np.array([[1.5, -2.0]]), np.zeros(1, np.int64), np.zeros(1, np.int64))
+...           np.zeros(1, np.int64), np.zeros((1, 3)), np.array([[1.5, -2.0]]), np.zeros(1, np.int64),
+...           np.zeros(1, np.int64))
 >>> radial, notes = convert_camera_model(s, CameraModel.RADIAL)
 >>> radial.observations.tolist(), radial.intrinsics.tolist()
 ([[4.5, 5.0]], [[500.0, 3.0, 3.0, 0.1, 0.0]])
@@ -97,8 +98,9 @@ def _colmap_as_radial(scene: Scene) -> np.ndarray:
         tangential = np.flatnonzero((K[:, 6] != 0) | (K[:, 7] != 0))
         if tangential.size:
             i = tangential[0]
-            raise ValueError(f"OPENCV camera {i + 1} has tangential distortion p1 {float(K[i, 6])!r}, p2 {float(K[i, 7])!r} "
-                             f"({tangential.size} of {K.shape[0]} cameras): SNAVELY cameras have none")
+            raise ValueError(f"OPENCV camera {i + 1} has tangential distortion p1 {float(K[i, 6])!r}, p2 "
+                             f"{float(K[i, 7])!r} ({tangential.size} of {K.shape[0]} cameras): "
+                             "SNAVELY cameras have none")
         return np.column_stack([K[:, 0], K[:, 2], K[:, 3], K[:, 4], K[:, 5]])
     raise ValueError(f"{model.value} cameras cannot be expressed as SNAVELY cameras")
 
@@ -110,7 +112,8 @@ def _colmap_to_snavely(scene: Scene) -> Scene:
     observations = np.column_stack([obs[:, 0] - c[:, 1], c[:, 2] - obs[:, 1]])
     rotations, translations = _flip_poses(scene)
     return replace(scene, camera_model=CameraModel.SNAVELY, rotations=rotations, translations=translations,
-                   intrinsics=K[:, [0, 3, 4]].copy(), camera_intrinsics_index=np.arange(scene.num_cameras, dtype=np.int64),
+                   intrinsics=K[:, [0, 3, 4]].copy(),
+                   camera_intrinsics_index=np.arange(scene.num_cameras, dtype=np.int64),
                    observations=observations, extras=_extras(scene))
 
 
@@ -129,8 +132,8 @@ def convert_camera_model(scene: Scene, target: CameraModel | str) -> tuple[Scene
         models = "/".join(dict.fromkeys(own)) if own and len(own) == scene.intrinsics.shape[0] else source.value
         notes = [f"{models} cameras written as SNAVELY (principal points folded into the observations)"]
         if scene.intrinsics.shape[0] != scene.num_cameras:
-            notes.append(f"{scene.num_cameras} images sharing {scene.intrinsics.shape[0]} COLMAP cameras get one camera "
-                         "each (refined apart from now on)")
+            notes.append(f"{scene.num_cameras} images sharing {scene.intrinsics.shape[0]} COLMAP cameras get one "
+                         "camera each (refined apart from now on)")
         names = scene.extras.get("colmap_image_names")
         if names is not None:
             notes.append("image names, ids and untracked keypoints are not kept")
@@ -151,7 +154,8 @@ def convert_for_format(scene: Scene, fmt: str) -> tuple[Scene, list[str]]:
     in_file = scene.extras.get("bundler_num_cameras_in_file")
     if fmt != "bundler" and isinstance(in_file, int) and in_file > scene.num_cameras:
         notes.append(f"{in_file - scene.num_cameras} unregistered Bundler cameras (f = 0) are not kept")
-    if fmt not in ("colmap", "colmap-binary") and (scene.extras.get("colmap_rigs") or scene.extras.get("colmap_frames")):
+    if (fmt not in ("colmap", "colmap-binary")
+            and (scene.extras.get("colmap_rigs") or scene.extras.get("colmap_frames"))):
         notes.append("COLMAP rigs and frames are not kept (each image keeps its own pose)")
     return converted, notes
 

@@ -73,7 +73,8 @@ def check_camera_model(path: str | os.PathLike, fmt: str, camera_model: CameraMo
     stores = _STORES.get(fmt)
     if stores is not None and model not in stores:
         name = {"bal": "BAL", "bundler": "Bundler"}.get(fmt, "COLMAP")
-        instead = "save it as a COLMAP folder or .ply instead" if fmt in ("bal", "bundler") else "save it as .ply instead"
+        instead = ("save it as a COLMAP folder or .ply instead" if fmt in ("bal", "bundler")
+                   else "save it as .ply instead")
         raise ValueError(f"{path}: {name} stores {', '.join(stores)} cameras, this scene has {model}; {instead}")
 
 
@@ -126,4 +127,5 @@ def save_scene(path: str | os.PathLike, scene: Scene, like: str | os.PathLike | 
         write_bal(path, scene)
 
 
-__all__ = ["FORMATS", "check_camera_model", "check_storable", "detect_format", "load_scene", "save_format", "save_scene"]
+__all__ = ["FORMATS", "check_camera_model", "check_storable", "detect_format", "load_scene", "save_format",
+           "save_scene"]

@@ -49,7 +49,9 @@ def read_libmv(path: str | os.PathLike) -> Scene:
     if size == 0:
         raise SbaxInputError(path, "empty file", offset=0)
     if data[:1] not in (b"v", b"V"):
-        raise SbaxInputError(path, f"the first byte must be 'v' (little-endian) or 'V' (big-endian), found {data[:1]!r}", offset=0)
+        raise SbaxInputError(path,
+                             f"the first byte must be 'v' (little-endian) or 'V' (big-endian), found {data[:1]!r}",
+                             offset=0)
     e = "<" if data[:1] == b"v" else ">"
     if size < 2:
         raise SbaxInputError(path, "truncated: no marker-space byte", offset=1)
@@ -101,7 +103,8 @@ def read_libmv(path: str | os.PathLike) -> Scene:
     err = rotation_matrix_error(R)
     if np.any(err > _ROTATION_TOLERANCE):
         i = int(np.argmax(err > _ROTATION_TOLERANCE))
-        raise record_error(cams_at, camera_t, i, f"camera {i}: R is not a rotation matrix (|R Rᵀ - I| = {err[i]:.2g} or det < 0)")
+        raise record_error(cams_at, camera_t, i,
+                           f"camera {i}: R is not a rotation matrix (|R Rᵀ - I| = {err[i]:.2g} or det < 0)")
     images = cams["image"].astype(np.int64)
     tracks = pts["track"].astype(np.int64)
     for ids, at, record, what in ((images, cams_at, camera_t, "image"), (tracks, pts_at, point_t, "track")):

@@ -56,8 +56,8 @@ class OutputSpec:
 
 
 def _kind_of(mode: int) -> str:
-    for test, name in ((stat.S_ISFIFO, "a FIFO"), (stat.S_ISCHR, "a character device"), (stat.S_ISBLK, "a block device"),
-                       (stat.S_ISSOCK, "a socket")):
+    for test, name in ((stat.S_ISFIFO, "a FIFO"), (stat.S_ISCHR, "a character device"),
+                       (stat.S_ISBLK, "a block device"), (stat.S_ISSOCK, "a socket")):
         if test(mode):
             return name
     return "not a regular file"
@@ -141,7 +141,8 @@ def check_outputs(outputs: list[OutputSpec], inputs: list[str], *, may_replace: 
         shown = f"{spec.flag} {spec.path}"
         target = spec.target()
         for source, given in zip(resolved_inputs, [p for p in inputs if p]):
-            hits_input = any(_same(path, source) for path in spec.files()) or (spec.kind == "folder" and _same(target, source))
+            hits_input = (any(_same(path, source) for path in spec.files())
+                          or (spec.kind == "folder" and _same(target, source)))
             if hits_input:
                 if spec.flag in may_replace:
                     continue

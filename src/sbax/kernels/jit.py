@@ -49,7 +49,8 @@ def njit(**options):
         if not cache and not _warned:
             _warned = True
             log.warning("no writable folder for numba's kernel cache (%s, $NUMBA_CACHE_DIR, the per-user cache): "
-                        "kernels are compiled in memory for this process; set NUMBA_CACHE_DIR to a writable folder to keep them",
+                        "kernels are compiled in memory for this process; "
+                        "set NUMBA_CACHE_DIR to a writable folder to keep them",
                         func.__code__.co_filename)
         return numba.njit(cache=cache, **options)(func)
 

@@ -24,9 +24,12 @@ def _gen(intr, i, off, c):
 def _mul(a, b):
     """Product of row-major 3x3 matrices held as 9-tuples."""
     return (
-        a[0] * b[0] + a[1] * b[3] + a[2] * b[6], a[0] * b[1] + a[1] * b[4] + a[2] * b[7], a[0] * b[2] + a[1] * b[5] + a[2] * b[8],
-        a[3] * b[0] + a[4] * b[3] + a[5] * b[6], a[3] * b[1] + a[4] * b[4] + a[5] * b[7], a[3] * b[2] + a[4] * b[5] + a[5] * b[8],
-        a[6] * b[0] + a[7] * b[3] + a[8] * b[6], a[6] * b[1] + a[7] * b[4] + a[8] * b[7], a[6] * b[2] + a[7] * b[5] + a[8] * b[8],
+        a[0] * b[0] + a[1] * b[3] + a[2] * b[6], a[0] * b[1] + a[1] * b[4] + a[2] * b[7],
+        a[0] * b[2] + a[1] * b[5] + a[2] * b[8],
+        a[3] * b[0] + a[4] * b[3] + a[5] * b[6], a[3] * b[1] + a[4] * b[4] + a[5] * b[7],
+        a[3] * b[2] + a[4] * b[5] + a[5] * b[8],
+        a[6] * b[0] + a[7] * b[3] + a[8] * b[6], a[6] * b[1] + a[7] * b[4] + a[8] * b[7],
+        a[6] * b[2] + a[7] * b[5] + a[8] * b[8],
     )
 
 
@@ -41,8 +44,8 @@ def _lin(e, s, a, t, b):
 
 
 @njit(fastmath=False, parallel=True)
-def reprojection_kernel(pose, pose_idx, pose_off, intr, intr_idx, intr_off, X, point_idx, obs, gen_to_model, sign, want_jac,
-                        r_out, jpose_out, jpose_off, jintr_out, jintr_off, num_intr, jpt_out):
+def reprojection_kernel(pose, pose_idx, pose_off, intr, intr_idx, intr_off, X, point_idx, obs, gen_to_model, sign,
+                        want_jac, r_out, jpose_out, jpose_off, jintr_out, jintr_off, num_intr, jpt_out):
     """Residual i uses pose row ``pose_idx[i]`` (ω at columns pose_off..+2, t at pose_off+3..+5),
     intrinsics row ``intr_idx[i]`` (columns intr_off..), point row ``point_idx[i]`` and ``obs [q, 2]``;
     gen_to_model [9] maps the general intrinsics to the model's columns (-1: absent, value 0).

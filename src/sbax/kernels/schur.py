@@ -317,8 +317,8 @@ def _block_update(S, blk, ld, f0v, f1v, f2v, e0v, e1v, e2v, W, i, add_wtw):
                     row[y] += wx * wr[y]
 
 @njit(parallel=True, fastmath={"contract", "reassoc"})
-def schur_eliminate_ba(W, V, r, ptr, order, row_ptr, col_idx, blk, damp_e, f_scalar, num_f_scalars, flat_size, num_chunks, max_track, point_order,
-                       ge_in, use_ge_in, scalar_csr=False):
+def schur_eliminate_ba(W, V, r, ptr, order, row_ptr, col_idx, blk, damp_e, f_scalar, num_f_scalars, flat_size,
+                       num_chunks, max_track, point_order, ge_in, use_ge_in, scalar_csr=False):
     """The same as :func:`schur_eliminate` for one camera-side argument and 3-d points.
 
     S is stored as the upper block triangle in block-CSR order (``row_ptr``, sorted ``col_idx``);

@@ -52,5 +52,6 @@ def make_linear_solver(problem, options: LinearSolverOptions) -> LinearSolver:
 __all__ = [
     "ConjugateGradientsSolver", "DenseSolver", "HAVE_CHOLMOD", "IterativeSchurSolver", "LinearSolver",
     "LinearSolverOptions", "LinearSolverSummary", "LinearSolverTermination", "LinearSolverType",
-    "DENSE_MAX_PARAMETERS", "OrderingType", "PreconditionerType", "options_for", "SparseSchurSolver", "TangentLayout", "make_linear_solver",
+    "DENSE_MAX_PARAMETERS", "OrderingType", "PreconditionerType", "options_for", "SparseSchurSolver", "TangentLayout",
+    "make_linear_solver",
 ]

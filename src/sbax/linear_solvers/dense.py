@@ -35,8 +35,10 @@ class DenseSolver(LinearSolver):
         g = self.layout.flatten(lin.gradient)
         L, info = torch.linalg.cholesky_ex(H)
         if int(info) != 0:
-            return None, LinearSolverSummary(LinearSolverTermination.FAILURE, 1, f"dense Cholesky failed: leading minor {int(info)} not positive")
+            return None, LinearSolverSummary(LinearSolverTermination.FAILURE, 1,
+                                             f"dense Cholesky failed: leading minor {int(info)} not positive")
         x = torch.cholesky_solve(-g[:, None], L)[:, 0]
         if not torch.isfinite(x).all():
-            return None, LinearSolverSummary(LinearSolverTermination.FAILURE, 1, "dense solve produced non-finite values")
+            return None, LinearSolverSummary(LinearSolverTermination.FAILURE, 1,
+                                             "dense solve produced non-finite values")
         return self.layout.unflatten(x), LinearSolverSummary(LinearSolverTermination.SUCCESS, 1, "dense Cholesky")

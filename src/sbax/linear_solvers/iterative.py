@@ -40,7 +40,8 @@ class PCGResult:
     message: str
 
 
-def pcg(apply_A, b: dict, apply_M, *, eta: float, max_iterations: int, min_iterations: int = 0, r_tolerance: float = 0.0) -> PCGResult:
+def pcg(apply_A, b: dict, apply_M, *, eta: float, max_iterations: int, min_iterations: int = 0,
+        r_tolerance: float = 0.0) -> PCGResult:
     """Preconditioned CG on dicts of tensors, with Ceres's η-based stopping and, as Ceres's
     ``r_tolerance``, stopping once ‖r‖ ≤ r_tolerance ‖b‖."""
     x = {n: torch.zeros_like(v) for n, v in b.items()}
@@ -57,7 +58,8 @@ def pcg(apply_A, b: dict, apply_M, *, eta: float, max_iterations: int, min_itera
         pAp = dot(p, Ap)
         if not (float(pAp) > 0.0) or not np.isfinite(float(pAp)):
             if it == 1:
-                return PCGResult(x, it, LinearSolverTermination.FAILURE, f"matrix is not positive definite (pᵀAp = {float(pAp):.3e})")
+                return PCGResult(x, it, LinearSolverTermination.FAILURE,
+                                 f"matrix is not positive definite (pᵀAp = {float(pAp):.3e})")
             return PCGResult(x, it, LinearSolverTermination.SUCCESS, "stopped at loss of positive curvature")
         alpha = rz / pAp
         for n in x:
@@ -67,18 +69,21 @@ def pcg(apply_A, b: dict, apply_M, *, eta: float, max_iterations: int, min_itera
         Q1 = -0.5 * float(dot(x, {n: b[n] + r[n] for n in b}))
         zeta = it * (Q1 - Q0) / Q1 if Q1 != 0 else 0.0
         if eta > 0 and zeta < eta and it >= min_iterations:
-            return PCGResult(x, it, LinearSolverTermination.SUCCESS, f"iteration {it}: i (Q_i - Q_i-1)/Q_i = {zeta:.3e} < eta = {eta:.1e}")
+            return PCGResult(x, it, LinearSolverTermination.SUCCESS,
+                             f"iteration {it}: i (Q_i - Q_i-1)/Q_i = {zeta:.3e} < eta = {eta:.1e}")
         Q0 = Q1
         norm_r = float(torch.sqrt(dot(r, r)))
         if norm_r <= r_tolerance * norm_b and it >= min_iterations:
-            return PCGResult(x, it, LinearSolverTermination.SUCCESS, f"iteration {it}: |r| = {norm_r:.3e} <= {r_tolerance:.1e} |b|")
+            return PCGResult(x, it, LinearSolverTermination.SUCCESS,
+                             f"iteration {it}: |r| = {norm_r:.3e} <= {r_tolerance:.1e} |b|")
         z = apply_M(r)
         rz_new = dot(r, z)
         beta = rz_new / rz
         rz = rz_new
         for n in p:
             p[n] = z[n] + beta * p[n]
-    return PCGResult(x, max_iterations, LinearSolverTermination.NO_CONVERGENCE, f"reached max_num_iterations = {max_iterations}")
+    return PCGResult(x, max_iterations, LinearSolverTermination.NO_CONVERGENCE,
+                     f"reached max_num_iterations = {max_iterations}")
 
 
 def _block_inverse(blocks: torch.Tensor, diag: torch.Tensor) -> torch.Tensor:
@@ -149,7 +154,8 @@ class ImplicitSchur:
         """Switches ``apply`` to the numba kernel (CPU, float64, one camera-side argument, 3-d points)."""
         from sbax import kernels
 
-        if not (len(self.f_pos) == 1 and self.V.shape[2] == 3 and kernels.use_kernels(self.V) and self.V.dtype == torch.float64):
+        if (not (len(self.f_pos) == 1 and self.V.shape[2] == 3 and kernels.use_kernels(self.V)
+                 and self.V.dtype == torch.float64)):
             return self
         from sbax.kernels.schur import implicit_schur_apply
 
@@ -197,7 +203,8 @@ class ImplicitSchur:
         """The camera diagonal blocks from the numba kernel, or None when it does not apply."""
         from sbax import kernels
 
-        if not (len(self.f_pos) == 1 and self.V.shape[2] == 3 and kernels.use_kernels(self.V) and self.V.dtype == torch.float64):
+        if (not (len(self.f_pos) == 1 and self.V.shape[2] == 3 and kernels.use_kernels(self.V)
+                 and self.V.dtype == torch.float64)):
             return None
         from sbax.kernels.schur import camera_diagonal_blocks
 
@@ -228,7 +235,8 @@ class ImplicitSchur:
         return out
 
     def block_diagonal_s(self):
-        """Diagonal blocks of S: B_cc − Σ_{i in c} E_i C⁻¹ E_iᵀ (duplicate observations of a point in one camera are ignored)."""
+        """Diagonal blocks of S: B_cc − Σ_{i in c} E_i C⁻¹ E_iᵀ (duplicate observations of a point in one
+        camera are ignored)."""
         compiled = self._compiled_blocks(True)
         if compiled is not None:
             return compiled
@@ -296,7 +304,8 @@ class IterativeSchurSolver(LinearSolver):
         if S_op.ok:
             S_op.compiled(self._point_order(S_op))
         if not S_op.ok:
-            return None, LinearSolverSummary(LinearSolverTermination.FAILURE, 0, "a point block C_p is not positive definite")
+            return None, LinearSolverSummary(LinearSolverTermination.FAILURE, 0,
+                                             "a point block C_p is not positive definite")
         kind = self.options.preconditioner
         if kind == PreconditionerType.IDENTITY:
             apply_M = lambda r: r  # noqa: E731
@@ -310,13 +319,15 @@ class IterativeSchurSolver(LinearSolver):
             blocks = S_op.block_diagonal_s()
             inv = {n: _block_inverse(blocks[n], damping[n]) for n in blocks}
             apply_M = lambda r: _apply_blocks(inv, r)  # noqa: E731
-        res = pcg(S_op.apply, S_op.rhs(), apply_M, eta=eta, max_iterations=self.options.max_num_iterations, min_iterations=self.options.min_num_iterations, r_tolerance=self.options.r_tolerance)
+        res = pcg(S_op.apply, S_op.rhs(), apply_M, eta=eta, max_iterations=self.options.max_num_iterations,
+                  min_iterations=self.options.min_num_iterations, r_tolerance=self.options.r_tolerance)
         if res.termination == LinearSolverTermination.FAILURE:
             return None, LinearSolverSummary(res.termination, res.iterations, res.message)
         step = dict(res.x)
         step[S_op.e_name] = S_op.back_substitute(res.x)
         if not all(torch.isfinite(v).all() for v in step.values()):
-            return None, LinearSolverSummary(LinearSolverTermination.FAILURE, res.iterations, "PCG produced non-finite values")
+            return None, LinearSolverSummary(LinearSolverTermination.FAILURE, res.iterations,
+                                             "PCG produced non-finite values")
         return step, LinearSolverSummary(res.termination, res.iterations, res.message)
 
     def _cluster_jacobi(self, S_op: ImplicitSchur, damping):
@@ -341,9 +352,11 @@ class IterativeSchurSolver(LinearSolver):
             order = np.argsort(label, kind="stable")
             starts = np.concatenate([[0], np.cumsum(counts)])[:-1]
             slot[order] = np.arange(g.num_blocks) - np.repeat(starts, counts)
-            _, _, _, oi, oj = observation_pairs(rg.indices[S_op.e_pos].cpu().numpy(), self.problem.parameter_groups[S_op.e_name].num_blocks)
+            _, _, _, oi, oj = observation_pairs(rg.indices[S_op.e_pos].cpu().numpy(),
+                                                self.problem.parameter_groups[S_op.e_name].num_blocks)
             keep = (label[cams_np[oi]] == label[cams_np[oj]])
-            self._clusters = tuple(torch.as_tensor(a, device=dev) for a in (label, slot, oi[keep], oj[keep])) + (int(counts.max()),)
+            self._clusters = tuple(torch.as_tensor(a, device=dev)
+                                   for a in (label, slot, oi[keep], oj[keep])) + (int(counts.max()),)
         label, slot, oi, oj, size = self._clusters
         num_clusters = int(label.max()) + 1
         J = S_op.gl.jacobians[fk]
@@ -398,7 +411,8 @@ class ConjugateGradientsSolver(LinearSolver):
         blocks = lin.block_diagonal()
         inv = {n: _block_inverse(blocks[n], damping[n]) for n in blocks}
         b = {n: -v for n, v in lin.gradient.items()}
-        res = pcg(apply_A, b, lambda r: _apply_blocks(inv, r), eta=eta, max_iterations=self.options.max_num_iterations, min_iterations=self.options.min_num_iterations, r_tolerance=self.options.r_tolerance)
+        res = pcg(apply_A, b, lambda r: _apply_blocks(inv, r), eta=eta, max_iterations=self.options.max_num_iterations,
+                  min_iterations=self.options.min_num_iterations, r_tolerance=self.options.r_tolerance)
         if res.termination == LinearSolverTermination.FAILURE:
             return None, LinearSolverSummary(res.termination, res.iterations, res.message)
         return res.x, LinearSolverSummary(res.termination, res.iterations, res.message)

@@ -168,7 +168,8 @@ def upper_scalar_csr(row_ptr, col, d, num_blocks):
     rows_of = np.repeat(np.arange(num_blocks, dtype=np.int64), nb)
     indices = np.empty(total, dtype=np.int32 if num_blocks * d < np.iinfo(np.int32).max else np.int64)
     for yy in range(d):  # d passes over the blocks, each a vectorised scatter
-        pos = starts[rows_of, yy][:, None] + (np.arange(col.size, dtype=np.int64) - row_ptr[rows_of])[:, None] * d + y[None, :]
+        in_row = np.arange(col.size, dtype=np.int64) - row_ptr[rows_of]  # each block's place in its row
+        pos = starts[rows_of, yy][:, None] + in_row[:, None] * d + y[None, :]
         indices[pos.ravel()] = block_cols.ravel()
     if num_blocks and not np.array_equal(np.asarray(col)[row_ptr[:-1]], np.arange(num_blocks)):
         raise ValueError("upper_scalar_csr: every block-row must start with its diagonal block")
@@ -199,7 +200,8 @@ class SchurStructure:
         if len(touching) != 1 or len(problem.residual_groups) != 1:
             raise ValueError(
                 "the Schur solvers support one residual group that uses the eliminated group "
-                f"{e_name!r}; this problem has {len(problem.residual_groups)} residual groups. Use --linear-solver cg or dense"
+                f"{e_name!r}; this problem has {len(problem.residual_groups)} residual "
+                "groups. Use --linear-solver cg or dense"
             )
         rg = touching[0]
         if rg.arguments.count(e_name) != 1:
@@ -219,7 +221,8 @@ class SchurStructure:
             block_offset[n] = off
             off += groups[n].num_blocks
         self.num_f_blocks = off
-        block_dim = np.concatenate([np.full(groups[n].num_blocks, groups[n].block_size) for n in self.f_names]).astype(np.int64)
+        block_dim = np.concatenate([np.full(groups[n].num_blocks, groups[n].block_size)
+                                    for n in self.f_names]).astype(np.int64)
         block_scalar = np.concatenate([[0], np.cumsum(block_dim)])[:-1]
         self.block_dim, self.block_scalar = block_dim, block_scalar
 
@@ -251,7 +254,8 @@ class SchurStructure:
             uniq = rows_of * NB + self.block_col
             P = int((counts * (counts + 1) // 2).sum())
         else:
-            self.order, self.ptr, self.pair_ptr, obs_i, obs_j = observation_pairs(e_idx, self.num_points, self.blk[:, 0] if A else None)
+            self.order, self.ptr, self.pair_ptr, obs_i, obs_j = observation_pairs(e_idx, self.num_points,
+                                                                                  self.blk[:, 0] if A else None)
             counts = np.diff(self.ptr)
             P = int(self.pair_ptr[-1])
             same = obs_i == obs_j
@@ -289,7 +293,8 @@ class SchurStructure:
         self.scalar_csr = bool(scalar_csr and self.compact and NB)
         if self.scalar_csr:  # the kernel writes S as the scalar CSR of its upper block triangle
             d = int(block_dim[0])
-            self.csr_indptr, self.csr_indices, self.diag_pos = upper_scalar_csr(self.block_row_ptr, self.block_col, d, NB)
+            self.csr_indptr, self.csr_indices, self.diag_pos = upper_scalar_csr(self.block_row_ptr, self.block_col,
+                                                                                d, NB)
             # In the CSC view a diagonal block's lower half reads the kernel's upper half (element (y, x)
             # lands at (x, y)); the kernel computes the two halves separately, so they differ in their
             # last bits. Swapping the strict halves after the elimination hands CHOLMOD the same
@@ -305,7 +310,8 @@ class SchurStructure:
             self.csc_perm, self.csc_indices, self.csc_indptr = symmetric_block_csc(
                 self.block_row_ptr, self.block_col, int(block_dim[0]), NB)
         else:
-            self.csc_perm, self.csc_indices, self.csc_indptr = _coo_gather(lo, hi, flat_off, block_dim, block_scalar, nf)
+            self.csc_perm, self.csc_indices, self.csc_indptr = _coo_gather(lo, hi, flat_off, block_dim,
+                                                                           block_scalar, nf)
         # Flat positions of the scalar diagonal, in the layout's scalar order.
         diag_slot = flat_off[:-1][np.searchsorted(uniq, diag_keys)]
         within = np.concatenate([np.arange(d) * (d + 1) for d in block_dim]) if NB else np.zeros(0, np.int64)
@@ -326,7 +332,8 @@ def eliminate(structure: SchurStructure, lin, damping, num_threads: int = 2):
     gl = lin.groups[0]
     # CHOLMOD runs on the CPU in float64: tensors on another device or in float32 are copied.
     host = lambda t: t.detach().to("cpu", torch.float64).contiguous().numpy()  # noqa: E731
-    W = host(gl.jacobians[structure.f_pos[0]] if len(structure.f_pos) == 1 else torch.cat([gl.jacobians[k] for k in structure.f_pos], -1))
+    W = host(gl.jacobians[structure.f_pos[0]] if len(structure.f_pos) == 1
+             else torch.cat([gl.jacobians[k] for k in structure.f_pos], -1))
     V = host(gl.jacobians[structure.e_pos])
     r = host(gl.residuals)
     damp_e = host(damping[structure.e_name])
@@ -390,7 +397,8 @@ class SparseSchurSolver(LinearSolver):
         dev = lin.cost.device
         S, rhs, Cinv, ge, ok = eliminate(st, lin, damping, self.options.num_threads)
         if not ok:
-            return None, LinearSolverSummary(LinearSolverTermination.FAILURE, 1, "a point block C_p is not positive definite")
+            return None, LinearSolverSummary(LinearSolverTermination.FAILURE, 1,
+                                             "a point block C_p is not positive definite")
         A = st.matrix(S)
         try:
             factor = self._factorize(A)
@@ -399,7 +407,8 @@ class SparseSchurSolver(LinearSolver):
             return None, LinearSolverSummary(LinearSolverTermination.FAILURE, 1, f"factorisation failed: {exc}")
         x = np.asarray(x).reshape(-1)
         if not np.all(np.isfinite(x)):
-            return None, LinearSolverSummary(LinearSolverTermination.FAILURE, 1, "factorisation produced non-finite values")
+            return None, LinearSolverSummary(LinearSolverTermination.FAILURE, 1,
+                                             "factorisation produced non-finite values")
         dtype = lin.cost.dtype
         df = st.layout.unflatten(torch.from_numpy(x).to(dev, dtype))
         de = back_substitute(st, lin, df, torch.from_numpy(Cinv).to(dev, dtype), torch.from_numpy(ge).to(dev, dtype))

@@ -61,8 +61,8 @@ def _optimizer(kind: FirstOrderType, params, o: FirstOrderOptions):
 class FirstOrderMinimizer:
     """``minimize(values)`` with one torch optimiser; the summary has one record per step."""
 
-    def __init__(self, problem, evaluator, kind: FirstOrderType | str, options: FirstOrderOptions, max_num_iterations: int,
-                 max_solver_time_in_seconds: float = math.inf, callbacks=None):
+    def __init__(self, problem, evaluator, kind: FirstOrderType | str, options: FirstOrderOptions,
+                 max_num_iterations: int, max_solver_time_in_seconds: float = math.inf, callbacks=None):
         options.validate()
         self.problem = problem
         self.evaluator = evaluator
@@ -94,8 +94,10 @@ class FirstOrderMinimizer:
             if math.isfinite(cost) and cost < best_cost:
                 best, best_cost = {n: p.clone() for n, p in params.items()}, cost
             grad = lin.gradient
-            record = IterationSummary(it, cost, gradient_max_norm=max(float(g.abs().max()) for g in grad.values() if g.numel()),
-                                      step_is_successful=math.isfinite(cost), cumulative_time_s=time.perf_counter() - start)
+            record = IterationSummary(it, cost,
+                                      gradient_max_norm=max(float(g.abs().max()) for g in grad.values() if g.numel()),
+                                      step_is_successful=math.isfinite(cost),
+                                      cumulative_time_s=time.perf_counter() - start)
             records.append(record)
             if not notify(self.callbacks, record):
                 termination, message = TerminationType.USER_SUCCESS, STOPPED_BY_CALLBACK

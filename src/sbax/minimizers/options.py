@@ -64,7 +64,8 @@ class TrustRegionOptions:
             raise ValueError(f"max_num_iterations must be >= 0, got {self.max_num_iterations}")
         if self.max_num_consecutive_invalid_steps < 0:
             raise ValueError("max_num_consecutive_invalid_steps must be >= 0")
-        for name in ("function_tolerance", "gradient_tolerance", "parameter_tolerance", "max_solver_time_in_seconds", "min_relative_decrease"):
+        for name in ("function_tolerance", "gradient_tolerance", "parameter_tolerance", "max_solver_time_in_seconds",
+                     "min_relative_decrease"):
             if getattr(self, name) < 0:
                 raise ValueError(f"{name} must be >= 0, got {getattr(self, name)}")
         if not 0 < self.eta <= 1:

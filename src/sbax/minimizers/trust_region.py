@@ -146,8 +146,8 @@ class TrustRegionMinimizer:
     >>> # see sbax.solver.solve for the usual entry point
     """
 
-    def __init__(self, problem: Problem, evaluator: EvaluatorLike, linear_solver: LinearSolverLike, options: TrustRegionOptions,
-                 callbacks: list[Callback] | None = None,
+    def __init__(self, problem: Problem, evaluator: EvaluatorLike, linear_solver: LinearSolverLike,
+                 options: TrustRegionOptions, callbacks: list[Callback] | None = None,
                  before_iteration: IterationHook | None = None, state_callbacks: list[StateCallback] | None = None,
                  components: dict | None = None):
         """``components``: name -> object with ``state_dict()`` / ``load_state_dict(d)`` whose
@@ -238,7 +238,8 @@ class TrustRegionMinimizer:
             if not self._notify(record):
                 return finish(TerminationType.USER_SUCCESS, STOPPED_BY_CALLBACK, x, cost, initial_cost)
             if grad_norm <= o.gradient_tolerance:
-                return finish(TerminationType.CONVERGENCE, gradient_tolerance_reached(grad_norm, o.gradient_tolerance), x, cost, initial_cost)
+                return finish(TerminationType.CONVERGENCE, gradient_tolerance_reached(grad_norm, o.gradient_tolerance),
+                              x, cost, initial_cost)
             invalid_steps = 0
             iteration = 0
         else:
@@ -268,13 +269,17 @@ class TrustRegionMinimizer:
             while True:
                 self._snapshot(iteration, x, cost, initial_cost, scaling, invalid_steps, records, now())
                 if interrupt.requested:
-                    return finish(TerminationType.USER_INTERRUPT, f"Interrupted ({interrupt.signal_name}) after iteration {iteration}; the best point reached is kept.",
+                    return finish(TerminationType.USER_INTERRUPT,
+                                  f"Interrupted ({interrupt.signal_name}) after iteration {iteration}; "
+                                  "the best point reached is kept.",
                                   x, cost, initial_cost)
                 if iteration >= o.max_num_iterations:
-                    return finish(TerminationType.NO_CONVERGENCE, max_iterations_reached(iteration), x, cost, initial_cost)
+                    return finish(TerminationType.NO_CONVERGENCE, max_iterations_reached(iteration), x, cost,
+                                  initial_cost)
                 elapsed = now()
                 if elapsed >= o.max_solver_time_in_seconds:
-                    return finish(TerminationType.NO_CONVERGENCE, max_time_reached(elapsed, o.max_solver_time_in_seconds), x, cost, initial_cost)
+                    return finish(TerminationType.NO_CONVERGENCE,
+                                  max_time_reached(elapsed, o.max_solver_time_in_seconds), x, cost, initial_cost)
                 iteration += 1
                 iter_start = time.perf_counter()
                 if self.before_iteration is not None:
@@ -285,8 +290,9 @@ class TrustRegionMinimizer:
                 with self.times.phase("linear_solver", self._device()):
                     result = self.strategy.compute_step(lin, scaling)
                 step = result.step
+                linear_iterations = result.linear_summary.num_iterations if result.linear_summary else 0
                 record = IterationSummary(iteration, cost, trust_region_radius=radius_before,
-                                          linear_solver_iterations=result.linear_summary.num_iterations if result.linear_summary else 0,
+                                          linear_solver_iterations=linear_iterations,
                                           num_clusters=self.linear_solver.num_clusters)
                 model_change = float("nan")
                 own_model = result.linear_summary.model_cost_change if result.linear_summary else None
@@ -295,7 +301,8 @@ class TrustRegionMinimizer:
                         model_change = float(own_model)
                     else:
                         Js = lin.j(step)
-                        model_change = -float(sum(((gl.residuals + 0.5 * y) * y).sum() for gl, y in zip(lin.groups, Js)))
+                        model_change = -float(sum(((gl.residuals + 0.5 * y) * y).sum()
+                                                  for gl, y in zip(lin.groups, Js)))
                 by_cost = StepAcceptance(o.step_acceptance) == StepAcceptance.COST_DECREASE
                 valid = step is not None and math.isfinite(model_change) and (model_change > 0.0 or by_cost)
                 if not valid:
@@ -307,7 +314,10 @@ class TrustRegionMinimizer:
                         return finish(TerminationType.USER_SUCCESS, STOPPED_BY_CALLBACK, x, cost, initial_cost)
                     if invalid_steps > o.max_num_consecutive_invalid_steps:
                         why = result.linear_summary.message if result.linear_summary else "no step"
-                        return finish(TerminationType.FAILURE, f"Number of consecutive invalid steps more than max_num_consecutive_invalid_steps: {o.max_num_consecutive_invalid_steps} ({why})", x, cost, initial_cost)
+                        return finish(TerminationType.FAILURE,
+                                      "Number of consecutive invalid steps more than "
+                                      "max_num_consecutive_invalid_steps: "
+                                      f"{o.max_num_consecutive_invalid_steps} ({why})", x, cost, initial_cost)
                     continue
                 invalid_steps = 0
                 candidate = _plus(self.problem, x, step)
@@ -320,10 +330,15 @@ class TrustRegionMinimizer:
                 ptol = o.parameter_tolerance * (x_norm + o.parameter_tolerance)
                 if step_norm <= ptol:
                     close(record, False, iter_start)
-                    return finish(TerminationType.CONVERGENCE, f"Parameter tolerance reached. Relative step_norm: {step_norm / (x_norm + o.parameter_tolerance):.6e} <= {o.parameter_tolerance:.6e}.", x, cost, initial_cost)
+                    return finish(TerminationType.CONVERGENCE,
+                                  "Parameter tolerance reached. Relative step_norm: "
+                                  f"{step_norm / (x_norm + o.parameter_tolerance):.6e} <= {o.parameter_tolerance:.6e}.",
+                                  x, cost, initial_cost)
                 if math.isfinite(candidate_cost) and abs(cost_change) <= o.function_tolerance * cost:
                     close(record, False, iter_start)
-                    return finish(TerminationType.CONVERGENCE, function_tolerance_reached(cost_change, cost, o.function_tolerance), x, cost, initial_cost)
+                    return finish(TerminationType.CONVERGENCE,
+                                  function_tolerance_reached(cost_change, cost, o.function_tolerance), x, cost,
+                                  initial_cost)
                 if not math.isfinite(candidate_cost):
                     rho = -math.inf
                 elif model_change > 0.0:
@@ -349,13 +364,19 @@ class TrustRegionMinimizer:
                 if not close(record, success, iter_start):
                     return finish(TerminationType.USER_SUCCESS, STOPPED_BY_CALLBACK, x, cost, initial_cost)
                 if success and grad_norm <= o.gradient_tolerance:
-                    return finish(TerminationType.CONVERGENCE, gradient_tolerance_reached(grad_norm, o.gradient_tolerance), x, cost, initial_cost)
+                    return finish(TerminationType.CONVERGENCE,
+                                  gradient_tolerance_reached(grad_norm, o.gradient_tolerance), x, cost, initial_cost)
                 if self.strategy.radius < o.min_trust_region_radius:
-                    return finish(TerminationType.CONVERGENCE, f"Minimum trust region radius reached. Trust region radius: {self.strategy.radius:.6e} <= {o.min_trust_region_radius:.6e}", x, cost, initial_cost)
+                    return finish(TerminationType.CONVERGENCE,
+                                  "Minimum trust region radius reached. Trust region radius: "
+                                  f"{self.strategy.radius:.6e} <= {o.min_trust_region_radius:.6e}", x, cost,
+                                  initial_cost)
         except (KeyboardInterrupt, SystemError) as exc:
             if not _interrupted(exc):
                 raise
-            return finish(TerminationType.USER_INTERRUPT, f"Interrupted ({interrupt.signal_name}) in iteration {iteration}; the best point reached is kept.",
+            return finish(TerminationType.USER_INTERRUPT,
+                          f"Interrupted ({interrupt.signal_name}) in iteration {iteration}; "
+                          "the best point reached is kept.",
                           x, cost, initial_cost)
         finally:
             interrupt.restore()

@@ -58,14 +58,16 @@ def cmd_view(args) -> int:
     from sbax.viz.html import ViewOptions, write_view_html
 
     out = _output(args.output, ".html", [args.path, args.compare])
-    options = ViewOptions(colouring=args.color, max_points=args.max_points or None, max_cameras=args.max_cameras or None,
-                          seed=args.seed, clustering=_clustering(args), point_size=args.point_size)
+    options = ViewOptions(colouring=args.color, max_points=args.max_points or None,
+                          max_cameras=args.max_cameras or None, seed=args.seed, clustering=_clustering(args),
+                          point_size=args.point_size)
     options.validate()
     datas = _scene_datas(args)
     with atomic_output(out, make_parents=False) as tmp:
         notes = write_view_html(tmp, datas, options)
     size = out.stat().st_size / 2**20
-    print(f"wrote {out} ({size:.1f} MB, opens without network): " + (notes and "; ".join(notes) or "all points and cameras shown"))
+    shown = notes and "; ".join(notes) or "all points and cameras shown"
+    print(f"wrote {out} ({size:.1f} MB, opens without network): " + shown)
     return 0
 
 
@@ -73,7 +75,8 @@ def cmd_plot_scene(args) -> int:
     from sbax.viz.figures import save_figure, scene_views_figure
 
     out = _output(args.output, ".png", [args.path, args.compare])
-    fig = scene_views_figure(_scene_datas(args), colouring=args.color, max_points=args.max_points or None, seed=args.seed)
+    fig = scene_views_figure(_scene_datas(args), colouring=args.color, max_points=args.max_points or None,
+                             seed=args.seed)
     with atomic_output(out, make_parents=False) as tmp:
         save_figure(fig, tmp, dpi=args.dpi)
     print(f"wrote {out}")
@@ -104,7 +107,8 @@ def cmd_plot_clusters(args) -> int:
                                   name=Path(args.path).name, max_edges=args.max_edges, show_cut_edges=args.cut_edges)
     with atomic_output(out, make_parents=False) as tmp:
         save_figure(fig, tmp, dpi=args.dpi)
-    counts = ", ".join(f"seed {s}: {int(lab.max()) + 1 if lab.size else 0} clusters" for s, lab in zip(args.seeds, labels))
+    counts = ", ".join(f"seed {s}: {int(lab.max()) + 1 if lab.size else 0} clusters"
+                       for s, lab in zip(args.seeds, labels))
     print(f"wrote {out} ({counts})")
     return 0
 
@@ -115,18 +119,23 @@ def _add_scene_arguments(p: argparse.ArgumentParser, max_points: int) -> None:
     p.add_argument("--names", nargs="+", help="titles of the scenes (default: the file name, or before/after)")
     p.add_argument("--color", default="error", choices=values(Colouring),
                    help="points coloured by mean reprojection error (px), track length, or camera cluster")
-    p.add_argument("--max-points", type=COUNT, default=max_points, help="decimate larger scenes to this many points (0: all)")
+    p.add_argument("--max-points", type=COUNT, default=max_points,
+                   help="decimate larger scenes to this many points (0: all)")
     p.add_argument("--seed", type=SEED, default=0, help="seed of the decimation sample")
-    p.add_argument("--max-cluster-size", type=COUNT, default=100, help="--color cluster: Γ, as in sbax solve (0: one cluster)")
-    p.add_argument("--cluster-seed", type=SEED, default=0, help="--color cluster: the clustering's seed (as sbax solve --seed)")
+    p.add_argument("--max-cluster-size", type=COUNT, default=100,
+                   help="--color cluster: Γ, as in sbax solve (0: one cluster)")
+    p.add_argument("--cluster-seed", type=SEED, default=0,
+                   help="--color cluster: the clustering's seed (as sbax solve --seed)")
 
 
 def add_viz_parsers(sub) -> None:
     """Registers the picture subcommands on the ``sbax`` subparsers."""
     p = sub.add_parser("view", help="interactive 3D view of a scene (self-contained HTML)")
     _add_scene_arguments(p, 100_000)
-    p.add_argument("--max-cameras", type=COUNT, default=5000, help="decimate larger scenes to this many cameras (0: all)")
-    p.add_argument("--point-size", type=float_in(0.0, 100.0, above=True), default=2.0, help="marker size of the points, pixels")
+    p.add_argument("--max-cameras", type=COUNT, default=5000,
+                   help="decimate larger scenes to this many cameras (0: all)")
+    p.add_argument("--point-size", type=float_in(0.0, 100.0, above=True), default=2.0,
+                   help="marker size of the points, pixels")
     p.add_argument("--output", required=True, help="the .html file to write")
     p.set_defaults(func=cmd_view)
 
@@ -148,7 +157,8 @@ def add_viz_parsers(sub) -> None:
     p.add_argument("path", help="a scene (BAL, Bundler .out, COLMAP folder, libmv .bin)")
     p.add_argument("--seeds", type=SEED, nargs="+", default=[0], help="one panel per seed")
     p.add_argument("--max-cluster-size", type=COUNT, default=100, help="Γ (0: one cluster)")
-    p.add_argument("--max-edges", type=COUNT, default=50_000, help="draw at most this many (the heaviest) intra-cluster edges")
+    p.add_argument("--max-edges", type=COUNT, default=50_000,
+                   help="draw at most this many (the heaviest) intra-cluster edges")
     p.add_argument("--cut-edges", action="store_true", help="also draw the edges between clusters, in grey")
     p.add_argument("--dpi", type=DPI, default=100, help="resolution of the PNG")
     p.add_argument("--output", required=True, help="the .png file to write")

@@ -107,7 +107,8 @@ def scene_views_figure(datas: list[SceneData], *, colouring: Colouring | str = C
     for col, (d, sample, pts) in enumerate(zip(datas, samples, shown)):
         label = f"{d.name}: " if d.name else ""
         if sample is not None:
-            notes.append(f"{label}{_fmt(sample.size)} of {_fmt(d.num_points)} points shown (seeded sample, seed {seed})")
+            notes.append(f"{label}{_fmt(sample.size)} of {_fmt(d.num_points)} points shown "
+                         f"(seeded sample, seed {seed})")
         values = d.point_values(colouring) if sample is None else d.point_values(colouring)[sample]
         finite = np.isfinite(pts).all(1)
         has_value = finite & np.isfinite(values)
@@ -126,10 +127,11 @@ def scene_views_figure(datas: list[SceneData], *, colouring: Colouring | str = C
                        linewidths=0, rasterized=True)
             if colouring == Colouring.CLUSTER:
                 idx = cluster_colour_index(values[has_value].astype(np.int64), len(palette))
-                ax.scatter(p2[has_value, h], p2[has_value, v], s=0.6, c=np.array(palette)[idx], linewidths=0, rasterized=True)
+                ax.scatter(p2[has_value, h], p2[has_value, v], s=0.6, c=np.array(palette)[idx], linewidths=0,
+                           rasterized=True)
             else:
-                mappable = ax.scatter(p2[has_value, h], p2[has_value, v], s=0.6, c=values[has_value], cmap=ERROR_COLOURSCALE.lower(),
-                                      norm=norm, linewidths=0, rasterized=True)
+                mappable = ax.scatter(p2[has_value, h], p2[has_value, v], s=0.6, c=values[has_value],
+                                      cmap=ERROR_COLOURSCALE.lower(), norm=norm, linewidths=0, rasterized=True)
             ax.add_collection(LineCollection(seg2[:, :, [h, v]], colors=seg_colours, linewidths=0.7))
             ax.set_xlim(bounds[0, h], bounds[1, h])
             ax.set_ylim(bounds[0, v], bounds[1, v])
@@ -138,16 +140,19 @@ def scene_views_figure(datas: list[SceneData], *, colouring: Colouring | str = C
             ax.set_xlabel(f"PC{h + 1}", fontsize=8)
             ax.set_ylabel(f"{view}: PC{v + 1}" + (f" (×{stretch[row]:.2g})" if stretch[row] > 1 else ""), fontsize=8)
             if row == 0:
-                stats = (f"mean reprojection error {error_measure(d.observation_errors).mean_px:.3g} px" if d.num_observations
+                stats = (f"mean reprojection error {error_measure(d.observation_errors).mean_px:.3g} px"
+                         if d.num_observations
                          else "no observations")
-                ax.set_title(f"{d.name or 'scene'} — {_fmt(d.num_cameras)} cameras, {_fmt(d.num_points)} points, {stats}", fontsize=9)
+                ax.set_title(f"{d.name or 'scene'} — {_fmt(d.num_cameras)} cameras, "
+                             f"{_fmt(d.num_points)} points, {stats}", fontsize=9)
         missing = int((~finite).sum()) + int((~np.isfinite(d.centres).all(1)).sum())
         if missing:
             notes.append(f"{label}{missing} points/cameras with non-finite coordinates not drawn")
     if mappable is not None:
         what = "mean reprojection error per point [px]" if colouring == Colouring.ERROR else "track length"
         fig.colorbar(mappable, ax=fig.axes, shrink=0.8, label=what)
-    fig.suptitle("top and side views on the principal axes PC1–PC3 of the scene (×k: vertical stretch)" + ("\n" + "; ".join(notes) if notes else ""), fontsize=10)
+    fig.suptitle("top and side views on the principal axes PC1–PC3 of the scene (×k: vertical stretch)"
+                 + ("\n" + "; ".join(notes) if notes else ""), fontsize=10)
     return fig
 
 
@@ -173,7 +178,8 @@ def error_histogram_figure(datas: list[SceneData], *, bins: int = 60, width: flo
         med = measure.median_px
         text = (f"{d.name or f'scene {i + 1}'}: {measure.short()}, "
                 f"{_fmt(d.num_observations)} observations" + (f" ({_fmt(bad)} non-finite)" if bad else ""))
-        ax.hist(np.clip(e, lo, hi), bins=edges, histtype="step", linewidth=1.6, color=colours[i % len(colours)], label=text)
+        ax.hist(np.clip(e, lo, hi), bins=edges, histtype="step", linewidth=1.6, color=colours[i % len(colours)],
+                label=text)
         if e.size:
             ax.axvline(med, color=colours[i % len(colours)], linestyle="--", linewidth=0.8)
     ax.set_xscale("log")
@@ -230,10 +236,12 @@ def clusters_figure(scene: Scene, *, seeds=(0,), max_cluster_size: int | None = 
         keep = np.flatnonzero(intra)
         if keep.size > max_edges:
             keep = keep[np.argsort(-graph.weights[keep], kind="stable")[:max_edges]]
-            notes.append(f"seed {seed}: the {_fmt(max_edges)} heaviest of {_fmt(int(intra.sum()))} intra-cluster edges drawn")
+            notes.append(f"seed {seed}: the {_fmt(max_edges)} heaviest of {_fmt(int(intra.sum()))} "
+                         "intra-cluster edges drawn")
         if show_cut_edges:
             cut = np.flatnonzero(ok_edge & ~intra)
-            ax.add_collection(LineCollection(np.stack([xy[u[cut]], xy[v[cut]]], 1), colors="#c8c8c8", linewidths=0.3, zorder=1))
+            ax.add_collection(LineCollection(np.stack([xy[u[cut]], xy[v[cut]]], 1), colors="#c8c8c8", linewidths=0.3,
+                                             zorder=1))
         widths = 0.3 + 1.7 * np.sqrt(graph.weights[keep] / wmax)
         colours = palette[cluster_colour_index(labels[u[keep]], len(palette))]
         ax.add_collection(LineCollection(np.stack([xy[u[keep]], xy[v[keep]]], 1), colors=colours, linewidths=widths,
@@ -250,7 +258,8 @@ def clusters_figure(scene: Scene, *, seeds=(0,), max_cluster_size: int | None = 
     gamma = max_cluster_size or "∞"
     missing = int((~finite).sum())
     title = (f"stochastic graph clustering of the camera graph, Γ = {gamma}: {name + ', ' if name else ''}"
-             f"{_fmt(scene.num_cameras)} cameras, {_fmt(graph.num_edges)} co-visibility edges (intra-cluster edges drawn)")
+             f"{_fmt(scene.num_cameras)} cameras, {_fmt(graph.num_edges)} co-visibility edges "
+             "(intra-cluster edges drawn)")
     if missing:
         notes.append(f"{missing} cameras with non-finite poses not drawn")
     fig.suptitle(title + ("\n" + "; ".join(notes) if notes else ""), fontsize=10)

@@ -118,11 +118,13 @@ def _colour_axis(colouring: Colouring, datas: list[SceneData]) -> _ColourAxis:
         palette = cluster_palette()
         return _ColourAxis(
             dict(colorscale=discrete_colourscale(palette), cmin=-0.5, cmax=len(palette) - 0.5, showscale=False),
-            lambda v: np.where(np.isfinite(v), cluster_colour_index(np.nan_to_num(v, nan=-1).astype(np.int64), len(palette)), np.nan),
+            lambda v: np.where(np.isfinite(v),
+                               cluster_colour_index(np.nan_to_num(v, nan=-1).astype(np.int64), len(palette)), np.nan),
         )
     values = np.concatenate([d.point_values(colouring) for d in datas] or [np.zeros(0)])
     values = values[np.isfinite(values)]
-    colorbar = dict(title=dict(text=title + (" [px]" if colouring == Colouring.ERROR else ""), side="right"), len=0.8, x=1.0, xanchor="right")
+    colorbar = dict(title=dict(text=title + (" [px]" if colouring == Colouring.ERROR else ""), side="right"), len=0.8,
+                    x=1.0, xanchor="right")
     if colouring == Colouring.ERROR:
         positive = values[values > 0]
         lo, hi = (np.quantile(np.log10(positive), [0.01, 0.99]) if positive.size else (-1.0, 1.0))
@@ -175,7 +177,8 @@ def _traces(d: SceneData, axis: _ColourAxis, options: ViewOptions, point_idx, ca
         why = {Colouring.ERROR: "no observation or a non-finite error", Colouring.TRACK_LENGTH: "no observation",
                Colouring.CLUSTER: "no observation"}[options.colouring]
         notes.append(f"{label}{_fmt(int(no_value.sum()))} points in grey: {why}")
-    value_name = {Colouring.ERROR: "mean reprojection error %{customdata[1]:.4g} px", Colouring.TRACK_LENGTH: "track length %{customdata[1]:.0f}",
+    value_name = {Colouring.ERROR: "mean reprojection error %{customdata[1]:.4g} px",
+                  Colouring.TRACK_LENGTH: "track length %{customdata[1]:.0f}",
                   Colouring.CLUSTER: "cluster %{customdata[1]:.0f}"}[options.colouring]
     v = idx[has_value]
     custom = np.stack([v, raw[has_value], d.track_lengths[v]], axis=1) if v.size else np.zeros((0, 3))
@@ -184,7 +187,8 @@ def _traces(d: SceneData, axis: _ColourAxis, options: ViewOptions, point_idx, ca
         x=xyz[has_value, 0], y=xyz[has_value, 1], z=xyz[has_value, 2], mode="markers", name="points",
         marker=dict(size=options.point_size, color=plotted[has_value], coloraxis="coloraxis", line=dict(width=0)),
         customdata=custom,
-        hovertemplate="point %{customdata[0]:.0f}<br>" + value_name + "<br>observations %{customdata[2]:.0f}<extra></extra>",
+        hovertemplate=("point %{customdata[0]:.0f}<br>" + value_name
+                       + "<br>observations %{customdata[2]:.0f}<extra></extra>"),
         **group,
     )
     grey = go.Scatter3d(
@@ -198,7 +202,8 @@ def _traces(d: SceneData, axis: _ColourAxis, options: ViewOptions, point_idx, ca
                      f"(seeded uniform sample, seed {options.seed + 1})")
         cams = np.intersect1d(cams, camera_idx)
     if d.num_cameras - int(d.finite_cameras.sum()):
-        notes.append(f"{label}{_fmt(d.num_cameras - int(d.finite_cameras.sum()))} cameras with non-finite poses not drawn")
+        notes.append(f"{label}{_fmt(d.num_cameras - int(d.finite_cameras.sum()))} "
+                     "cameras with non-finite poses not drawn")
     line = polyline_with_gaps(frustum_segments(d.centres[cams], d.camera_axes[cams], d.view_sign, frustum))
     if options.colouring == Colouring.CLUSTER and d.camera_labels is not None:
         per_vertex = np.repeat(axis.transform(d.camera_labels[cams].astype(np.float64)), 8 * 3)
@@ -246,7 +251,8 @@ def scene_figure(datas: list[SceneData], options: ViewOptions):
     colouring_text = _COLOUR_TITLES[options.colouring]
     if options.colouring == Colouring.CLUSTER:
         gamma = options.clustering.max_cluster_size or "∞"
-        counts = [len(np.unique(d.camera_labels)) for d in datas if d.camera_labels is not None and d.camera_labels.size]
+        counts = [len(np.unique(d.camera_labels)) for d in datas
+                  if d.camera_labels is not None and d.camera_labels.size]
         colouring_text += f" (stochastic graph clustering, Γ = {gamma}, seed {options.clustering.seed}: " \
                           f"{', '.join(map(str, counts))} clusters)"
     note_text = "<br>".join(notes) if notes else "all points and cameras shown"
