@@ -193,7 +193,8 @@ BAD_OPTIONS = [
     (["solve", "t.txt", "--max-epochs", "-2"], "argument --max-epochs: must be >= 0"),
     (["solve", "t.txt", "--linear-solver", "qr"], "argument --linear-solver: invalid choice: 'qr'"),
     (["solve", "t.txt", "--method", "ddlm", "--clustering", "louvain"], "--clustering must be stochastic or fixed"),
-    (["solve", "t.txt", "--method", "ddlm", "--checkpoint", "ck"], "the trust-region methods (lm, dogleg, stba) checkpoint"),
+    (["solve", "t.txt", "--method", "ddlm", "--checkpoint", "ck"],
+     "the trust-region methods (lm, dogleg, stba) checkpoint"),
     (["solve"], "solve: the following arguments are required: path"),
     (["check-jacobians", "t.txt", "--max-residuals", "0"], "argument --max-residuals: must be >= 1, got '0'"),
     (["check-jacobians", "t.txt", "--max-residuals", "-3"], "argument --max-residuals: must be >= 1"),
@@ -204,11 +205,16 @@ BAD_OPTIONS = [
     (["synth", "--pixel-noise", "nan", "--output", "x.txt"], "argument --pixel-noise: expected a finite number"),
     (["synth", "--outlier-fraction", "1.5", "--output", "x.txt"], "argument --outlier-fraction: must be <= 1"),
     (["synth", "--spec", "nope", "--output", "x.txt"], "unknown --spec 'nope'"),
-    (["perturb", "t.txt", "--point-sigma", "nan", "--camera-sigma", "0", "--output", "x.txt"], "argument --point-sigma: expected a finite number"),
-    (["perturb", "t.txt", "--point-sigma", "0", "--camera-sigma", "1e400", "--output", "x.txt"], "argument --camera-sigma: expected a finite number"),
-    (["perturb", "t.txt", "--point-sigma", "-1", "--camera-sigma", "0", "--output", "x.txt"], "argument --point-sigma: must be >= 0"),
-    (["perturb", "t.txt", "--point-sigma", "1e308", "--camera-sigma", "0", "--output", "x.txt"], "the perturbed points are not finite: point_sigma is too large"),
-    (["perturb", "t.txt", "--point-sigma", "0", "--camera-sigma", "0", "--rotation-sigma", "1e300", "--output", "x.txt"], "rotation_sigma is too large"),
+    (["perturb", "t.txt", "--point-sigma", "nan", "--camera-sigma", "0", "--output", "x.txt"],
+     "argument --point-sigma: expected a finite number"),
+    (["perturb", "t.txt", "--point-sigma", "0", "--camera-sigma", "1e400", "--output", "x.txt"],
+     "argument --camera-sigma: expected a finite number"),
+    (["perturb", "t.txt", "--point-sigma", "-1", "--camera-sigma", "0", "--output", "x.txt"],
+     "argument --point-sigma: must be >= 0"),
+    (["perturb", "t.txt", "--point-sigma", "1e308", "--camera-sigma", "0", "--output", "x.txt"],
+     "the perturbed points are not finite: point_sigma is too large"),
+    (["perturb", "t.txt", "--point-sigma", "0", "--camera-sigma", "0", "--rotation-sigma", "1e300", "--output",
+      "x.txt"], "rotation_sigma is too large"),
     (["view", "t.txt", "--point-size", "nan", "--output", "x.html"], "argument --point-size: expected a finite number"),
     (["view", "t.txt", "--point-size", "0", "--output", "x.html"], "argument --point-size: must be > 0"),
     (["view", "t.txt", "--max-points", "-1", "--output", "x.html"], "argument --max-points: must be >= 0"),
@@ -253,16 +259,20 @@ def _links(case: Path) -> None:
 
 
 BAD_OUTPUTS = [
-    (["solve", "t.txt", "--output", "t.txt"], "--output t.txt is the input: pass --overwrite to replace it (atomically)"),
+    (["solve", "t.txt", "--output", "t.txt"],
+     "--output t.txt is the input: pass --overwrite to replace it (atomically)"),
     (["solve", "t.txt", "--output", "link.txt"], "--output link.txt is the input"),
     (["solve", "link.txt", "--output", "t.txt"], "--output t.txt is the input"),
     (["solve", "t.txt", "--report-json", "t.txt"], "--report-json t.txt is the input; choose another path"),
     (["solve", "t.txt", "--log-csv", "link.txt"], "--log-csv link.txt is the input"),
     (["solve", "t.txt", "--checkpoint", "t.txt"], "--checkpoint t.txt is the input"),
-    (["solve", "t.txt", "--output", "o.txt", "--report-json", "o.txt"], "--output o.txt and --report-json o.txt name the same file"),
+    (["solve", "t.txt", "--output", "o.txt", "--report-json", "o.txt"],
+     "--output o.txt and --report-json o.txt name the same file"),
     (["solve", "t.txt", "--output", "o.txt", "--report-json", "o-link.json"], "name the same file"),
-    (["solve", "t.txt", "--report-json", "r.json", "--log-csv", "r.json"], "--report-json r.json and --log-csv r.json name the same file"),
-    (["solve", "t.txt", "--checkpoint", "ck", "--output", "ck/state.pt"], "--output ck/state.pt and --checkpoint ck name the same file"),
+    (["solve", "t.txt", "--report-json", "r.json", "--log-csv", "r.json"],
+     "--report-json r.json and --log-csv r.json name the same file"),
+    (["solve", "t.txt", "--checkpoint", "ck", "--output", "ck/state.pt"],
+     "--output ck/state.pt and --checkpoint ck name the same file"),
     (["solve", "t.txt", "--checkpoint", "ck", "--report-json", "ck"], "name the same file"),
     (["solve", "t.txt", "--output", "x.bin"], "--output x.bin: writing libmv problems is not supported"),
     (["solve", "t.txt", "--output", "nodir/o.txt"], "--output nodir/o.txt: the folder"),
@@ -280,7 +290,8 @@ BAD_OUTPUTS = [
     (["solve", "t.txt", "--output", "out.out", "--resume", "nock"], "nock: no such checkpoint folder"),
     (["solve", "p.bin", "--output", "x.txt"], "BAL stores SNAVELY cameras, this scene has LIBMV"),
     (["solve", "model", "--output", "model"], "--output model is the input: pass --overwrite"),
-    (["solve", "model", "--report-json", "model/r.json"], "--report-json model/r.json lies inside the input folder model"),
+    (["solve", "model", "--report-json", "model/r.json"],
+     "--report-json model/r.json lies inside the input folder model"),
     (["solve", "model", "--checkpoint", "model"], "--checkpoint model is the input"),
     (["solve", "model", "--output", "m.out"], "Bundler stores SNAVELY cameras"),
     (["view", "t.html", "--output", "t.html"], "--output t.html is the input: a picture never replaces its input"),
@@ -296,14 +307,17 @@ BAD_OUTPUTS = [
     (["plot-clusters", "t.png", "--output", "t.png"], "--output t.png is the input"),
     (["plot", "r.png", "--output", "r.png"], "--output r.png is the input"),
     (["plot", "r.png", "--output", "dir"], "the file name must end in .png"),
-    (["perturb", "t.txt", "--point-sigma", "1", "--camera-sigma", "1", "--output", "t.txt"], "--output t.txt is the input: perturb never overwrites its input"),
+    (["perturb", "t.txt", "--point-sigma", "1", "--camera-sigma", "1", "--output", "t.txt"],
+     "--output t.txt is the input: perturb never overwrites its input"),
     (["perturb", "t.txt", "--point-sigma", "1", "--camera-sigma", "1", "--output", "link.txt"], "is the input"),
-    (["perturb", "t.txt", "--point-sigma", "1", "--camera-sigma", "1", "--output", "x.bin"], "writing libmv problems is not supported"),
+    (["perturb", "t.txt", "--point-sigma", "1", "--camera-sigma", "1", "--output", "x.bin"],
+     "writing libmv problems is not supported"),
     (["perturb", "t.txt", "--point-sigma", "1", "--camera-sigma", "1", "--output", "dir"], "COLMAP stores"),
     (["synth", "--cameras", "5", "--points", "100", "--output", "x.bin"], "writing libmv problems is not supported"),
     (["synth", "--kind", "sequential", "--cameras", "5", "--points", "100", "--output", "dir"], "COLMAP stores"),
     (["synth", "--kind", "sequential", "--cameras", "5", "--points", "100", "--output", "fifo.txt"], "is a FIFO"),
-    (["synth", "--kind", "sequential", "--cameras", "5", "--points", "100", "--output", "/proc/s.txt"], "is not writable"),
+    (["synth", "--kind", "sequential", "--cameras", "5", "--points", "100", "--output", "/proc/s.txt"],
+     "is not writable"),
     (["demo", "--report-json", "/proc/d.json"], "--report-json /proc/d.json: the folder /proc is not writable"),
 ]
 
@@ -326,7 +340,8 @@ def test_bad_outputs_are_refused_before_any_work(case, capsys, monkeypatch, args
 
 def test_overwrite_replaces_the_input_atomically_and_keeps_links(case, capsys):
     _links(case)
-    code, err, _ = run(capsys, "solve", "link.txt", "--output", "link.txt", "--overwrite", "--max-iterations", "2", "--verbose", "0")
+    code, err, _ = run(capsys, "solve", "link.txt", "--output", "link.txt", "--overwrite", "--max-iterations", "2",
+                       "--verbose", "0")
     assert code == 0, err
     assert (case / "link.txt").is_symlink() and os.readlink(case / "link.txt") == "t.txt", "the link is kept"
     assert read_bal(case / "t.txt").num_observations == 19
@@ -335,7 +350,8 @@ def test_overwrite_replaces_the_input_atomically_and_keeps_links(case, capsys):
 
 def test_an_output_link_writes_its_target(case, capsys):
     (case / "out-link.txt").symlink_to("target.txt")
-    code, err, _ = run(capsys, "perturb", "t.txt", "--point-sigma", "0.1", "--camera-sigma", "0.1", "--output", "out-link.txt")
+    code, err, _ = run(capsys, "perturb", "t.txt", "--point-sigma", "0.1", "--camera-sigma", "0.1", "--output",
+                       "out-link.txt")
     assert code == 0, err
     assert (case / "out-link.txt").is_symlink() and read_bal(case / "target.txt").num_observations == 19
 
@@ -359,7 +375,8 @@ def test_a_failing_report_never_costs_the_solution(case, capsys, monkeypatch, fl
     code, err, _ = run(capsys, "solve", "t.txt", "--max-iterations", "3", "--verbose", "0", "--output", "ok.txt",
                        "--report-json", "r.json", "--log-csv", "l.csv")
     assert code == 2
-    assert err == [f"sbax: error: cannot write {flag} {'r.json' if flag == '--report-json' else 'l.csv'}: No space left on device"]
+    assert err == [f"sbax: error: cannot write {flag} {'r.json' if flag == '--report-json' else 'l.csv'}: "
+                   "No space left on device"]
     assert read_bal(case / "ok.txt").num_observations == 19, "the refined solution is written"
     other = "l.csv" if flag == "--report-json" else "r.json"
     assert (case / other).exists(), "the other side output is written too"
@@ -400,7 +417,8 @@ def _interrupting():
     ("plot-errors", "sbax.viz.figures", "save_figure", "v.png"),
     ("plot-clusters", "sbax.viz.figures", "save_figure", "v.png"),
 ])
-def test_an_interrupted_picture_leaves_the_old_file_and_no_temporary(case, capsys, monkeypatch, command, module, name, output):
+def test_an_interrupted_picture_leaves_the_old_file_and_no_temporary(case, capsys, monkeypatch, command, module, name,
+                                                                     output):
     import importlib
 
     (case / output).write_bytes(b"the previous picture")
@@ -497,11 +515,14 @@ def _moved_points(payload):
 
 
 FORGED = [
-    ("strategy lacking radius", _edit(("strategy", "radius"), _DELETE), "damaged checkpoint: strategy must hold a float radius"),
+    ("strategy lacking radius", _edit(("strategy", "radius"), _DELETE),
+     "damaged checkpoint: strategy must hold a float radius"),
     ("radius stored as an int", _edit(("strategy", "radius"), 10000), "strategy must hold a float radius"),
     ("values stored as an int", _edit(("values", "points"), 5), "values['points'] must be a tensor, found int"),
-    ("values of integers", _edit(("values", "points"), lambda t: t.to(torch.int64)), "values['points'] must hold floating-point numbers"),
-    ("values with NaN", _edit(("values", "cameras"), lambda t: t * float("nan")), "values['cameras'] holds non-finite numbers"),
+    ("values of integers", _edit(("values", "points"), lambda t: t.to(torch.int64)),
+     "values['points'] must hold floating-point numbers"),
+    ("values with NaN", _edit(("values", "cameras"), lambda t: t * float("nan")),
+     "values['cameras'] holds non-finite numbers"),
     ("values of the wrong shape", _edit(("values", "points"), lambda t: t[:-1]), "scaling['points'] has shape"),
     ("scaling of the wrong shape", _edit(("scaling", "cameras"), lambda t: t[:, :6]), "scaling['cameras'] has shape"),
     ("scaling negative", _edit(("scaling", "cameras"), lambda t: -t), "scaling['cameras'] must be positive"),
@@ -516,11 +537,14 @@ FORGED = [
     ("negative elapsed time", _edit(("elapsed_s",), -1.0), "elapsed_s must be a finite non-negative float"),
     ("invalid steps past the limit", _edit(("num_consecutive_invalid_steps",), 99), "above the limit"),
     ("radius past the maximum", _edit(("strategy", "radius"), 1e300), "above the largest allowed"),
-    ("a Dog-leg strategy in an LM solve", _edit(("strategy",), {"radius": 1.0, "mu": 1e-8, "mu_at_prepare": 1e-8, "reuse": False}),
+    ("a Dog-leg strategy in an LM solve",
+     _edit(("strategy",), {"radius": 1.0, "mu": 1e-8, "mu_at_prepare": 1e-8, "reuse": False}),
      "LevenbergMarquardtStrategy keeps"),
     ("records not a list", _edit(("records",), {}), "records must list iterations"),
-    ("a record of another iteration", _edit(("records",), lambda r: [r[1]] + r[1:]), "records[0] is not the record of iteration 0"),
-    ("an unknown record field", _edit(("records",), lambda r: [dict(r[0], bogus=1.0)] + r[1:]), "records[0] is not the record"),
+    ("a record of another iteration", _edit(("records",), lambda r: [r[1]] + r[1:]),
+     "records[0] is not the record of iteration 0"),
+    ("an unknown record field", _edit(("records",), lambda r: [dict(r[0], bogus=1.0)] + r[1:]),
+     "records[0] is not the record"),
     ("version 9", _edit(("version",), 9), "unsupported trust-region state version 9"),
     ("phase times as a list", _edit(("phase_times",), []), "phase_times must be a dict of dicts"),
     ("clustering labels of strings", _edit(("components",), {"clustering": {"labels": ["a"], "iteration": 1}}),
@@ -539,10 +563,12 @@ def _damaged_bytes(data: bytes) -> list[tuple[str, bytes, str]]:
     flip = lambda d, k: d[:k] + bytes([d[k] ^ 0x10]) + d[k + 1:]  # noqa: E731
     old = data[body_at:]
     return [
-        ("8 bytes flipped inside a tensor", data[:tensor_at] + bytes(b ^ 0xFF for b in data[tensor_at:tensor_at + 8]) + data[tensor_at + 8:],
+        ("8 bytes flipped inside a tensor",
+         data[:tensor_at] + bytes(b ^ 0xFF for b in data[tensor_at:tensor_at + 8]) + data[tensor_at + 8:],
          "the SHA-256 of the state does not match"),
         ("a bit of the zip directory", flip(data, len(data) - 30), "the SHA-256 of the state does not match"),
-        ("a digit of the checksum", data[:len(STATE_HEADER) + 10] + bytes([data[len(STATE_HEADER) + 10] ^ 1]) + data[len(STATE_HEADER) + 11:],
+        ("a digit of the checksum",
+         data[:len(STATE_HEADER) + 10] + bytes([data[len(STATE_HEADER) + 10] ^ 1]) + data[len(STATE_HEADER) + 11:],
          "the SHA-256 of the state does not match"),
         ("the magic line", flip(data, 2), "not a readable sbax checkpoint (no sbax checkpoint header)"),
         ("truncated", data[:-100], "the header says"),
@@ -557,8 +583,8 @@ def _damaged_bytes(data: bytes) -> list[tuple[str, bytes, str]]:
 def _resume(capsys, case: Path, data: bytes, words: str):
     (case / "ck").mkdir(exist_ok=True)
     (case / "ck" / "state.pt").write_bytes(data)
-    line = refused(capsys, case, ["solve", "s.txt", *CK_ARGS, "--max-iterations", "6", "--resume", "ck", "--output", "o.txt",
-                                  "--report-json", "r.json"], words)
+    line = refused(capsys, case, ["solve", "s.txt", *CK_ARGS, "--max-iterations", "6", "--resume", "ck", "--output",
+                                  "o.txt", "--report-json", "r.json"], words)
     assert "state.pt" in line
     assert not (case / "o.txt").exists() and not (case / "r.json").exists()
 
@@ -583,7 +609,8 @@ def test_a_checkpoint_that_is_a_fifo_is_refused(case, capsys):
 def test_a_sound_checkpoint_resumes_verified(case, capsys, checkpoint_bytes):
     (case / "ck").mkdir()
     (case / "ck" / "state.pt").write_bytes(checkpoint_bytes)
-    code, err, _ = run(capsys, "solve", "s.txt", *CK_ARGS, "--max-iterations", "5", "--resume", "ck", "--report-json", "r.json")
+    code, err, _ = run(capsys, "solve", "s.txt", *CK_ARGS, "--max-iterations", "5", "--resume", "ck", "--report-json",
+                       "r.json")
     assert code == 0, err
     assert any("resuming ck at iteration 3" in line and "(verified)" in line for line in err), err
     report = json.loads((case / "r.json").read_text())
@@ -613,7 +640,8 @@ def _bombs(case: Path) -> None:
     (case / "empty.txt").write_bytes(b"0 0 0\n")
     (case / "no-obs.txt").write_bytes(b"2 1 0\n" + b"0\n" * 21)
     camera = b"0 0 0\n1 0 0\n0 1 0\n0 0 1\n0 0 0\n"
-    (case / "f0.out").write_bytes(b"# Bundle file v0.3\n2 1\n" + camera * 2 + b"0 0 1\n255 255 255\n2 0 0 1.5 2.5 1 0 3.5 4.5\n")
+    (case / "f0.out").write_bytes(b"# Bundle file v0.3\n2 1\n" + camera * 2
+                                  + b"0 0 1\n255 255 255\n2 0 0 1.5 2.5 1 0 3.5 4.5\n")
 
 
 BAD_READS = [
@@ -638,13 +666,19 @@ BAD_READS = [
     (["plot", "/dev/zero", "--output", "v.png"], "/dev/zero: is a character device"),
     (["perturb", "fifo.txt", "--point-sigma", "1", "--camera-sigma", "1", "--output", "o.txt"], "fifo.txt: is a FIFO"),
     (["info", "empty.txt"], "empty.txt: the scene has no observations (no cameras): nothing to report"),
-    (["solve", "empty.txt", "--verbose", "0"], "empty.txt: the scene has no observations (no cameras): nothing to solve"),
+    (["solve", "empty.txt", "--verbose", "0"],
+     "empty.txt: the scene has no observations (no cameras): nothing to solve"),
     (["info", "no-obs.txt"], "no-obs.txt: the scene has no observations: nothing to report"),
-    (["solve", "no-obs.txt", "--verbose", "0", "--output", "o.txt"], "no-obs.txt: the scene has no observations: nothing to solve"),
+    (["solve", "no-obs.txt", "--verbose", "0", "--output", "o.txt"],
+     "no-obs.txt: the scene has no observations: nothing to solve"),
     (["check-jacobians", "no-obs.txt"], "no-obs.txt: the scene has no observations: nothing to check"),
-    (["view", "empty.txt", "--output", "v.html"], "empty.txt: the scene has no observations (no cameras): nothing to draw"),
-    (["info", "f0.out"], "f0.out: the scene has no observations (no camera is registered: every camera has f = 0; 2 observations dropped with them)"),
-    (["solve", "f0.out", "--verbose", "0"], "f0.out: the scene has no observations (no camera is registered: every camera has f = 0"),
+    (["view", "empty.txt", "--output", "v.html"],
+     "empty.txt: the scene has no observations (no cameras): nothing to draw"),
+    (["info", "f0.out"],
+     "f0.out: the scene has no observations (no camera is registered: every camera has f = 0; "
+     "2 observations dropped with them)"),
+    (["solve", "f0.out", "--verbose", "0"],
+     "f0.out: the scene has no observations (no camera is registered: every camera has f = 0"),
 ]
 
 
@@ -764,7 +798,8 @@ def test_sigterm_in_the_loop_ends_like_ctrl_c(case, capsys, monkeypatch):
 
     assert scene_statistics(read_bal(case / "o.txt"))["initial_cost"] == pytest.approx(report["final_cost"], rel=1e-12)
     monkeypatch.setattr(Checkpointer, "__call__", real)
-    code, err, _ = run(capsys, "solve", "s.txt", *CK_ARGS, "--max-iterations", "4", "--resume", "ck", "--report-json", "r2.json")
+    code, err, _ = run(capsys, "solve", "s.txt", *CK_ARGS, "--max-iterations", "4", "--resume", "ck", "--report-json",
+                       "r2.json")
     assert code == 0, err
     assert json.loads((case / "r2.json").read_text())["resumed_from"]["iteration"] == 2
 
@@ -806,7 +841,8 @@ def test_sigterm_to_a_running_solve(case):
     proc.send_signal(signal.SIGTERM)
     _, err = proc.communicate(timeout=120)
     assert proc.returncode == 143, err
-    assert "Traceback" not in err and "interrupted (SIGTERM); the best point reached is kept in o.txt, r.json, ck" in err
+    assert "Traceback" not in err
+    assert "interrupted (SIGTERM); the best point reached is kept in o.txt, r.json, ck" in err
     report = json.loads((case / "r.json").read_text())
     assert report["termination_type"] == "USER_INTERRUPT" and "Interrupted (SIGTERM)" in report["message"]
     assert read_bal(case / "o.txt").num_observations == report["num_observations"]

@@ -18,7 +18,8 @@ ONE_THREAD = ExecutionOptions(num_threads=1)
 OPTIONS = {
     "lm": SolverOptions(linear_solver=LinearSolverOptions(type="iterative-schur"), execution=ONE_THREAD,
                         trust_region=TrustRegionOptions(max_num_iterations=5)),
-    "ddlm": SolverOptions(method="ddlm", decomposition=DecompositionOptions(num_clusters=5, max_num_epochs=5), execution=ONE_THREAD),
+    "ddlm": SolverOptions(method="ddlm", decomposition=DecompositionOptions(num_clusters=5, max_num_epochs=5),
+                          execution=ONE_THREAD),
     "sgd": SolverOptions(method="sgd", trust_region=TrustRegionOptions(max_num_iterations=5), execution=ONE_THREAD),
 }
 
@@ -39,7 +40,8 @@ def test_every_callback_sees_the_record_that_stops_the_solve(scene, method, stop
         first.append(record.iteration)
         return record.iteration < stop_at
 
-    _, summary = solve(problem_from_scene(scene), OPTIONS[method], callbacks=[stopper, lambda r: second.append(r.iteration)])
+    _, summary = solve(problem_from_scene(scene), OPTIONS[method],
+                       callbacks=[stopper, lambda r: second.append(r.iteration)])
     assert first == second == list(range(stop_at + 1))
     assert summary.termination_type == TerminationType.USER_SUCCESS and summary.message == STOPPED_BY_CALLBACK
     assert [it.iteration for it in summary.iterations] == list(range(stop_at + 1))

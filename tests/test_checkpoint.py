@@ -27,12 +27,14 @@ from tests.conftest import LADYBUG_SUBSET, require
 
 @pytest.fixture(scope="module")
 def scene():
-    truth = generate_scene(SynthSpec(kind=SceneKind.COMMUNITY, num_cameras=30, num_points=1500, seed=3, num_landmarks=3))
+    truth = generate_scene(SynthSpec(kind=SceneKind.COMMUNITY, num_cameras=30, num_points=1500, seed=3,
+                                     num_landmarks=3))
     return perturb_scene(truth, point_sigma=0.05, camera_sigma=0.05, rotation_sigma=0.002, seed=1)
 
 
 def _options(method: str) -> SolverOptions:
-    return SolverOptions(method=method, trust_region=TrustRegionOptions(max_num_iterations=10, function_tolerance=1e-12))
+    return SolverOptions(method=method,
+                         trust_region=TrustRegionOptions(max_num_iterations=10, function_tolerance=1e-12))
 
 
 def _copy(state: TrustRegionState) -> TrustRegionState:
@@ -95,14 +97,17 @@ def test_checkpoint_of_another_solve_or_a_damaged_file_is_refused(scene, tmp_pat
     write_checkpoint(tmp_path / "ck", states[-1], fp)
     from dataclasses import replace
 
-    other = problem_fingerprint(problem, replace(opts, trust_region=replace(opts.trust_region, function_tolerance=1e-6)).given())
-    with pytest.raises(SbaxInputError, match="belongs to another solve: option.function_tolerance was '1e-12', now '1e-06'$"):
+    other = problem_fingerprint(problem,
+                                replace(opts, trust_region=replace(opts.trust_region, function_tolerance=1e-6)).given())
+    with pytest.raises(SbaxInputError,
+                       match="belongs to another solve: option.function_tolerance was '1e-12', now '1e-06'$"):
         read_checkpoint(tmp_path / "ck", other)
     moved = perturb_scene(scene, point_sigma=0.01, camera_sigma=0.0, seed=9)
     with pytest.raises(SbaxInputError, match="group.points"):
         read_checkpoint(tmp_path / "ck", problem_fingerprint(problem_from_scene(moved), opts.given()))
     # The iteration limit may change on resume.
-    assert read_checkpoint(tmp_path / "ck", problem_fingerprint(problem, replace_iterations(opts, 99).given())).iteration == 1
+    assert read_checkpoint(tmp_path / "ck",
+                           problem_fingerprint(problem, replace_iterations(opts, 99).given())).iteration == 1
     (tmp_path / "ck" / "state.pt").write_bytes(b"PK\x03\x04 not a checkpoint")
     with pytest.raises(SbaxInputError, match="not a readable sbax checkpoint") as err:
         read_checkpoint(tmp_path / "ck", fp)
@@ -190,7 +195,8 @@ def unbroken(tmp_path_factory):
 def test_sigkill_mid_run_then_resume_matches_the_unbroken_solve(unbroken, tmp_path):
     path = require(LADYBUG_SUBSET)
     ck = tmp_path / "ck"
-    proc = _sbax("solve", path, *SOLVE_ARGS, "--checkpoint", ck, "--checkpoint-every", "2", "--report-json", tmp_path / "killed.json")
+    proc = _sbax("solve", path, *SOLVE_ARGS, "--checkpoint", ck, "--checkpoint-every", "2", "--report-json",
+                 tmp_path / "killed.json")
     at = _wait_for_checkpoint(proc, ck, 4)
     assert proc.poll() is None, "the solve must still be running when it is killed"
     proc.send_signal(signal.SIGKILL)
@@ -207,7 +213,8 @@ def test_sigkill_mid_run_then_resume_matches_the_unbroken_solve(unbroken, tmp_pa
     assert report["final_cost"] == pytest.approx(unbroken["final_cost"], rel=1e-12, abs=0)
     assert report["num_iterations"] == unbroken["num_iterations"]
     assert report["initial_cost"] == unbroken["initial_cost"]
-    assert [it["cost"] for it in report["iterations"]] == pytest.approx([it["cost"] for it in unbroken["iterations"]], rel=1e-12)
+    assert [it["cost"] for it in report["iterations"]] == pytest.approx([it["cost"] for it in unbroken["iterations"]],
+                                                                        rel=1e-12)
     times = [it["time_s"] for it in report["iterations"]]
     assert times == sorted(times), "cumulative time continues across the resume"
 
@@ -242,7 +249,8 @@ def test_resume_with_other_options_is_refused(tmp_path, capsys):
     ck = tmp_path / "ck"
     assert main(["solve", str(path), "--max-iterations", "0", "--verbose", "0", "--checkpoint", str(ck)]) == 0
     capsys.readouterr()
-    code = main(["solve", str(path), "--max-iterations", "3", "--verbose", "0", "--loss", "cauchy:2", "--resume", str(ck)])
+    code = main(["solve", str(path), "--max-iterations", "3", "--verbose", "0", "--loss", "cauchy:2", "--resume",
+                 str(ck)])
     assert code == 2
     line = capsys.readouterr().err.strip().splitlines()[-1]
     assert "state.pt" in line and "belongs to another solve" in line and "loss" in line

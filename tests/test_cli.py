@@ -30,8 +30,8 @@ def test_solve_writes_report_output_and_csv(ladybug_subset, tmp_path):
     src = tmp_path / "in.txt"
     shutil.copy(ladybug_subset, src)
     before = _sha(src)
-    out = sbax("solve", src, "--max-iterations", 5, "--output", tmp_path / "out.txt", "--report-json", tmp_path / "r.json",
-               "--log-csv", tmp_path / "log.csv")
+    out = sbax("solve", src, "--max-iterations", 5, "--output", tmp_path / "out.txt", "--report-json",
+               tmp_path / "r.json", "--log-csv", tmp_path / "log.csv")
     assert out.returncode == 0, out.stderr
     assert "iter      cost" in out.stdout and "Solver Summary" in out.stdout
     assert _sha(src) == before, "the input must never be overwritten"
@@ -55,7 +55,8 @@ def test_solve_colmap_writes_colmap(tmp_path):
     folder = DATA / "colmap" / "crane_mast_8imgs"
     if not folder.exists():
         pytest.skip("data not present")
-    out = sbax("solve", folder, "--max-iterations", 3, "--output", tmp_path / "refined", "--verbose", 0, "--report-json", tmp_path / "r.json")
+    out = sbax("solve", folder, "--max-iterations", 3, "--output", tmp_path / "refined", "--verbose", 0,
+               "--report-json", tmp_path / "r.json")
     assert out.returncode == 0, out.stderr
     assert (tmp_path / "refined" / "images.txt").exists()
     report = json.loads((tmp_path / "r.json").read_text())
@@ -85,11 +86,13 @@ def test_check_jacobians(ladybug_subset):
 def test_synth_perturb_solve_round(tmp_path):
     out = sbax("synth", "--kind", "sequential", "--cameras", 20, "--points", 2000, "--output", tmp_path / "s.txt")
     assert out.returncode == 0, out.stderr
-    out = sbax("perturb", tmp_path / "s.txt", "--point-sigma", 0.02, "--camera-sigma", 0.02, "--seed", 1, "--output", tmp_path / "p.txt")
+    out = sbax("perturb", tmp_path / "s.txt", "--point-sigma", 0.02, "--camera-sigma", 0.02, "--seed", 1, "--output",
+               tmp_path / "p.txt")
     assert out.returncode == 0, out.stderr
     a, b = read_bal(tmp_path / "s.txt"), read_bal(tmp_path / "p.txt")
     assert (a.points != b.points).any() and (a.observations == b.observations).all()
-    assert sbax("perturb", tmp_path / "s.txt", "--point-sigma", 0.1, "--camera-sigma", 0.1, "--output", tmp_path / "s.txt").returncode == 2
+    assert sbax("perturb", tmp_path / "s.txt", "--point-sigma", 0.1, "--camera-sigma", 0.1, "--output",
+                tmp_path / "s.txt").returncode == 2
 
 
 def test_demo_runs_and_solves(tmp_path):

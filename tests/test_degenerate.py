@@ -71,8 +71,8 @@ def _with(scene: Scene, *, cams=None, points=None, obs=None) -> Scene:
         s = replace(s, points=np.vstack([s.points, points]))
     if obs is not None:
         cam, pt, xy = obs
-        s = replace(s, camera_index=np.concatenate([s.camera_index, cam]), point_index=np.concatenate([s.point_index, pt]),
-                    observations=np.vstack([s.observations, xy]))
+        s = replace(s, camera_index=np.concatenate([s.camera_index, cam]),
+                    point_index=np.concatenate([s.point_index, pt]), observations=np.vstack([s.observations, xy]))
     return s
 
 
@@ -106,7 +106,8 @@ def test_single_observation_points_and_unobserved_cameras(start, base):
     values, summary = solve(problem, _opts())
     assert summary.usable and _finite(values)
     assert summary.termination_type in (TerminationType.CONVERGENCE, TerminationType.NO_CONVERGENCE)
-    assert torch.equal(values["cameras"][m], problem.parameter_groups["cameras"].values[m]), "an unobserved camera stays put"
+    assert torch.equal(values["cameras"][m],
+                       problem.parameter_groups["cameras"].values[m]), "an unobserved camera stays put"
     # A point seen once can sit anywhere on its ray: its residual goes to zero and the rest of
     # the problem is unchanged. Its 3x3 block is singular (only the damping holds it), so it
     # crawls along the ray and 30 iterations end 3.6e-4 above the plain problem's cost: margin 1e-3.
@@ -167,7 +168,8 @@ def _zero_depth_scene(start: Scene) -> Scene:
     """One more camera at the origin with no rotation and a point on its image plane (depth 0)."""
     cams = (np.zeros((1, 3)), np.zeros((1, 3)), start.intrinsics[:1])
     m, n = start.num_cameras, start.num_points
-    return _with(start, cams=cams, points=np.array([[1.0, 1.0, 0.0]]), obs=(np.array([m]), np.array([n]), np.zeros((1, 2))))
+    return _with(start, cams=cams, points=np.array([[1.0, 1.0, 0.0]]),
+                 obs=(np.array([m]), np.array([n]), np.zeros((1, 2))))
 
 
 def test_zero_depth_is_not_usable_and_nothing_is_written(start, tmp_path):
@@ -265,10 +267,12 @@ def test_gross_outliers_with_a_robust_loss(truth, start, base):
     counts = {w.kind: w.count for w in scene_diagnostics(at_truth, np.linalg.norm(_residuals(at_truth), axis=1))}
     assert 0.95 * bad.size <= counts["outliers"] <= 1.05 * bad.size
     clean_values, clean = base
-    robust_values, robust = solve(problem_from_scene(corrupt, BundleAdjustmentOptions(loss=parse_loss("cauchy:1"))), _opts())
+    robust_values, robust = solve(problem_from_scene(corrupt, BundleAdjustmentOptions(loss=parse_loss("cauchy:1"))),
+                                  _opts())
     plain_values, plain = solve(problem_from_scene(corrupt), _opts(10))
     assert robust.usable and robust.termination_type == TerminationType.CONVERGENCE
-    clean_rmse, robust_rmse, plain_rmse = inlier_rmse(clean_values), inlier_rmse(robust_values), inlier_rmse(plain_values)
+    clean_rmse, robust_rmse = inlier_rmse(clean_values), inlier_rmse(robust_values)
+    plain_rmse = inlier_rmse(plain_values)
     assert abs(robust_rmse - clean_rmse) <= 0.05 * clean_rmse, (robust_rmse, clean_rmse)
     assert plain_rmse > 5.0 * clean_rmse, (plain_rmse, clean_rmse)
 

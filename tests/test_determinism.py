@@ -57,8 +57,9 @@ def test_same_seed_same_bits_across_processes(tmp_path):
     finals = []
     for k in range(2):
         report = tmp_path / f"r{k}.json"
-        out = subprocess.run([sys.executable, "-m", "sbax.cli", "solve", str(path), "--method", "stba", "--max-cluster-size", "10",
-                              "--seed", "5", "--max-iterations", "4", "--verbose", "0", "--report-json", str(report),
+        out = subprocess.run([sys.executable, "-m", "sbax.cli", "solve", str(path), "--method", "stba",
+                              "--max-cluster-size", "10", "--seed", "5", "--max-iterations", "4", "--verbose", "0",
+                              "--report-json", str(report),
                               "--output", str(tmp_path / f"out{k}.txt")], capture_output=True, text=True)
         assert out.returncode == 0, out.stderr
         finals.append(json.loads(report.read_text())["final_cost"])

@@ -46,8 +46,8 @@ def test_the_measure_against_numpy():
     assert m.rms_px == pytest.approx(np.sqrt(np.mean(finite**2)), rel=1e-15)
     assert m.median_px == np.median(finite)
     assert m.rms_px > m.mean_px  # RMS and mean are different numbers: the names say which
-    assert set(m.to_dict()) == {"mean_reprojection_error_px", "rms_reprojection_error_px", "median_reprojection_error_px",
-                                "num_nonfinite_reprojection_errors"}
+    assert set(m.to_dict()) == {"mean_reprojection_error_px", "rms_reprojection_error_px",
+                                "median_reprojection_error_px", "num_nonfinite_reprojection_errors"}
 
 
 def test_info_prints_the_named_measure_in_pixels_and_colmaps_beside_it(crane):
@@ -68,7 +68,8 @@ def test_info_prints_the_named_measure_in_pixels_and_colmaps_beside_it(crane):
     assert "RMS reprojection    " not in text and "MSE" not in text and len(lines) == 4
     info = json.loads(sbax("info", crane, "--json").stdout)
     assert info["mean_reprojection_error_px"] == pytest.approx(np.mean(norms), rel=1e-12)
-    assert info["rms_reprojection_error_px"] == pytest.approx(np.sqrt(2 * info["initial_cost"] / scene.num_observations), rel=1e-12)
+    rms = np.sqrt(2 * info["initial_cost"] / scene.num_observations)
+    assert info["rms_reprojection_error_px"] == pytest.approx(rms, rel=1e-12)
     assert info["median_reprojection_error_px"] == pytest.approx(np.median(norms), rel=1e-12)
     assert info["colmap_mean_reprojection_error_px"] == pytest.approx(colmap, rel=1e-12)
     assert "rms_reprojection_error" not in info and "median_reprojection_error" not in info
@@ -86,7 +87,8 @@ def test_solve_reports_the_measure_before_and_after(tmp_path):
     after = observation_errors(load_scene(tmp_path / "out.txt"))
     assert report["initial_mean_reprojection_error_px"] == pytest.approx(before.mean(), rel=1e-9)
     assert report["mean_reprojection_error_px"] == pytest.approx(after.mean(), rel=1e-9)
-    assert report["rms_reprojection_error_px"] == pytest.approx(np.sqrt(2 * report["final_cost"] / after.size), rel=1e-9)
+    assert report["rms_reprojection_error_px"] == pytest.approx(np.sqrt(2 * report["final_cost"] / after.size),
+                                                                rel=1e-9)
     assert "colmap_mean_reprojection_error_px" not in report  # not a COLMAP output
     assert "Reprojection error (px):" in out.stdout
     row = next(line for line in out.stdout.splitlines() if line.strip().startswith("mean (of ‖r‖)"))
@@ -97,7 +99,8 @@ def test_the_histogram_legend_names_the_measure():
     from sbax.viz.figures import error_histogram_figure
     from sbax.viz.scene_data import scene_data
 
-    scene = perturb_scene(generate_scene(SynthSpec(kind=SceneKind.SEQUENTIAL, num_cameras=8, num_points=300, seed=0)), point_sigma=0.01, camera_sigma=0.0, seed=1)
+    scene = perturb_scene(generate_scene(SynthSpec(kind=SceneKind.SEQUENTIAL, num_cameras=8, num_points=300, seed=0)),
+                          point_sigma=0.01, camera_sigma=0.0, seed=1)
     data = scene_data(scene, "s")
     fig = error_histogram_figure([data])
     (label,) = [t.get_text() for t in fig.axes[0].get_legend().get_texts()]

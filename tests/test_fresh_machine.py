@@ -90,7 +90,8 @@ def test_a_closed_pipe_does_not_lose_the_solve(tmp_path, closed):
     rc = proc.wait(timeout=300)
     assert rc == 0, rest
     assert out.exists() and report.exists() and (ck / "state.pt").exists()
-    assert json.loads(report.read_text())["termination_type"] in ("CONVERGENCE", "NO_CONVERGENCE"), "the solve ran to its end"
+    termination = json.loads(report.read_text())["termination_type"]
+    assert termination in ("CONVERGENCE", "NO_CONVERGENCE"), "the solve ran to its end"
     for text in rest:
         assert "Traceback" not in text and "BrokenPipe" not in text, text
 
@@ -128,8 +129,8 @@ def _not_a_folder(tmp_path: Path) -> Path:
 def _run_from(site: Path, env: dict, tmp_path: Path, *args):
     """``sbax ARGS`` with the package imported from ``site`` (the kernels compile there: the
     reprojection kernel and a few more for a dense solve)."""
-    code = ("import sys; sys.path.insert(0, sys.argv[1]); import sbax; assert sbax.__file__.startswith(sys.argv[1]), sbax.__file__; "
-            "from sbax.cli import main; sys.exit(main(sys.argv[2:]))")
+    code = ("import sys; sys.path.insert(0, sys.argv[1]); import sbax; assert sbax.__file__.startswith(sys.argv[1]), "
+            "sbax.__file__; from sbax.cli import main; sys.exit(main(sys.argv[2:]))")
     return subprocess.run([sys.executable, "-c", code, str(site), *map(str, args)], capture_output=True, text=True,
                           env=env, cwd=tmp_path, timeout=600)
 
@@ -182,8 +183,10 @@ def _sbax_dispatchers():
     return found
 
 
-@pytest.mark.parametrize("extra", [[], ["--linear-solver", "iterative-schur"], ["--method", "stba", "--max-cluster-size", "10"],
-                                   ["--method", "ddlm", "--num-clusters", "3", "--max-epochs", "2"], ["--dtype", "float32"]])
+@pytest.mark.parametrize("extra", [[], ["--linear-solver", "iterative-schur"],
+                                   ["--method", "stba", "--max-cluster-size", "10"],
+                                   ["--method", "ddlm", "--num-clusters", "3", "--max-epochs", "2"],
+                                   ["--dtype", "float32"]])
 def test_the_solve_clock_holds_no_compilation(ladybug_subset, extra, monkeypatch):
     """After the command line's warm-up the solve itself compiles nothing: the kernels it calls
     hold every signature it needs before its clock starts."""

@@ -53,7 +53,8 @@ def import_graph() -> dict[str, set[str]]:
                     stem = ".".join(base + ([node.module] if node.module else []))
                 else:
                     stem = node.module or ""
-                targets = [f"{stem}.{alias.name}" if f"{stem}.{alias.name}" in modules else stem for alias in node.names]
+                targets = [f"{stem}.{alias.name}" if f"{stem}.{alias.name}" in modules else stem
+                           for alias in node.names]
             for target in targets:
                 while target and target not in modules:  # import sbax.a.b.name → the deepest module
                     target = target.rpartition(".")[0]

@@ -122,9 +122,11 @@ def test_compiled_products_equal_torch_reference(ladybug):
     y = [torch.randn(gl.residuals.shape, generator=gen, dtype=gl.residuals.dtype) for gl in lin.groups]
 
     def close(a, b):
-        assert float((a - b).abs().max()) <= 1e-12 * float(b.abs().max()), (float((a - b).abs().max()), float(b.abs().max()))
+        difference, scale = float((a - b).abs().max()), float(b.abs().max())
+        assert difference <= 1e-12 * scale, (difference, scale)
 
-    for fast, slow in ((lin.jt(y), ref.jt(y)), (lin.jacobian_column_norms_squared(), ref.jacobian_column_norms_squared()),
+    for fast, slow in ((lin.jt(y), ref.jt(y)),
+                       (lin.jacobian_column_norms_squared(), ref.jacobian_column_norms_squared()),
                        (lin.gradient, ref.gradient)):
         assert fast.keys() == slow.keys()
         for name in fast:

@@ -30,7 +30,8 @@ def test_add_residuals_infers_the_dimension_and_wraps_autodiff():
     p.add_variable("x", torch.tensor([[1.0, 2.0], [3.0, 4.0]], dtype=torch.float64), constant=[True, False])
     g = p.add_residuals(lambda a, d: a * a - d, [("x", [0, 1])], data=torch.ones(2, 2, dtype=torch.float64))
     assert g.function.residual_dim == 2 and g.function.argument_dims == (2,)
-    values, summary = solve(p, SolverOptions(trust_region=TrustRegionOptions(function_tolerance=1e-14, parameter_tolerance=1e-14)))
+    values, summary = solve(p, SolverOptions(trust_region=TrustRegionOptions(function_tolerance=1e-14,
+                                                                             parameter_tolerance=1e-14)))
     assert torch.equal(values["x"][0], torch.tensor([1.0, 2.0], dtype=torch.float64)), "constant rows stay"
     torch.testing.assert_close(values["x"][1].abs(), torch.ones(2, dtype=torch.float64), rtol=1e-6, atol=1e-6)
     assert summary.options_used["linear_solver"] == "dense", "small, nothing to eliminate: a dense Cholesky"
@@ -132,16 +133,16 @@ def test_cli_ddlm_and_adam_write_reports(ladybug_subset, tmp_path):
     for extra in (["--method", "ddlm", "--num-clusters", "3", "--max-epochs", "3", "--global-reinit"],
                   ["--method", "adam", "--learning-rate", "0.01", "--max-iterations", "5"]):
         out = tmp_path / "r.json"
-        proc = subprocess.run([sys.executable, "-m", "sbax.cli", "solve", str(ladybug_subset), *extra, "--report-json", str(out),
-                               "--verbose", "0"], capture_output=True, text=True, timeout=300)
+        proc = subprocess.run([sys.executable, "-m", "sbax.cli", "solve", str(ladybug_subset), *extra, "--report-json",
+                               str(out), "--verbose", "0"], capture_output=True, text=True, timeout=300)
         assert proc.returncode == 0, proc.stderr
         rep = json.loads(out.read_text())
         assert rep["final_cost"] <= rep["initial_cost"] and rep["num_iterations"] in (3, 5)
         assert rep["options_given"]["method"] == extra[1]
         if extra[1] == "ddlm":
             assert rep["final_cost"] < 0.1 * rep["initial_cost"] and rep["iterations"][1]["num_clusters"] == 3
-    proc = subprocess.run([sys.executable, "-m", "sbax.cli", "solve", str(ladybug_subset), "--method", "ddlm", "--clustering", "kmeans"],
-                          capture_output=True, text=True, timeout=120)
+    proc = subprocess.run([sys.executable, "-m", "sbax.cli", "solve", str(ladybug_subset), "--method", "ddlm",
+                           "--clustering", "kmeans"], capture_output=True, text=True, timeout=120)
     assert proc.returncode == 2 and "stochastic or fixed" in proc.stderr
 
 

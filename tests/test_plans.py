@@ -60,7 +60,8 @@ def test_stba_plan_uses_the_cluster_schur_solver_and_the_clustering_hook(problem
                  clustering=ClusteringOptions(stochastic=StochasticClusteringOptions(max_cluster_size=10)))
     assert plan.options.linear_solver.type == LinearSolverType.CLUSTER_SCHUR
     driver = plan.minimizer.components["clustering"]
-    assert isinstance(plan.minimizer.linear_solver, ClusterSchurSolver) and driver.solver is plan.minimizer.linear_solver
+    assert isinstance(plan.minimizer.linear_solver, ClusterSchurSolver)
+    assert driver.solver is plan.minimizer.linear_solver
     assert plan.minimizer.before_iteration == driver.before_iteration
     assert plan.options_used()["linear_solver"] == "cluster-schur"
 

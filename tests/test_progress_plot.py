@@ -95,7 +95,8 @@ def test_the_legend_names_the_linear_solver_used(tmp_path):
                    options_given={"method": "lm", "linear_solver": "iterative-schur"},
                    options_used={"method": "lm", "linear_solver": "sparse-schur"})
     assert read_curve(used).label == "p.txt lm sparse-schur (given iterative-schur) (u.json)"
-    same = _report(tmp_path / "s.json", [1e5, 3e3], input="p.txt", options_given={"method": "stba", "linear_solver": "dense"},
+    same = _report(tmp_path / "s.json", [1e5, 3e3], input="p.txt",
+                   options_given={"method": "stba", "linear_solver": "dense"},
                    options_used={"method": "stba", "linear_solver": "dense"})
     assert read_curve(same).label == "p.txt stba dense (s.json)"
     old = _report(tmp_path / "o.json", [1e5, 3e3], input="p.txt", options_given={"method": "lm", "linear_solver": "cg"})
@@ -154,7 +155,8 @@ def test_output_over_the_input_needs_overwrite(tmp_path, capsys):
         assert main(["solve", str(src), flag, str(src), "--verbose", "0"]) == 2, flag
         assert "is the input" in capsys.readouterr().err
         assert src.read_bytes() == before
-    assert main(["solve", str(src), "--output", str(src), "--overwrite", "--max-iterations", "5", "--verbose", "0"]) == 0
+    assert main(["solve", str(src), "--output", str(src), "--overwrite", "--max-iterations", "5", "--verbose",
+                 "0"]) == 0
     assert src.read_bytes() != before
     assert [p.name for p in tmp_path.iterdir()] == ["in.txt"], "no temporary file is left"
     from sbax.io.bal import read_bal

@@ -161,13 +161,15 @@ def test_sequential_banded(seq):
 
 
 def test_named_specs():
-    assert set(NAMED_SPECS) >= {"sequential-50", "sequential-1000", "community-2000", "community-5000", "bal-final-size"}
+    assert set(NAMED_SPECS) >= {"sequential-50", "sequential-1000", "community-2000", "community-5000",
+                                "bal-final-size"}
     for spec in NAMED_SPECS.values():
         spec.validate()
     assert NAMED_SPECS["community-2000"].num_cameras >= 2000
     big = NAMED_SPECS["bal-final-size"]
     assert big.num_cameras >= 13_682 and big.num_points >= 4_456_117
-    assert SynthSpec(kind=SceneKind.COMMUNITY, num_cameras=2000, num_points=200_000).name == "community-2000c-200000p-s0"
+    assert SynthSpec(kind=SceneKind.COMMUNITY, num_cameras=2000,
+                     num_points=200_000).name == "community-2000c-200000p-s0"
     assert SynthSpec(kind="sequential", num_cameras=50, num_points=10, seed=3).name == "sequential-50c-10p-s3"
     assert dataclasses.replace(SEQ, pixel_noise=1.0).name != SEQ.name
     assert dataclasses.replace(SEQ, pixel_noise=1.0).name == dataclasses.replace(SEQ, pixel_noise=1.0).name

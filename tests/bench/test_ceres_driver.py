@@ -84,5 +84,6 @@ def test_truncated_bal_exits_2_with_one_line(driver, tmp_path):
 
 
 def test_bad_flag_exits_2(driver):
-    proc = subprocess.run([str(driver), "--input", str(SUBSET), "--linear-solver", "qr"], capture_output=True, text=True)
+    proc = subprocess.run([str(driver), "--input", str(SUBSET), "--linear-solver", "qr"], capture_output=True,
+                          text=True)
     assert proc.returncode == 2 and len(proc.stderr.strip().splitlines()) == 1

@@ -47,7 +47,8 @@ def test_a_folder_of_other_files_is_refused_before_any_run(tmp_path, capsys):
     ("file", "sbax: error: --output-dir {path} exists and is not a folder"),
     ("missing-parent", "sbax: error: --output-dir {path}: the folder {parent} does not exist"),
     ("report-only-empty", "sbax: error: --report-only: {path}/results.jsonl does not exist: no results to report"),
-    ("data-is-a-file", "sbax: error: --output-dir {path}: {path}/data is not a folder (the suite keeps its generated problems there)"),
+    ("data-is-a-file",
+     "sbax: error: --output-dir {path}: {path}/data is not a folder (the suite keeps its generated problems there)"),
     ("results-is-a-folder", "sbax: error: --output-dir {path}: {path}/results.jsonl is a folder, not a regular file"),
 ])  # fmt: skip
 def test_bad_output_dirs_are_one_line_and_exit_2(tmp_path, capsys, case, message):
@@ -85,11 +86,14 @@ def test_bad_numbers_are_one_line_and_exit_2(tmp_path, capsys, option, value, me
 
 def test_benchmarks_md_and_docs_bench_are_checked_first(tmp_path):
     (tmp_path / "BENCHMARKS.md").mkdir()
-    with pytest.raises(ValueError, match=r"^BENCHMARKS.md \(--no-benchmarks-md leaves it alone\) .* is a folder, expected a file name$"):
+    with pytest.raises(ValueError,
+                       match=r"^BENCHMARKS.md \(--no-benchmarks-md leaves it alone\) .* is a folder, expected a file "
+                             r"name$"):
         check_bench_outputs(str(tmp_path / "out"), "tiny", repo_root=tmp_path)
     (tmp_path / "BENCHMARKS.md").rmdir()
     (tmp_path / "docs").write_text("x")
-    with pytest.raises(ValueError, match=r"^docs/bench \(--no-benchmarks-md leaves it alone\) .*: .*docs is not a folder$"):
+    with pytest.raises(ValueError,
+                       match=r"^docs/bench \(--no-benchmarks-md leaves it alone\) .*: .*docs is not a folder$"):
         check_bench_outputs(str(tmp_path / "out"), "tiny", repo_root=tmp_path)
     check_bench_outputs(str(tmp_path / "out"), "tiny", repo_root=tmp_path, benchmarks_md=False)
 
@@ -97,7 +101,8 @@ def test_benchmarks_md_and_docs_bench_are_checked_first(tmp_path):
 def test_report_only_rebuilds_into_a_bench_folder(tmp_path, capsys):
     out = tmp_path / "bench"
     out.mkdir()
-    records = [dict(_rec("p", "sbax-lm-sparse-schur"), suite="tiny"), dict(_rec("p", "ceres-sparse-schur"), suite="tiny")]
+    records = [dict(_rec("p", "sbax-lm-sparse-schur"), suite="tiny"),
+               dict(_rec("p", "ceres-sparse-schur"), suite="tiny")]
     (out / "results.jsonl").write_text("".join(json.dumps(r) + "\n" for r in records))
     status, _ = _bench(["--suite", "tiny", "--output-dir", str(out), "--report-only", "--no-benchmarks-md"], capsys)
     assert status == 0
@@ -210,6 +215,7 @@ def test_memory_section_publishes_its_figures(tmp_path, monkeypatch):
     (out / "results.jsonl").write_text("".join(json.dumps(r) + "\n" for r in records))
     assert run_suite("memory", out, report_only=True, log=lambda *a: None) == 0
     section = (project / "BENCHMARKS.md").read_text()
-    assert "### Peak memory against observations" in section and "| `sbax-lm-iterative-schur` | 500 | 700 | 4 |" in section
+    assert "### Peak memory against observations" in section
+    assert "| `sbax-lm-iterative-schur` | 500 | 700 | 4 |" in section
     assert (project / "docs" / "bench" / "memory-memory.png").is_file()
     assert "(docs/bench/memory-memory.png)" in section and "(docs/bench/memory-profiles.png)" in section

@@ -36,7 +36,8 @@ def _rec(problem, solver, status="ok", f0=100.0, rows=((100.0, 0.5, 0.5), (10.0,
         report_ = {"initial_cost": f0, "final_cost": rows[-1][0], "num_observations": n, "iterations": _its(rows),
                    "num_iterations": len(rows) - 1, "total_time_s": rows[-1][1], "peak_rss_mb": 100.0,
                    "termination_type": "CONVERGENCE", "message": "", **rep}  # fmt: skip
-    return {"problem": problem, "solver": solver, "status": status, "error": error, "report": report_, "run_id": "r1", "suite": "t"}
+    return {"problem": problem, "solver": solver, "status": status, "error": error, "report": report_, "run_id": "r1",
+            "suite": "t"}
 
 
 # ---------------------------------------------------------------------------------- metrics
@@ -52,7 +53,8 @@ def test_time_to_tau_on_hand_made_iterations():
     assert metrics.time_to_tau(its, 100.0, 100.0, 0.1) == 0.5  # already there at iteration 0
     assert metrics.time_to_tau([{"iteration": 0, "cost": "nan", "time_s": 1.0}], 1.0, 0.0, 0.1) == INF
     # Ceres lists a rejected step with its candidate's cost: it is not where the run is
-    rejected = [{"iteration": 0, "cost": 100.0, "time_s": 0.1}, {"iteration": 1, "cost": 1e30, "time_s": 0.2, "step_is_successful": False},
+    rejected = [{"iteration": 0, "cost": 100.0, "time_s": 0.1},
+                {"iteration": 1, "cost": 1e30, "time_s": 0.2, "step_is_successful": False},
                 {"iteration": 2, "cost": 5.0, "time_s": 0.3, "step_is_successful": False},
                 {"iteration": 3, "cost": 10.0, "time_s": 0.4, "step_is_successful": True}]  # fmt: skip
     assert metrics.current_costs(rejected) == [100.0, 100.0, 100.0, 10.0]
@@ -102,7 +104,8 @@ def test_classify_divergence_and_failure():
     assert _classify({"initial_cost": 10.0, "final_cost": 1.0, "termination_type": "CONVERGENCE"})[0] == "ok"
     assert _classify({"initial_cost": 10.0, "final_cost": 11.0, "termination_type": "CONVERGENCE"})[0] == "diverged"
     assert _classify({"initial_cost": 10.0, "final_cost": "nan", "termination_type": "NO_CONVERGENCE"})[0] == "diverged"
-    assert _classify({"initial_cost": 10.0, "final_cost": 10.0, "termination_type": "FAILURE", "message": "x"})[0] == "failed"
+    assert _classify({"initial_cost": 10.0, "final_cost": 10.0, "termination_type": "FAILURE",
+                      "message": "x"})[0] == "failed"
 
 
 # ---------------------------------------------------------------------------------- reports
@@ -114,7 +117,8 @@ def _mixed_records():
         _rec("p", "ceres-sparse-schur", rows=((100.0, 0.1, 0.1), (10.0, 0.2, 0.1))),
         _rec("p", "sbax-lm-iterative-schur", status="timeout", rows=None, error="killed after 5 s"),
         _rec("p", "ceres-iterative-schur", status="failed", rows=None, error="Ceres driver exited with status 1"),
-        _rec("p", "sbax-dogleg", status="diverged", rows=((100.0, 1.0, 1.0), (300.0, 2.0, 1.0)), error="final cost > initial"),
+        _rec("p", "sbax-dogleg", status="diverged", rows=((100.0, 1.0, 1.0), (300.0, 2.0, 1.0)),
+             error="final cost > initial"),
         _rec("p", "sbax-stba", status="unavailable", rows=None, error="sbax solve does not accept --method stba"),
         _rec("q", "sbax-lm-sparse-schur", rows=((50.0, 1.0, 1.0), (5.0, 2.0, 1.0)),
              termination_type="NO_CONVERGENCE", message="Maximum solver time reached."),  # fmt: skip
@@ -124,10 +128,12 @@ def _mixed_records():
 
 def test_report_shows_failures_in_cells(tmp_path):
     recs = _mixed_records()
-    meta = {"suite": "t", "problems": ["p", "q"], "started": "2026-01-01T00:00:00", "elapsed_s": 1.0, "command": "sbax bench"}
+    meta = {"suite": "t", "problems": ["p", "q"], "started": "2026-01-01T00:00:00", "elapsed_s": 1.0,
+            "command": "sbax bench"}
     pngs = report.write_plots(recs, tmp_path, meta)
-    text = report.render_report(recs, meta, [Path(p).name for p in pngs], [("sbax-lm-sparse-schur", "ceres-sparse-schur"),
-                                                                          ("sbax-lm-iterative-schur", "ceres-iterative-schur")])  # fmt: skip
+    text = report.render_report(recs, meta, [Path(p).name for p in pngs],
+                                [("sbax-lm-sparse-schur", "ceres-sparse-schur"),
+                                 ("sbax-lm-iterative-schur", "ceres-iterative-schur")])  # fmt: skip
     mse_table = text.split("## Final MSE")[1].split("##")[0]
     row_p = next(line for line in mse_table.splitlines() if line.startswith("| p |"))
     assert "**timeout**" in row_p and "**failed**" in row_p and "**diverged** (60)" in row_p
@@ -145,7 +151,8 @@ def test_report_shows_failures_in_cells(tmp_path):
 
 def test_latest_records_and_benchmarks_md(tmp_path):
     old = dict(_rec("p", "a", rows=((10.0, 1.0, 1.0), (9.0, 2.0, 1.0))), run_id="r0")
-    new = [dict(_rec("p", "a", rows=((10.0, 1.0, 1.0), (1.0, t, 1.0))), run_id="r2", repeat=i) for i, t in enumerate((5.0, 3.0, 4.0))]
+    new = [dict(_rec("p", "a", rows=((10.0, 1.0, 1.0), (1.0, t, 1.0))), run_id="r2", repeat=i)
+           for i, t in enumerate((5.0, 3.0, 4.0))]
     got = report.latest_records([old, *new, dict(_rec("p", "b"), run_id="r0")], None)
     a = next(r for r in got if r["solver"] == "a")
     assert a["run_id"] == "r2" and a["report"]["total_time_s"] == 4.0 and a["num_repeats"] == 3  # median of 3, 4, 5
@@ -236,10 +243,11 @@ def test_stba_that_draws_one_cluster_is_labelled_lm(ladybug_subset, tmp_path, ga
     from sbax.cli import main
 
     out = tmp_path / "r.json"
-    assert main(["solve", str(ladybug_subset), "--method", "stba", "--max-cluster-size", str(gamma), "--max-iterations", "3",
-                 "--verbose", "0", "--report-json", str(out)]) == 0
+    assert main(["solve", str(ladybug_subset), "--method", "stba", "--max-cluster-size", str(gamma), "--max-iterations",
+                 "3", "--verbose", "0", "--report-json", str(out)]) == 0
     assert _one_cluster(json.loads(out.read_text())) == one_cluster
-    assert not _one_cluster({"iterations": [{"num_clusters": None}, {"num_clusters": None}]}), "LM itself has no clusterings"
+    lm_report = {"iterations": [{"num_clusters": None}, {"num_clusters": None}]}
+    assert not _one_cluster(lm_report), "LM itself has no clusterings"
     assert ONE_CLUSTER_LABEL.startswith("lm")
 
 
@@ -250,8 +258,8 @@ def test_report_quality_ratios_and_speedups():
         _rec("p", "ddlm", rows=((100.0, 0.5, 0.5), (10.2, 1.0, 0.5))),
         _rec("p", "peer", rows=((100.0, 0.5, 0.5), (10.0, 2.0, 1.5))),
     ]
-    meta = {"suite": "t", "problems": ["p"], "started": "2026-01-01T00:00:00", "elapsed_s": 1.0, "command": "sbax bench",
-            "quality_reference": "lm", "speedups": [["ddlm", ["lm", "peer"]]]}
+    meta = {"suite": "t", "problems": ["p"], "started": "2026-01-01T00:00:00", "elapsed_s": 1.0,
+            "command": "sbax bench", "quality_reference": "lm", "speedups": [["ddlm", ["lm", "peer"]]]}
     text = report.render_report(recs, meta, [])
     quality = text.split("## Final cost / `lm`'s final cost")[1].split("##")[0]
     row = next(line for line in quality.splitlines() if line.startswith("| p |"))

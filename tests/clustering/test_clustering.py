@@ -220,14 +220,17 @@ def test_sgc_merges_until_no_neighbouring_pair_fits_in_gamma():
     """The paper's only stopping rule is the size (Sec. 4.4; Eq. 16 gives negative gains a positive
     probability): every pair of neighbouring clusters left would exceed Γ together."""
     for gamma in (5, 30, 200):
-        labels = stochastic_graph_clustering(GRAPH, StochasticClusteringOptions(max_cluster_size=gamma), np.random.default_rng(2))
+        labels = stochastic_graph_clustering(GRAPH, StochasticClusteringOptions(max_cluster_size=gamma),
+                                             np.random.default_rng(2))
         assert_partition(labels, GRAPH.num_nodes, gamma)
         sizes = np.bincount(labels)
         u, v = labels[GRAPH.edges[:, 0]], labels[GRAPH.edges[:, 1]]
         cut = u != v
         assert np.all(sizes[u[cut]] + sizes[v[cut]] > gamma)
-    assert np.all(stochastic_graph_clustering(GRAPH, StochasticClusteringOptions(max_cluster_size=None), np.random.default_rng(0)) == 0)
-    local = stochastic_graph_clustering(GRAPH, StochasticClusteringOptions(max_cluster_size=None, positive_gain_only=True),
+    assert np.all(stochastic_graph_clustering(GRAPH, StochasticClusteringOptions(max_cluster_size=None),
+                                              np.random.default_rng(0)) == 0)
+    local = stochastic_graph_clustering(GRAPH,
+                                        StochasticClusteringOptions(max_cluster_size=None, positive_gain_only=True),
                                         np.random.default_rng(0))
     assert local.max() + 1 >= 4  # Louvain's stop keeps the planted communities apart
 

@@ -40,7 +40,8 @@ def costs(flags: list[str]) -> list[float]:
 
 
 def main() -> None:
-    commit = subprocess.run(["git", "rev-parse", "--short", "HEAD"], capture_output=True, text=True, cwd=REPO).stdout.strip()
+    commit = subprocess.run(["git", "rev-parse", "--short", "HEAD"], capture_output=True, text=True,
+                            cwd=REPO).stdout.strip()
     out = {"commit": commit, "input": "bal/ladybug/problem-49-7776-pre.txt", "common_flags": COMMON,
            "runs": {m: {"flags": f, "costs": costs(f)} for m, f in RUNS.items()}}
     (HERE / "reference_costs_ladybug49.json").write_text(json.dumps(out, indent=1) + "\n")

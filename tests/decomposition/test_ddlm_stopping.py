@@ -15,7 +15,8 @@ from sbax.minimizers.trust_region import gradient_max_norm
 from sbax.solver import SolverOptions, solve
 
 
-@pytest.mark.parametrize("loss, rotation", [("trivial", RotationUpdate.ADDITIVE), ("cauchy:2", RotationUpdate.MANIFOLD)])
+@pytest.mark.parametrize("loss, rotation", [("trivial", RotationUpdate.ADDITIVE),
+                                            ("cauchy:2", RotationUpdate.MANIFOLD)])
 def test_chunked_gradient_is_the_linearisation_gradient(ladybug_subset, loss, rotation):
     """Evaluator.gradient (small chunks, no whole Jacobian) equals Linearization.gradient: with a
     robust loss, a manifold camera group and a camera held constant."""
@@ -32,7 +33,8 @@ def test_chunked_gradient_is_the_linearisation_gradient(ladybug_subset, loss, ro
 
 def _ddlm(epochs=20, gradient_tolerance=1e-10):
     return SolverOptions(method="ddlm", trust_region=TrustRegionOptions(gradient_tolerance=gradient_tolerance),
-                         decomposition=DecompositionOptions(num_clusters=3, max_num_epochs=epochs, function_tolerance=0.0))
+                         decomposition=DecompositionOptions(num_clusters=3, max_num_epochs=epochs,
+                                                            function_tolerance=0.0))
 
 
 def test_ddlm_stops_on_the_gradient_tolerance(ladybug_subset):

@@ -164,7 +164,8 @@ def test_inner_iterations_count_accepted_steps(ladybug_subset):
         m = _minimizer(problem, num_clusters=3, inner_iterations=k)
         part = m.partition(1)
         _, results = m.block_step(problem.values(), part, 1e4)
-        assert all(r.num_accepted_steps == k for r in results), [(r.num_accepted_steps, r.num_iterations) for r in results]
+        assert all(r.num_accepted_steps == k for r in results), [(r.num_accepted_steps, r.num_iterations)
+                                                                 for r in results]
         assert all(r.num_iterations <= k + m.dd.inner_retries for r in results)
         finals[k] = sum(r.final_cost for r in results)
     assert finals[3] < finals[1]
@@ -175,8 +176,8 @@ def test_options_validate_and_the_paper_preset():
     assert (paper.separator_rule, paper.inner_iterations, paper.inner_retries, paper.acceleration_depth) == (
         SeparatorRule.PAPER, 1, 0, 0)
     assert paper.num_clusters == 17 and paper.max_num_epochs == 20
-    for bad in (dict(inner_iterations=0), dict(inner_retries=-1), dict(acceleration_depth=-1), dict(acceleration_depth=1.5),
-                dict(separator_rule="paper", global_reinit=True)):
+    for bad in (dict(inner_iterations=0), dict(inner_retries=-1), dict(acceleration_depth=-1),
+                dict(acceleration_depth=1.5), dict(separator_rule="paper", global_reinit=True)):
         with pytest.raises(ValueError):
             DecompositionOptions(**bad).validate()
     with pytest.raises(ValueError):
@@ -235,8 +236,8 @@ def test_cli_inner_iterations_separator_rule_and_acceleration(ladybug_subset, tm
     from sbax.cli import main
 
     out = tmp_path / "r.json"
-    common = ["solve", str(ladybug_subset), "--method", "ddlm", "--num-clusters", "3", "--max-epochs", "2", "--verbose", "0",
-              "--no-progress"]
+    common = ["solve", str(ladybug_subset), "--method", "ddlm", "--num-clusters", "3", "--max-epochs", "2", "--verbose",
+              "0", "--no-progress"]
     assert main([*common, "--inner-iterations", "2", "--inner-retries", "1", "--acceleration-depth", "0",
                  "--separator-rule", "paper", "--report-json", str(out)]) == 0
     rep = json.loads(out.read_text())

@@ -45,7 +45,8 @@ def test_pose_descriptor_leaves_residuals_inside_blocks_unchanged(pose_problem, 
     m, part = _partition(pose_problem, epoch=seed + 1)
     assert part.num_blocks >= 2 and part.num_separators() > 0
     g = torch.Generator().manual_seed(seed)
-    desc = torch.randn(part.num_blocks + 1, 3, generator=g, dtype=torch.float64) * torch.tensor([1.0, 5.0, 5.0], dtype=torch.float64)
+    desc = (torch.randn(part.num_blocks + 1, 3, generator=g, dtype=torch.float64)
+            * torch.tensor([1.0, 5.0, 5.0], dtype=torch.float64))
     values = pose_problem.values()
     moved = m.descriptor.apply(values, part, desc)
     ev = Evaluator(pose_problem)

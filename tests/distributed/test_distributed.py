@@ -49,7 +49,8 @@ def problem():
 def stba_options(max_iterations=6, model="full", **execution):
     return SolverOptions(method="stba", trust_region=TrustRegionOptions(max_num_iterations=max_iterations),
                          clustering=ClusteringOptions(stochastic=StochasticClusteringOptions(max_cluster_size=10)),
-                         stba=StbaOptions(model=model, coarse_vectors=None),  # the sharded solve takes the paper's split step
+                         # the sharded solve takes the paper's split step
+                         stba=StbaOptions(model=model, coarse_vectors=None),
                          execution=ExecutionOptions(**execution))
 
 
@@ -60,7 +61,8 @@ def ddlm_options(**execution):
 
 def run_loop(problem, options, evaluator, solver, driver, callbacks=()):
     costs = []
-    minimizer = TrustRegionMinimizer(problem, evaluator, solver, options.trust_region, [lambda r: costs.append(r.cost), *callbacks],
+    minimizer = TrustRegionMinimizer(problem, evaluator, solver, options.trust_region,
+                                     [lambda r: costs.append(r.cost), *callbacks],
                                      driver.before_iteration, components={"clustering": driver})
     _, summary = minimizer.minimize(problem.values())
     return costs, summary
@@ -257,7 +259,8 @@ def test_ddlm_on_ray_equals_local(connected, problem):
     want = []
     solve(problem, ddlm_options(), callbacks=[lambda r: want.append(r.cost)])
     got = []
-    _, summary = solve(problem, ddlm_options(executor="ray", address=connected.address), callbacks=[lambda r: got.append(r.cost)])
+    _, summary = solve(problem, ddlm_options(executor="ray", address=connected.address),
+                       callbacks=[lambda r: got.append(r.cost)])
     assert summary.num_iterations == 3
     assert got[-1] < 0.05 * got[0]
     assert_same_costs(got, want)
@@ -331,7 +334,8 @@ def test_ddlm_survives_a_worker_killed_mid_task(connected, problem):
     watcher.start()
     got = []
     try:
-        _, summary = solve(problem, ddlm_options(executor="ray", address=connected.address), callbacks=[lambda r: got.append(r.cost)])
+        _, summary = solve(problem, ddlm_options(executor="ray", address=connected.address),
+                           callbacks=[lambda r: got.append(r.cost)])
     finally:
         stop.set()
         watcher.join()
@@ -370,8 +374,8 @@ def test_unreachable_ray_address_is_one_line_not_a_hang(tmp_path):
     assert time.perf_counter() - started < 60
     assert proc.returncode == 1, proc.stderr
     assert _error_lines(proc.stderr) == [
-        f"sbax: error: --address 127.0.0.1:{port}: no Ray cluster answers there (Connection refused, --start-timeout 5 s); "
-        "start one with 'ray start --head' or drop --address"], proc.stderr
+        f"sbax: error: --address 127.0.0.1:{port}: no Ray cluster answers there "
+        "(Connection refused, --start-timeout 5 s); start one with 'ray start --head' or drop --address"], proc.stderr
     assert "Traceback" not in proc.stderr and not (tmp_path / "out.txt").exists()
 
 
@@ -385,16 +389,18 @@ def test_ray_workers_that_die_at_start_are_one_line_not_a_hang(tmp_path):
     site.mkdir()
     (site / "sitecustomize.py").write_text("import os, sys\n"
                                            "if any('default_worker' in a for a in sys.argv):\n    os._exit(3)\n")
-    env = {**os.environ, "PYTHONPATH": os.pathsep.join([str(site), os.environ.get("PYTHONPATH", "")]).rstrip(os.pathsep)}
+    env = {**os.environ,
+           "PYTHONPATH": os.pathsep.join([str(site), os.environ.get("PYTHONPATH", "")]).rstrip(os.pathsep)}
     scene = require(TINY[0] if TINY else LADYBUG_SUBSET)
     started = time.perf_counter()
-    proc = _sbax(["solve", str(scene), "--method", "ddlm", "--executor", "ray", "--workers", "1", "--start-timeout", "8",
-                  "--output", "out.txt"], tmp_path, env=env)
+    proc = _sbax(["solve", str(scene), "--method", "ddlm", "--executor", "ray", "--workers", "1", "--start-timeout",
+                  "8", "--output", "out.txt"], tmp_path, env=env)
     assert time.perf_counter() - started < 90
     assert proc.returncode == 1, proc.stderr
     lines = _error_lines(proc.stderr)
     assert len(lines) == 1 and lines[0].startswith(
-        "sbax: error: --executor ray: no Ray worker started within 8 s (--start-timeout): their processes die at start"), proc.stderr
+        "sbax: error: --executor ray: no Ray worker started within 8 s (--start-timeout): "
+        "their processes die at start"), proc.stderr
     assert "Traceback" not in proc.stderr and not (tmp_path / "out.txt").exists()
 
 
@@ -408,11 +414,15 @@ def test_ray_task_past_its_timeout_and_a_worker_that_dies_are_clear_errors(conne
     ray = import_ray_or_skip()
     with RayExecutor(address=connected.address, max_retries=1, task_timeout_s=2.0) as ex:
         started = time.perf_counter()
-        with pytest.raises(ExecutionError, match=r"^--executor ray: a task of sleep: 1 of 1 tasks did not finish within 2 s \(--task-timeout\)"):
+        with pytest.raises(ExecutionError,
+                           match=r"^--executor ray: a task of sleep: 1 of 1 tasks did not finish within 2 s "
+                                 r"\(--task-timeout\)"):
             ex.map(time.sleep, [60.0])
         assert time.perf_counter() - started < 20
         ex.task_timeout_s = 60.0
-        with pytest.raises(ExecutionError, match=r"^--executor ray: a task of _exit failed: its Ray worker died .*, also on its 1 retry \("):
+        with pytest.raises(ExecutionError,
+                           match=r"^--executor ray: a task of _exit failed: its Ray worker died .*, also on its 1 "
+                                 r"retry \("):
             ex.map(os._exit, [3])
         assert ex.map(abs, [-2]) == [2]  # the executor still works after both
     assert ray.is_initialized()  # it did not connect, so it left the connection alone

@@ -19,7 +19,8 @@ ARRAYS = ("rotations", "translations", "intrinsics", "points", "observations", "
 
 
 def sbax(*args, check=False):
-    return subprocess.run([sys.executable, "-m", "sbax.cli", *map(str, args)], capture_output=True, text=True, check=check)
+    return subprocess.run([sys.executable, "-m", "sbax.cli", *map(str, args)], capture_output=True, text=True,
+                          check=check)
 
 
 def test_info_ladybug_matches_ceres(ladybug):

@@ -80,7 +80,8 @@ def test_small_file(small):
     assert np.array_equal(scene.rotations[0], [0, 0, 0])
     # R = [[0, 0, -1], [0, 1, 0], [1, 0, 0]]: a rotation by -π/2 about y.
     np.testing.assert_allclose(scene.rotations[1], [0, -np.pi / 2, 0], atol=1e-15)
-    np.testing.assert_allclose(Rotation.from_rotvec(scene.rotations[1]).as_matrix(), [[0, 0, -1], [0, 1, 0], [1, 0, 0]], atol=1e-15)
+    np.testing.assert_allclose(Rotation.from_rotvec(scene.rotations[1]).as_matrix(), [[0, 0, -1], [0, 1, 0], [1, 0, 0]],
+                               atol=1e-15)
 
 
 def test_compressed(small, tmp_path, scenes_equal):
@@ -89,7 +90,8 @@ def test_compressed(small, tmp_path, scenes_equal):
     scenes_equal(read_bundler(small), read_bundler(gz))
 
 
-REAL = {"Balbianello": (5, 5, 544, 1417, list(range(5))), "kermit_bundle": (11, 9, 634, 2039, [0, 1, 2, 3, 5, 7, 8, 9, 10])}
+REAL = {"Balbianello": (5, 5, 544, 1417, list(range(5))),
+        "kermit_bundle": (11, 9, 634, 2039, [0, 1, 2, 3, 5, 7, 8, 9, 10])}
 
 
 @pytest.mark.parametrize("name", sorted(REAL))

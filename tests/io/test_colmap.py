@@ -69,7 +69,8 @@ def synthetic_scene(seed: int = 0, model: CameraModel = CameraModel.OPENCV) -> S
     X = rng.normal(size=(n, 3))
     cams = np.concatenate([rng.choice(m, 3, replace=False) for _ in range(n)])
     pts = np.repeat(np.arange(n), 3)
-    intr = np.array([[800.0, 810.0, 320.0, 240.0, -0.1, 0.01, 1e-3, -2e-3], [700.0, 705.0, 300.0, 200.0, 0.05, 0.0, 0.0, 0.0]])
+    intr = np.array([[800.0, 810.0, 320.0, 240.0, -0.1, 0.01, 1e-3, -2e-3],
+                     [700.0, 705.0, 300.0, 200.0, 0.05, 0.0, 0.0, 0.0]])
     scene = Scene(model, rot, t, intr, np.array([0, 0, 1, 1, 0]), X, np.zeros((3 * n, 2)), cams, pts)
     R = Rotation.from_rotvec(rot).as_matrix()
     P = np.einsum("nij,nj->ni", R[cams], X[pts]) + t[cams]
@@ -144,7 +145,8 @@ def test_rotation_conversions_are_vectorised_and_exact_at_zero():
 REAL = {
     # name: (model, images, points, observations, keypoints incl. untracked, intrinsics, width, height)
     "lund_door_gt": (CameraModel.SIMPLE_RADIAL, 12, 11384, 73327, 95144, [2435.38, 648, 968, -0.0336422], 1296, 1936),
-    "crane_mast_8imgs": (CameraModel.SIMPLE_RADIAL, 8, 2122, 6037, 63718, [2332.47, 2028, 1520, 0.00400066], 4056, 3040),
+    "crane_mast_8imgs": (CameraModel.SIMPLE_RADIAL, 8, 2122, 6037, 63718, [2332.47, 2028, 1520, 0.00400066], 4056,
+                         3040),
     "astrovision_opnav_022": (CameraModel.PINHOLE, 4, 1465, 4673, 4673, [10714.99, 10721.88, 511, 511], 1024, 1024),
 }
 
@@ -398,7 +400,8 @@ def test_track_references_a_missing_image(crane):
 
 def test_image_references_a_missing_camera(crane):
     path = crane / "images.txt"
-    lines = _edit(path, lambda ls: ls.__setitem__(_data_line(ls, 0), ls[_data_line(ls, 0)].replace(" 1 crane", " 5 crane")))
+    lines = _edit(path,
+                  lambda ls: ls.__setitem__(_data_line(ls, 0), ls[_data_line(ls, 0)].replace(" 1 crane", " 5 crane")))
     exc = _raises(crane)
     assert_located(exc, path, line=_data_line(lines, 0) + 1)
     assert "camera 5" in str(exc)

@@ -111,7 +111,8 @@ def test_a_solve_keeps_each_camera_in_its_own_model(data_dir, tmp_path):
     scene = read_colmap(folder)
     rng = np.random.default_rng(0)
     scene.points = scene.points + rng.normal(0.0, 1e-3, scene.points.shape)
-    values, summary = solve(problem_from_scene(scene), SolverOptions(trust_region=TrustRegionOptions(max_num_iterations=5)))
+    values, summary = solve(problem_from_scene(scene),
+                            SolverOptions(trust_region=TrustRegionOptions(max_num_iterations=5)))
     refined = scene_with_values(scene, values)
     assert summary.final_cost < summary.initial_cost
     assert np.all(refined.intrinsics[scene.extras["intrinsics_fixed"]] == 0)

@@ -59,7 +59,8 @@ def write_rigs_and_frames(folder, rigs, frames, binary: bool) -> None:
         for rig_id, ref, sensors in rigs:
             out += struct.pack("<II", rig_id, 1 + len(sensors)) + struct.pack("<iI", CODES[ref[0]], ref[1])
             for kind, sid, p in sensors:
-                out += struct.pack("<iIB", CODES[kind], sid, p is not None) + (struct.pack("<7d", *p) if p is not None else b"")
+                out += struct.pack("<iIB", CODES[kind], sid, p is not None)
+                out += struct.pack("<7d", *p) if p is not None else b""
         (folder / "rigs.bin").write_bytes(out)
         out = struct.pack("<Q", len(frames))
         for frame_id, rig_id, q, t, data in frames:
@@ -130,8 +131,10 @@ def trivial_rig_model(data_dir, tmp_path, name, *, perturb: float = 0.0, seed: i
         q, t = legacy.extras["colmap_qvecs"][j], legacy.translations[j]
         if perturb:
             R, t = pose(q, t)
-            q, t = as_qt((Rotation.from_rotvec(rng.normal(scale=perturb, size=3)) * R, t + perturb * rng.normal(size=3)))
-        frames.append((int(image_ids[j]), int(camera_ids[j]), q, t, [("CAMERA", int(camera_ids[j]), int(image_ids[j]))]))
+            q, t = as_qt((Rotation.from_rotvec(rng.normal(scale=perturb, size=3)) * R,
+                          t + perturb * rng.normal(size=3)))
+        frames.append((int(image_ids[j]), int(camera_ids[j]), q, t,
+                       [("CAMERA", int(camera_ids[j]), int(image_ids[j]))]))
     rigs = [(int(c), ("CAMERA", int(c)), []) for c in legacy.extras["colmap_camera_ids"]]
     write_rigs_and_frames(folder, rigs, frames, binary=name == BINARY)
     return folder, legacy, frames
@@ -149,7 +152,8 @@ def frame_poses(scene: Scene) -> list:
 
 
 def refine(scene: Scene, iterations: int = 5) -> Scene:
-    values, summary = solve(problem_from_scene(scene), SolverOptions(trust_region=TrustRegionOptions(max_num_iterations=iterations)))
+    values, summary = solve(problem_from_scene(scene),
+                            SolverOptions(trust_region=TrustRegionOptions(max_num_iterations=iterations)))
     assert summary.final_cost <= summary.initial_cost
     return scene_with_values(scene, values)
 
@@ -219,7 +223,8 @@ def test_refined_poses_are_written_to_the_frames(data_dir, tmp_path, name):
     # Reference sensors: the frame's pose is the image's own (translation to the bit; the
     # rotation through one quaternion conversion, ~1e-16).
     assert np.array_equal(again.translations, refined.translations)
-    assert_poses(again, [(Rotation.from_rotvec(r), t) for r, t in zip(refined.rotations, refined.translations)], atol=1e-13)
+    assert_poses(again, [(Rotation.from_rotvec(r), t) for r, t in zip(refined.rotations, refined.translations)],
+                 atol=1e-13)
     image_ids = refined.extras["colmap_image_ids"]
     for j, fid in enumerate(image_ids):  # the file itself, parsed here
         R, t = pose(*after[int(fid)][:2])
@@ -233,12 +238,14 @@ def test_solve_in_place_through_the_command_line(data_dir, tmp_path, binary):
     folder, _, _ = trivial_rig_model(data_dir, tmp_path, name, perturb=1e-3)
     before = read_frames(folder)
     initial = read_colmap(folder)
-    out = subprocess.run([sys.executable, "-m", "sbax.cli", "solve", str(folder), "--output", str(folder), "--overwrite",
-                          "--max-iterations", "5", "--verbose", "0", "--report-json", str(tmp_path / "r.json")],
+    out = subprocess.run([sys.executable, "-m", "sbax.cli", "solve", str(folder), "--output", str(folder),
+                          "--overwrite", "--max-iterations", "5", "--verbose", "0", "--report-json",
+                          str(tmp_path / "r.json")],
                          capture_output=True, text=True)
     assert out.returncode == 0, out.stderr
     ext = ".bin" if binary else ".txt"
-    assert sorted(p.name for p in folder.iterdir()) == sorted(n + ext for n in ("cameras", "images", "points3D", "rigs", "frames"))
+    names = ("cameras", "images", "points3D", "rigs", "frames")
+    assert sorted(p.name for p in folder.iterdir()) == sorted(n + ext for n in names)
     after = read_frames(folder)
     assert all(not np.array_equal(after[f][0], before[f][0]) for f in before)
     again = read_colmap(folder)
@@ -315,14 +322,16 @@ def test_a_second_sensor_is_posed_through_its_sensor_from_rig(data_dir, tmp_path
     assert scene.intrinsics.shape[0] == 2
     assert_poses(scene, expected)
     rng = np.random.default_rng(1)
-    refined = refine(Scene(**{**vars(scene), "points": scene.points + 1e-2 * rng.normal(size=scene.points.shape)}), iterations=3)
+    refined = refine(Scene(**{**vars(scene), "points": scene.points + 1e-2 * rng.normal(size=scene.points.shape)}),
+                     iterations=3)
     assert not np.array_equal(refined.translations, scene.translations)
     write_colmap(tmp_path / "out", refined)
     again = read_colmap(tmp_path / "out")
     written = read_frames(tmp_path / "out")
     for j, image_id in enumerate(refined.extras["colmap_image_ids"]):
         cam = (Rotation.from_rotvec(refined.rotations[j]), refined.translations[j])
-        want = cam if j % 2 == 0 else compose(inverse(SENSOR_FROM_RIG), cam)  # the frame: sensor_from_rig⁻¹ ∘ cam_from_world
+        # the frame: sensor_from_rig⁻¹ ∘ cam_from_world
+        want = cam if j % 2 == 0 else compose(inverse(SENSOR_FROM_RIG), cam)
         got = pose(*written[int(image_id)][:2])
         assert (got[0] * want[0].inv()).magnitude() < 1e-12
         np.testing.assert_allclose(got[1], want[1], rtol=0, atol=1e-12 * (1 + np.linalg.norm(want[1])))
@@ -338,7 +347,9 @@ def test_images_of_one_frame_refined_apart_are_refused(data_dir, tmp_path):
         {k: (list(q), list(t), d) for k, (q, t, d) in read_frames(folder).items()}
     apart = Scene(**{**vars(scene), "rotations": scene.rotations.copy()})
     apart.rotations[1] += [1e-4, 0.0, 0.0]  # image 2 only: the rig would have to bend
-    with pytest.raises(ValueError, match=r"^frame 1 of rig 1: images 1 and 2 were refined apart .* cannot write them as one frame$"):
+    with pytest.raises(ValueError,
+                       match=r"^frame 1 of rig 1: images 1 and 2 were refined apart .* "
+                             r"cannot write them as one frame$"):
         write_colmap(tmp_path / "apart", apart)
     assert not (tmp_path / "apart").exists()
 
@@ -346,7 +357,8 @@ def test_images_of_one_frame_refined_apart_are_refused(data_dir, tmp_path):
 def test_images_of_one_frame_moved_together_are_written(data_dir, tmp_path):
     folder, _ = two_sensor_model(data_dir, tmp_path, joint_frame=True)
     scene = read_colmap(folder)
-    world = (Rotation.from_rotvec([0.01, 0.02, -0.01]), np.array([0.1, 0.2, -0.3]))  # the whole scene moved: the rig stays rigid
+    world = (Rotation.from_rotvec([0.01, 0.02, -0.01]),
+             np.array([0.1, 0.2, -0.3]))  # the whole scene moved: the rig stays rigid
     moved = [compose((Rotation.from_rotvec(r), t), world) for r, t in zip(scene.rotations, scene.translations)]
     together = Scene(**{**vars(scene), "rotations": np.array([R.as_rotvec() for R, _ in moved]),
                         "translations": np.array([t for _, t in moved])})
@@ -367,7 +379,8 @@ def test_a_model_without_rigs_written_over_one_with_them_leaves_no_stale_frames(
     moved = Scene(**{**vars(legacy), "translations": legacy.translations + 0.25})  # no rigs, no frames
     write_colmap(folder, moved, binary=binary)
     ext = ".bin" if binary else ".txt"
-    assert sorted(p.name for p in folder.iterdir()) == sorted(["notes.txt", *(n + ext for n in ("cameras", "images", "points3D"))])
+    assert sorted(p.name for p in folder.iterdir()) == sorted(["notes.txt",
+                                                               *(n + ext for n in ("cameras", "images", "points3D"))])
     assert np.array_equal(read_colmap(folder).translations, moved.translations)  # not the old frames' poses
 
 
@@ -523,14 +536,16 @@ def test_bad_text_frames(data_dir, tmp_path):
     original = (folder / "frames.txt").read_text()
     first = frames[0]
     cases = [
-        (lambda ls: ls.__setitem__(3, ls[3].replace(f" {first[1]} ", " 99 ", 1)), 4, "rig 99, which is not in the rigs"),
+        (lambda ls: ls.__setitem__(3, ls[3].replace(f" {first[1]} ", " 99 ", 1)), 4,
+         "rig 99, which is not in the rigs"),
         (lambda ls: (ls.pop(3), ls.__setitem__(2, f"# Number of frames: {len(frames) - 1}")), 0,
          f"image {first[0]} is in no frame"),
         (lambda ls: ls.__setitem__(3, ls[3] + " 1"), 4, "unexpected values"),
         (lambda ls: ls.__setitem__(3, " ".join(ls[3].split()[:8])), 4, "the line ends after 8 values"),
         (lambda ls: ls.__setitem__(3, ls[3].replace("CAMERA", "LIDAR")), 4, "SENSOR_TYPE must be one of"),
         (lambda ls: (ls.append(ls[4].split(" ", 1)[0] + "0 " + ls[4].split(" ", 1)[1]),
-                     ls.__setitem__(2, f"# Number of frames: {len(frames) + 1}")), 4 + len(frames), "is in frame 2 and in frame 20"),
+                     ls.__setitem__(2, f"# Number of frames: {len(frames) + 1}")), 4 + len(frames),
+         "is in frame 2 and in frame 20"),
         (lambda ls: ls.__setitem__(2, "# Number of frames: 3"), 3, "the header says 3 frames"),
     ]
     for edit, line, words in cases:

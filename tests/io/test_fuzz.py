@@ -9,8 +9,8 @@ short list of edits: bit flips, byte inserts and deletes, truncation, line dupli
 and swaps, token replacement (NaN, Inf, 1e999, huge and negative integers, garbage), header
 inflation (a count such as 10¹² in the header or in a binary count field), and binary words
 (u32/u64/f64 values written over a field). Each input is loaded with a 10 s alarm against hangs
-and ``tracemalloc`` against memory blow-up (NumPy reports its buffers to it); a warning (NumPy's overflow and invalid-cast ones, printed
-before the one-line error) counts as a failure too. A scene that loads
+and ``tracemalloc`` against memory blow-up (NumPy reports its buffers to it); a warning (NumPy's
+overflow and invalid-cast ones, printed before the one-line error) counts as a failure too. A scene that loads
 must be consistent (indices in range, finite numbers) and must write back and read again to
 the same arrays.
 
@@ -366,7 +366,8 @@ def work_dir():
         finally:
             tracemalloc.stop()
             for name, c in sorted(TALLY.counts.items()):
-                print(f"fuzz {name}: {c['loaded'] + c['rejected']} inputs, {c['loaded']} loaded, {c['rejected']} rejected")
+                print(f"fuzz {name}: {c['loaded'] + c['rejected']} inputs, "
+                      f"{c['loaded']} loaded, {c['rejected']} rejected")
 
 
 def run_one(seed_name: str, ops, work: Path) -> None:
@@ -571,7 +572,8 @@ def test_every_single_bit_flip_in_a_checkpoint_is_refused(work_dir):
                 message = str(exc)
                 assert "\n" not in message and message.startswith(str(folder / "state.pt")), message
             os.pwrite(fd, data[k:k + 1], k)
-            reason = "checksum" if "SHA-256" in message else "header" if ("header" in message or "checksum line" in message) else message
+            reason = ("checksum" if "SHA-256" in message
+                      else "header" if ("header" in message or "checksum line" in message) else message)
             reasons[reason] = reasons.get(reason, 0) + 1
     finally:
         os.close(fd)

@@ -33,7 +33,8 @@ def libmv_residuals(scene: Scene) -> tuple[np.ndarray, np.ndarray]:
 
 def make_problem(cams, points, markers, intr=(1000, 320, 240, 0, 0, 0, 0, 0), endian="<", space=b"P") -> bytes:
     """A problem file: cams [(image, R 3x3, t)], points [(track, X)], markers [(image, track, x, y)]."""
-    out = [b"v" if endian == "<" else b"V", space, struct.pack(endian + "8f", *intr), struct.pack(endian + "i", len(cams))]
+    out = [b"v" if endian == "<" else b"V", space, struct.pack(endian + "8f", *intr),
+           struct.pack(endian + "i", len(cams))]
     for image, R, t in cams:
         out.append(struct.pack(endian + "i9f3f", image, *np.asarray(R, float).T.ravel(), *t))  # column-major
     out.append(struct.pack(endian + "i", len(points)))

@@ -28,7 +28,8 @@ MIXED_MODELS = (("SIMPLE_RADIAL", [500.0, 320.0, 240.0, 0.02]), ("RADIAL", [520.
                 ("SIMPLE_PINHOLE", [480.0, 320.0, 240.0]), ("PINHOLE", [510.0, 510.0, 320.0, 240.0]))
 
 
-def build_reconstruction(models, *, num_images: int = 8, num_points: int = 60, seed: int = 0) -> pycolmap.Reconstruction:
+def build_reconstruction(models, *, num_images: int = 8, num_points: int = 60,
+                         seed: int = 0) -> pycolmap.Reconstruction:
     """Cameras (each with its trivial rig), images (each with its frame and a pose), points seen
     by every image or all but a quarter of them, with keypoints at their projections plus half a
     pixel of noise (one per point in every image, some of them in no track)."""
@@ -44,7 +45,8 @@ def build_reconstruction(models, *, num_images: int = 8, num_points: int = 60, s
         cam_from_world = pycolmap.Rigid3d(pycolmap.Rotation3d(rng.normal(0.0, 0.05, 3)), rng.normal(0.0, 0.3, 3))
         P = X @ cam_from_world.matrix()[:, :3].T + cam_from_world.matrix()[:, 3]
         keypoints = rec.cameras[camera_id].img_from_cam(P) + rng.normal(0.0, 0.5, (num_points, 2))
-        image = pycolmap.Image(name=f"image_{image_id:03d}.jpg", keypoints=keypoints, camera_id=camera_id, image_id=image_id)
+        image = pycolmap.Image(name=f"image_{image_id:03d}.jpg", keypoints=keypoints, camera_id=camera_id,
+                               image_id=image_id)
         rec.add_image_with_trivial_frame(image, cam_from_world)
     for j in range(num_points):
         track = pycolmap.Track()
@@ -103,8 +105,9 @@ def test_a_pycolmap_model_solved_in_place_reads_back_in_pycolmap(tmp_path, binar
     before = pycolmap.Reconstruction(str(folder))
     initial_cost = pycolmap_cost(before)
     report_path = tmp_path / "report.json"
-    out = subprocess.run([sys.executable, "-m", "sbax.cli", "solve", str(folder), "--output", str(folder), "--overwrite",
-                          "--verbose", "0", "--report-json", str(report_path)], capture_output=True, text=True)
+    out = subprocess.run([sys.executable, "-m", "sbax.cli", "solve", str(folder), "--output", str(folder),
+                          "--overwrite", "--verbose", "0", "--report-json", str(report_path)],
+                         capture_output=True, text=True)
     assert out.returncode == 0, out.stderr
     report = json.loads(report_path.read_text())
     assert report["initial_cost"] == pytest.approx(initial_cost, rel=1e-9)  # sbax read what pycolmap wrote
@@ -135,7 +138,8 @@ def test_a_pycolmap_model_solved_in_place_reads_back_in_pycolmap(tmp_path, binar
     assert report["mean_reprojection_error_px"] == pytest.approx(float(np.mean(norms)), rel=1e-9)
     assert report["rms_reprojection_error_px"] == pytest.approx(float(np.sqrt(np.mean(norms**2))), rel=1e-9)
     assert report["median_reprojection_error_px"] == pytest.approx(float(np.median(norms)), rel=1e-9)
-    assert report["colmap_mean_reprojection_error_px"] == pytest.approx(after.compute_mean_reprojection_error(), rel=1e-9)
+    assert report["colmap_mean_reprojection_error_px"] == pytest.approx(after.compute_mean_reprojection_error(),
+                                                                        rel=1e-9)
     per_point = [float(np.mean(np.linalg.norm(r, axis=1))) for r in residuals.values()]
     assert after.compute_mean_reprojection_error() == pytest.approx(float(np.mean(per_point)), rel=1e-9)
 
@@ -165,5 +169,6 @@ def test_a_failed_write_into_a_new_folder_leaves_no_folder(tmp_path, monkeypatch
     monkeypatch.setattr(colmap, "atomic_write_bytes", real)
     assert main(args) == 0
     ext = ".bin" if binary else ".txt"
-    assert {p.name for p in (tmp_path / "new").iterdir()} == {n + ext for n in ("cameras", "images", "points3D", "rigs", "frames")}
+    names = ("cameras", "images", "points3D", "rigs", "frames")
+    assert {p.name for p in (tmp_path / "new").iterdir()} == {n + ext for n in names}
     assert pycolmap.Reconstruction(str(tmp_path / "new")).num_frames() == 4

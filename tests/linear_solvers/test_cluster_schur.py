@@ -61,11 +61,13 @@ def _dense_split_system(problem, lin, damping, labels, corrected_gradient=None):
 
 # dense: every cluster by dense Cholesky; max_dense_cluster_size=1: the 2- and 3-camera clusters
 # through the CHOLMOD path beside dense singletons; cholmod: every cluster through CHOLMOD.
-SOLVE_PATHS = [dict(), dict(max_dense_cluster_size=1), dict(cluster_solve="cholmod"), dict(batched=True)]  # batched: the CUDA path
+SOLVE_PATHS = [dict(), dict(max_dense_cluster_size=1), dict(cluster_solve="cholmod"),
+               dict(batched=True)]  # batched: the CUDA path
 
 
 @pytest.mark.parametrize("path", SOLVE_PATHS, ids=["dense", "mixed", "cholmod", "batched"])
-@pytest.mark.parametrize("labels", [np.array([0, 1, 2]), np.array([0, 0, 1]), np.array([0, 0, 0]), np.array([4, 1, 4])], ids=str)
+@pytest.mark.parametrize("labels", [np.array([0, 1, 2]), np.array([0, 0, 1]), np.array([0, 0, 0]), np.array([4, 1, 4])],
+                         ids=str)
 def test_cluster_blocks_equal_dense_split_system(labels, path):
     if not TINY.exists():
         pytest.skip("data not present")
@@ -98,7 +100,8 @@ def test_solve_paths_agree_on_a_real_clustering(ladybug_subset, correct):
     """Dense batched Cholesky (clusters of several size classes, padded) and CHOLMOD give the same step,
     and the step solves the dense split system (Eq. 13) with the point step of Eq. 15."""
     problem, lin, damping = _setup(ladybug_subset, lam=0.3)
-    labels = np.where(np.arange(49) < 40, np.arange(49) % 7, np.arange(49) - 33)  # 7 clusters of 5-6 cameras, 9 singletons
+    labels = np.where(np.arange(49) < 40, np.arange(49) % 7,
+                      np.arange(49) - 33)  # 7 clusters of 5-6 cameras, 9 singletons
     steps = []
     for path in SOLVE_PATHS:
         solver = ClusterSchurSolver(problem, **path)
@@ -145,7 +148,8 @@ def _point_step_reference(problem, lin, damping, dc):
     cam, pt = rg.indices
     Jc, Jp = lin.groups[0].jacobians
     n = problem.parameter_groups["points"].num_blocks
-    C = torch.zeros(n, 3, 3, dtype=torch.float64).index_add_(0, pt, Jp.transpose(1, 2) @ Jp) + torch.diag_embed(damping["points"])
+    C = (torch.zeros(n, 3, 3, dtype=torch.float64).index_add_(0, pt, Jp.transpose(1, 2) @ Jp)
+         + torch.diag_embed(damping["points"]))
     y = torch.einsum("qrd,qd->qr", Jc, dc[cam])
     z = torch.zeros(n, 3, dtype=torch.float64).index_add_(0, pt, torch.einsum("qre,qr->qe", Jp, y))
     return C, torch.linalg.solve(C, -lin.gradient["points"] - z)
@@ -168,7 +172,8 @@ def test_corrected_right_hand_side_equals_dense_split_system(path):
     cn_p = lin.jacobian_column_norms_squared()["points"].numpy()[solver.vpoint]
     damp_v = damping["points"].numpy()[solver.vpoint] * cn_v / cn_p
     # the reference numbering of virtual points is np.unique's (point, cluster) order
-    keys = solver.vpoint * (labels.max() + 1) + labels[problem.residual_groups[0].indices[0].numpy()[solver.order[solver.vptr[:-1]]]]
+    camera_of_vpoint = problem.residual_groups[0].indices[0].numpy()[solver.order[solver.vptr[:-1]]]
+    keys = solver.vpoint * (labels.max() + 1) + labels[camera_of_vpoint]
     g_ref = solver.corrected_point_gradient(V, r, cn_v, damp_v)[np.argsort(keys)]
     A, b = solver.reduced_camera_system(lin, damping)
     S_ref, b_ref = _dense_split_system(problem, lin, damping, labels, corrected_gradient=g_ref)
@@ -348,7 +353,8 @@ def _reduced_model(S, b, dc):
     return float(b @ dc - 0.5 * dc @ S @ dc)  # decrease of −bᵀΔc + ½ ΔcᵀSΔc
 
 
-@pytest.mark.parametrize("batched", [False, True], ids=["cpu", "batched"])  # batched: the CUDA path's padded size classes
+@pytest.mark.parametrize("batched", [False, True],
+                         ids=["cpu", "batched"])  # batched: the CUDA path's padded size classes
 @pytest.mark.parametrize("lam", [1e-4, 1e-1])
 def test_two_level_step_is_the_galerkin_step_of_its_coarse_space(ladybug_subset, lam, batched, monkeypatch):
     """The camera step minimises the exact reduced model over each cluster's split step and the top

@@ -17,8 +17,10 @@ SOLVERS = [
     LinearSolverOptions(type="sparse-schur", sparse_library="scipy"),
     LinearSolverOptions(type="sparse-schur", ordering="metis"),
     LinearSolverOptions(type="iterative-schur", preconditioner="jacobi", r_tolerance=1e-14, max_num_iterations=5000),
-    LinearSolverOptions(type="iterative-schur", preconditioner="schur-jacobi", r_tolerance=1e-14, max_num_iterations=5000),
-    LinearSolverOptions(type="iterative-schur", preconditioner="cluster-jacobi", cluster_size=8, r_tolerance=1e-14, max_num_iterations=5000),
+    LinearSolverOptions(type="iterative-schur", preconditioner="schur-jacobi", r_tolerance=1e-14,
+                        max_num_iterations=5000),
+    LinearSolverOptions(type="iterative-schur", preconditioner="cluster-jacobi", cluster_size=8, r_tolerance=1e-14,
+                        max_num_iterations=5000),
     LinearSolverOptions(type="cg", r_tolerance=1e-14, max_num_iterations=20000),
 ]
 PROBLEMS = [p for p in TINY if "1-1" not in p.name] + [LADYBUG_SUBSET]
@@ -31,7 +33,8 @@ def _damping(lin, lam):
 
 @pytest.mark.parametrize("path", PROBLEMS, ids=lambda p: p.name)
 @pytest.mark.parametrize("lam", [1e-4, 1.0])
-@pytest.mark.parametrize("options", SOLVERS, ids=lambda o: f"{o.type}-{o.preconditioner}-{o.sparse_library}-{o.ordering}")
+@pytest.mark.parametrize("options", SOLVERS,
+                         ids=lambda o: f"{o.type}-{o.preconditioner}-{o.sparse_library}-{o.ordering}")
 def test_step_equals_dense(path, lam, options):
     if not path.exists():
         pytest.skip("data not present")

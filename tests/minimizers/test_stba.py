@@ -22,13 +22,15 @@ COLMAP = DATA / "colmap"
 def _stba(max_cluster_size, clustering="stochastic", correction=True, iterations=12):
     return SolverOptions(
         method="stba", trust_region=TrustRegionOptions(max_num_iterations=iterations),
-        clustering=ClusteringOptions(clustering_type=clustering, stochastic=StochasticClusteringOptions(max_cluster_size=max_cluster_size)),
+        clustering=ClusteringOptions(clustering_type=clustering,
+                                     stochastic=StochasticClusteringOptions(max_cluster_size=max_cluster_size)),
         stba=StbaOptions(correction=correction, seed=3),
     )
 
 
 def test_one_cluster_reproduces_lm_at_every_iteration(ladybug):
-    _, lm = solve(problem_from_scene(read_bal(ladybug)), SolverOptions(trust_region=TrustRegionOptions(max_num_iterations=12)))
+    _, lm = solve(problem_from_scene(read_bal(ladybug)),
+                  SolverOptions(trust_region=TrustRegionOptions(max_num_iterations=12)))
     _, stba = solve(problem_from_scene(read_bal(ladybug)), _stba(None))
     assert len(lm.iterations) == len(stba.iterations)
     for a, b in zip(lm.iterations, stba.iterations):
@@ -41,7 +43,8 @@ def test_clusterings_converge_on_ladybug_subset(ladybug_subset, clustering):
     _, s = solve(problem_from_scene(read_bal(ladybug_subset)), _stba(12, clustering, iterations=25))
     costs = [it.cost for it in s.iterations]
     assert all(b <= a for a, b in zip(costs, costs[1:]))
-    assert s.final_cost < 0.05 * s.initial_cost  # LM reaches 1.6 %; fixed clusterings (louvain) stall higher, as in STBA Fig. 9a
+    # LM reaches 1.6 %; fixed clusterings (louvain) stall higher, as in STBA Fig. 9a
+    assert s.final_cost < 0.05 * s.initial_cost
     assert max(it.num_clusters for it in s.iterations[1:]) >= 4
 
 
@@ -53,9 +56,10 @@ def test_singletons_and_correction_run(ladybug_subset):
 
 
 def test_cli_stba(ladybug_subset, tmp_path):
-    out = subprocess.run([sys.executable, "-m", "sbax.cli", "solve", str(ladybug_subset), "--method", "stba", "--max-cluster-size", "10",
-                          "--cluster-solve", "cholmod", "--edge-weighting", "jaccard", "--complementary", "--min-lambda", "0.1",
-                          "--max-iterations", "5", "--report-json", str(tmp_path / "r.json")], capture_output=True, text=True)
+    out = subprocess.run([sys.executable, "-m", "sbax.cli", "solve", str(ladybug_subset), "--method", "stba",
+                          "--max-cluster-size", "10", "--cluster-solve", "cholmod", "--edge-weighting", "jaccard",
+                          "--complementary", "--min-lambda", "0.1", "--max-iterations", "5",
+                          "--report-json", str(tmp_path / "r.json")], capture_output=True, text=True)
     assert out.returncode == 0, out.stderr
     report = json.loads((tmp_path / "r.json").read_text())
     assert report["options_used"]["linear_solver"] == "cluster-schur"
@@ -97,7 +101,8 @@ def test_public_code_options_are_wired(ladybug_subset, monkeypatch):
 
     calls = []
     original = ClusterSchurSolver.set_clustering
-    monkeypatch.setattr(ClusterSchurSolver, "set_clustering", lambda self, labels: (calls.append(1), original(self, labels)))
+    monkeypatch.setattr(ClusterSchurSolver, "set_clustering",
+                        lambda self, labels: (calls.append(1), original(self, labels)))
     opts = SolverOptions(
         method="stba", trust_region=TrustRegionOptions(max_num_iterations=12),
         clustering=ClusteringOptions(edge_weighting="jaccard", complementary=True,
@@ -119,12 +124,14 @@ ONE_THREAD = ExecutionOptions(num_threads=1)  # small problems: no oversubscript
 
 
 def _lm_final(problem, iterations=100):
-    _, s = solve(problem, SolverOptions(trust_region=TrustRegionOptions(max_num_iterations=iterations), execution=ONE_THREAD))
+    _, s = solve(problem, SolverOptions(trust_region=TrustRegionOptions(max_num_iterations=iterations),
+                                        execution=ONE_THREAD))
     return s.final_cost
 
 
 def _small_clusters(gamma, iterations=100, seed=0, **stba):
-    return SolverOptions(method="stba", trust_region=TrustRegionOptions(max_num_iterations=iterations), execution=ONE_THREAD,
+    return SolverOptions(method="stba", trust_region=TrustRegionOptions(max_num_iterations=iterations),
+                         execution=ONE_THREAD,
                          clustering=ClusteringOptions(stochastic=StochasticClusteringOptions(max_cluster_size=gamma)),
                          stba=StbaOptions(seed=seed, **stba))
 
@@ -137,13 +144,14 @@ def test_small_clusters_reach_lm_on_the_subset(ladybug_subset):
     _, s = solve(problem_from_scene(read_bal(ladybug_subset)), _small_clusters(10))
     assert s.final_cost <= 1.01 * f_star
     assert all(it.step_is_valid for it in s.iterations[1:]) and min(it.num_clusters for it in s.iterations[1:]) >= 4
-    _, paper = solve(problem_from_scene(read_bal(ladybug_subset)), _small_clusters(10, iterations=20, coarse_vectors=None,
-                                                                                      min_lambda=0.0))
+    _, paper = solve(problem_from_scene(read_bal(ladybug_subset)),
+                     _small_clusters(10, iterations=20, coarse_vectors=None, min_lambda=0.0))
     _, ours = solve(problem_from_scene(read_bal(ladybug_subset)), _small_clusters(10, iterations=20))
     assert ours.final_cost < paper.final_cost
 
 
-@pytest.mark.parametrize("gamma", [pytest.param(5, marks=pytest.mark.slow), 10, pytest.param(20, marks=pytest.mark.slow)])
+@pytest.mark.parametrize("gamma", [pytest.param(5, marks=pytest.mark.slow), 10,
+                                   pytest.param(20, marks=pytest.mark.slow)])
 def test_small_clusters_reach_lm_on_ladybug(ladybug, gamma):
     """The issue's target: Ladybug-49 with 5–20 cameras per cluster ends within 1 % of F* after 100
     iterations (measured 0.05–0.5 % over three seeds)."""
@@ -207,8 +215,9 @@ def test_cli_stba_on_a_colmap_model(tmp_path):
     costs = {}
     for method in ("lm", "stba"):
         out = tmp_path / method
-        run = subprocess.run([sys.executable, "-m", "sbax.cli", "solve", str(model), "--method", method, "--max-cluster-size", "4",
-                              "--max-iterations", "20", "--threads", "1", "--verbose", "0", "--output", str(out)],
+        run = subprocess.run([sys.executable, "-m", "sbax.cli", "solve", str(model), "--method", method,
+                              "--max-cluster-size", "4", "--max-iterations", "20", "--threads", "1", "--verbose", "0",
+                              "--output", str(out)],
                              capture_output=True, text=True)
         assert run.returncode == 0, run.stderr
         problem = build(read_colmap(out))
@@ -223,8 +232,8 @@ def test_cli_split_step_and_coarse_vectors(ladybug_subset, tmp_path):
     finals = {}
     for name, extra in (("split", ["--split-step"]), ("two-level", ["--coarse-vectors", "8"])):
         report = tmp_path / f"{name}.json"
-        assert main(["solve", str(ladybug_subset), "--method", "stba", "--max-cluster-size", "10", "--max-iterations", "4",
-                     "--threads", "1", "--verbose", "0", "--report-json", str(report), *extra]) == 0
+        assert main(["solve", str(ladybug_subset), "--method", "stba", "--max-cluster-size", "10", "--max-iterations",
+                     "4", "--threads", "1", "--verbose", "0", "--report-json", str(report), *extra]) == 0
         finals[name] = json.loads(report.read_text())["final_cost"]
     assert finals["two-level"] < finals["split"]
 
@@ -235,7 +244,8 @@ def test_public_code_reclusters_after_accepted_steps(ladybug_subset, monkeypatch
 
     calls = []
     original = ClusterSchurSolver.set_clustering
-    monkeypatch.setattr(ClusterSchurSolver, "set_clustering", lambda self, labels: (calls.append(1), original(self, labels)))
+    monkeypatch.setattr(ClusterSchurSolver, "set_clustering",
+                        lambda self, labels: (calls.append(1), original(self, labels)))
     opts = _small_clusters(10, iterations=15, recluster="after-success", coarse_vectors=None, min_lambda=0.0)
     _, s = solve(problem_from_scene(read_bal(ladybug_subset)), opts)
     accepted = sum(1 for it in s.iterations[1:-1] if it.step_is_successful)  # each followed by another iteration
@@ -247,10 +257,11 @@ def test_two_level_from_first_rejection(ladybug_subset):
     (the same iterates as ``--split-step`` up to the first rejection), the two-level step after it;
     within 1 % of LM after 100 iterations (Γ = 10), where the split step alone is not."""
     f_star = _lm_final(problem_from_scene(read_bal(ladybug_subset)))
-    _, split = solve(problem_from_scene(read_bal(ladybug_subset)), _small_clusters(10, iterations=100, coarse_vectors=None))
+    _, split = solve(problem_from_scene(read_bal(ladybug_subset)),
+                     _small_clusters(10, iterations=100, coarse_vectors=None))
     _, mixed = solve(problem_from_scene(read_bal(ladybug_subset)), _small_clusters(10, iterations=100,
                                                                                       two_level_from="first-rejection"))
     first = next(i for i, it in enumerate(split.iterations) if i > 0 and not it.step_is_successful)
-    assert [it.cost for it in mixed.iterations[:first + 1]] == pytest.approx([it.cost for it in split.iterations[:first + 1]],
-                                                                             rel=1e-12)
+    split_costs = [it.cost for it in split.iterations[:first + 1]]
+    assert [it.cost for it in mixed.iterations[:first + 1]] == pytest.approx(split_costs, rel=1e-12)
     assert mixed.final_cost <= 1.01 * f_star < split.final_cost

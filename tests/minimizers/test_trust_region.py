@@ -34,7 +34,8 @@ def test_contract_on_ladybug_subset(ladybug_subset, name):
     """Every strategy: monotone accepted costs, cumulative times increase, best point returned, summary complete."""
     problem = problem_from_scene(read_bal(ladybug_subset))
     opts = CONFIGS[name]
-    opts = SolverOptions(**{**opts.__dict__, "trust_region": TrustRegionOptions(**{**opts.trust_region.__dict__, "max_num_iterations": 15})})
+    trust_region = TrustRegionOptions(**{**opts.trust_region.__dict__, "max_num_iterations": 15})
+    opts = SolverOptions(**{**opts.__dict__, "trust_region": trust_region})
     values, summary = solve(problem, opts)
     costs = [it.cost for it in summary.iterations]
     assert all(b <= a for a, b in zip(costs, costs[1:])), costs
@@ -45,7 +46,8 @@ def test_contract_on_ladybug_subset(ladybug_subset, name):
 
     assert float(Evaluator(problem).cost(values)) == pytest.approx(summary.final_cost, rel=1e-12)
     d = summary.to_dict()
-    for key in ("initial_cost", "final_cost", "termination_type", "message", "num_iterations", "total_time_s", "iterations"):
+    for key in ("initial_cost", "final_cost", "termination_type", "message", "num_iterations", "total_time_s",
+                "iterations"):
         assert key in d
     assert all({"iteration", "cost", "time_s"} <= set(it) for it in d["iterations"])
     assert summary.termination_type in (TerminationType.CONVERGENCE, TerminationType.NO_CONVERGENCE)
@@ -88,7 +90,8 @@ def _rosenbrock_problem():
 
     p = Problem()
     p.add_parameter_group("x", torch.tensor([[-1.2, 1.0]], dtype=torch.float64))
-    p.add_residual_group("rosenbrock", AutodiffResidual(fn, residual_dim=2, argument_dims=(2,)), ["x"], [torch.tensor([0])])
+    p.add_residual_group("rosenbrock", AutodiffResidual(fn, residual_dim=2, argument_dims=(2,)), ["x"],
+                         [torch.tensor([0])])
     return p
 
 
@@ -104,7 +107,8 @@ def test_general_nlls_rosenbrock(method, solver):
 
 def test_termination_by_iterations_and_gradient():
     p = _rosenbrock_problem()
-    _, s = solve(p, SolverOptions(linear_solver=LinearSolverOptions(type="dense"), trust_region=TrustRegionOptions(max_num_iterations=2)))
+    _, s = solve(p, SolverOptions(linear_solver=LinearSolverOptions(type="dense"),
+                                  trust_region=TrustRegionOptions(max_num_iterations=2)))
     assert s.termination_type == TerminationType.NO_CONVERGENCE and "Maximum number of iterations" in s.message
     assert s.num_iterations == 2
     p.parameter_groups["x"].values = torch.tensor([[1.0, 1.0]], dtype=torch.float64)
@@ -120,7 +124,8 @@ def test_invalid_steps_end_in_failure():
     p = Problem()
     p.add_parameter_group("x", torch.tensor([[0.5]], dtype=torch.float64))
     p.add_residual_group("bad", AutodiffResidual(fn, residual_dim=1, argument_dims=(1,)), ["x"], [torch.tensor([0])])
-    values, s = solve(p, SolverOptions(linear_solver=LinearSolverOptions(type="dense"), trust_region=TrustRegionOptions(max_num_iterations=30)))
+    values, s = solve(p, SolverOptions(linear_solver=LinearSolverOptions(type="dense"),
+                                       trust_region=TrustRegionOptions(max_num_iterations=30)))
     assert float(values["x"]) == 0.5
     assert math.isfinite(s.final_cost) and s.final_cost == s.initial_cost
 
@@ -137,7 +142,8 @@ def test_torch_reference_path_solves_like_the_compiled_one(ladybug_subset, solve
     """The torch code (the CUDA path) without the numba kernels reaches the same cost as the compiled path."""
     import sbax.kernels as kernels
 
-    opts = SolverOptions(trust_region=TrustRegionOptions(max_num_iterations=8), linear_solver=LinearSolverOptions(type=solver))
+    opts = SolverOptions(trust_region=TrustRegionOptions(max_num_iterations=8),
+                         linear_solver=LinearSolverOptions(type=solver))
     _, fast = solve(problem_from_scene(read_bal(ladybug_subset)), opts)
     monkeypatch.setattr(kernels, "HAVE_NUMBA", False)
     _, ref = solve(problem_from_scene(read_bal(ladybug_subset)), opts)

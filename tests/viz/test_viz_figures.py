@@ -16,7 +16,8 @@ from sbax.viz.palette import cluster_palette
 @pytest.fixture(scope="module")
 def files(tmp_path_factory):
     d = tmp_path_factory.mktemp("figures")
-    truth = generate_scene(SynthSpec(kind=SceneKind.COMMUNITY, num_cameras=60, num_points=3000, num_landmarks=4, seed=0))
+    truth = generate_scene(SynthSpec(kind=SceneKind.COMMUNITY, num_cameras=60, num_points=3000, num_landmarks=4,
+                                     seed=0))
     before = perturb_scene(truth, point_sigma=0.1, camera_sigma=0.1, seed=1)
     save_scene(d / "truth.txt", truth)
     save_scene(d / "before.txt", before)
@@ -69,7 +70,8 @@ def test_plot_clusters_one_picture_per_seed(files, tmp_path):
     outs = {}
     for seeds in ("0", "1", "0"):
         out = tmp_path / f"clusters-{len(outs)}.png"
-        assert main(["plot-clusters", str(d / "truth.txt"), "--seeds", seeds, "--max-cluster-size", "10", "--output", str(out)]) == 0
+        assert main(["plot-clusters", str(d / "truth.txt"), "--seeds", seeds, "--max-cluster-size", "10", "--output",
+                     str(out)]) == 0
         assert 10_000 < out.stat().st_size < 300_000
         outs[len(outs)] = _read_png(out)
     a, _, again = outs[0], outs[1], outs[2]
@@ -83,7 +85,8 @@ def test_plot_clusters_one_picture_per_seed(files, tmp_path):
         box = ax.get_window_extent()
         rgba = np.asarray(fig.canvas.buffer_rgba())
         top = rgba.shape[0] - int(box.y1)
-        panels.append(rgba[top + 2: rgba.shape[0] - int(box.y0) - 2, int(box.x0) + 2: int(box.x1) - 2, :3].astype(np.int16))
+        bottom = rgba.shape[0] - int(box.y0)
+        panels.append(rgba[top + 2: bottom - 2, int(box.x0) + 2: int(box.x1) - 2, :3].astype(np.int16))
     h = min(p.shape[0] for p in panels)
     w = min(p.shape[1] for p in panels)
     changed = (np.abs(panels[0][:h, :w] - panels[1][:h, :w]).max(-1) > 30).mean()

@@ -30,7 +30,8 @@ READY_JS = f"document.body && document.body.getAttribute('{READY_ATTRIBUTE}') ==
 @pytest.fixture(scope="module")
 def scenes(tmp_path_factory):
     d = tmp_path_factory.mktemp("view")
-    truth = generate_scene(SynthSpec(kind=SceneKind.COMMUNITY, num_cameras=40, num_points=2500, num_landmarks=3, seed=2))
+    truth = generate_scene(SynthSpec(kind=SceneKind.COMMUNITY, num_cameras=40, num_points=2500, num_landmarks=3,
+                                     seed=2))
     before = perturb_scene(truth, point_sigma=0.1, camera_sigma=0.1, seed=1)
     save_scene(d / "truth.txt", truth)
     save_scene(d / "before.txt", before)
@@ -120,7 +121,8 @@ def test_degenerate_scene_is_drawn_and_explained(scenes):
     bad.points[:7] = np.nan
     bad.rotations[0] = np.nan
     keep = ~np.isin(bad.point_index, np.arange(7, 20))  # points 7..19 lose their observations
-    bad.observations, bad.camera_index, bad.point_index = bad.observations[keep], bad.camera_index[keep], bad.point_index[keep]
+    bad.observations = bad.observations[keep]
+    bad.camera_index, bad.point_index = bad.camera_index[keep], bad.point_index[keep]
     data = scene_data(bad, "bad")
     assert np.isnan(data.point_errors[7:20]).all() and (data.track_lengths[7:20] == 0).all()
     fig, notes = scene_figure([data], ViewOptions())
