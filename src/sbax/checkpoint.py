@@ -238,12 +238,12 @@ def _check_payload(payload) -> None:
     if records[-1]["cost"] != d["cost"] or records[0]["cost"] != d["initial_cost"]:
         raise ValueError("the records' costs disagree with the stored cost or initial cost")
     for key in ("phase_times", "components"):
-        if (not isinstance(d.get(key), dict) or not all(isinstance(k, str)
-                                                        and isinstance(v, dict) for k, v in d[key].items())):
+        if (not isinstance(d.get(key), dict)
+                or not all(isinstance(k, str) and isinstance(v, dict) for k, v in d[key].items())):
             raise ValueError(f"{key} must be a dict of dicts")
     for phase in d["phase_times"].values():
-        if (not all(isinstance(v, (int, float)) and not isinstance(v, bool) and math.isfinite(v)
-                    and v >= 0 for v in phase.values())):
+        if not all(isinstance(v, (int, float)) and not isinstance(v, bool) and math.isfinite(v) and v >= 0
+                   for v in phase.values()):
             raise ValueError("phase_times must hold finite non-negative numbers")
     clustering = d["components"].get("clustering", {})
     labels = clustering.get("labels")

@@ -154,8 +154,8 @@ class ImplicitSchur:
         """Switches ``apply`` to the numba kernel (CPU, float64, one camera-side argument, 3-d points)."""
         from sbax import kernels
 
-        if (not (len(self.f_pos) == 1 and self.V.shape[2] == 3 and kernels.use_kernels(self.V)
-                 and self.V.dtype == torch.float64)):
+        if not (len(self.f_pos) == 1 and self.V.shape[2] == 3 and kernels.use_kernels(self.V)
+                and self.V.dtype == torch.float64):
             return self
         from sbax.kernels.schur import implicit_schur_apply
 
@@ -203,8 +203,8 @@ class ImplicitSchur:
         """The camera diagonal blocks from the numba kernel, or None when it does not apply."""
         from sbax import kernels
 
-        if (not (len(self.f_pos) == 1 and self.V.shape[2] == 3 and kernels.use_kernels(self.V)
-                 and self.V.dtype == torch.float64)):
+        if not (len(self.f_pos) == 1 and self.V.shape[2] == 3 and kernels.use_kernels(self.V)
+                and self.V.dtype == torch.float64):
             return None
         from sbax.kernels.schur import camera_diagonal_blocks
 
