@@ -8,27 +8,16 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass, field
-from enum import StrEnum
 
 from sbax.clustering import ClusteringOptions
 from sbax.decomposition.minimizer import DecompositionOptions
+from sbax.enums import Method as Method
 from sbax.evaluator import EvaluatorOptions
 from sbax.execution import DEFAULT_START_TIMEOUT_S, DEFAULT_TASK_TIMEOUT_S, ExecutorType
 from sbax.linear_solvers.base import LinearSolverOptions, LinearSolverType
 from sbax.minimizers.first_order import FirstOrderOptions
 from sbax.minimizers.options import TrustRegionOptions, TrustRegionStrategyType
 from sbax.minimizers.stba import StbaOptions
-
-
-class Method(StrEnum):
-    LM = "lm"
-    DOGLEG = "dogleg"
-    STBA = "stba"
-    DDLM = "ddlm"  # DeepLM's stochastic domain decomposition
-    SGD = "sgd"  # first-order baselines (torch.optim), DeepLM Fig. 8
-    RMSPROP = "rmsprop"
-    ADAM = "adam"
-
 
 FIRST_ORDER_METHODS = (Method.SGD, Method.RMSPROP, Method.ADAM)
 #: The linear solvers that factor a sparse matrix (their library and ordering are options).
@@ -100,9 +89,11 @@ class SolverOptions:
             **({"clustering": str(self.clustering.clustering_type),
                 "max_cluster_size": str(self.clustering.max_cluster_size or "inf"),
                 "correction": str(self.stba.correction),
-                "stba_step": "split" if self.stba.coarse_vectors is None else f"two-level ({self.stba.coarse_vectors} coarse vectors)",
-                "two_level_from": (str(self.stba.two_level_from) + (f" (split step while η >= {self.stba.min_split_efficiency:g})"
-                                                                     if self.stba.two_level_from == "adaptive" else "")
+                "stba_step": ("split" if self.stba.coarse_vectors is None
+                              else f"two-level ({self.stba.coarse_vectors} coarse vectors)"),
+                "two_level_from": (str(self.stba.two_level_from)
+                                   + (f" (split step while η >= {self.stba.min_split_efficiency:g})"
+                                      if self.stba.two_level_from == "adaptive" else "")
                                    if self.stba.coarse_vectors is not None else "-"),
                 "recluster": str(self.stba.recluster)} if self.method == Method.STBA else {}),
             **({"num_clusters": str(self.decomposition.num_clusters or "-"),

@@ -3,27 +3,11 @@
 from __future__ import annotations
 
 from dataclasses import dataclass
-from enum import StrEnum
 
-
-class TrustRegionStrategyType(StrEnum):
-    LEVENBERG_MARQUARDT = "levenberg-marquardt"
-    DOGLEG = "dogleg"
-
-
-class DoglegType(StrEnum):
-    TRADITIONAL = "traditional"
-    SUBSPACE = "subspace"
-
-
-class StepAcceptance(StrEnum):
-    MODEL_RATIO = "model-ratio"  # Ceres: valid only if the model decreases; accept when ρ > min_relative_decrease
-    COST_DECREASE = "cost-decrease"  # STBA Algorithm 1: accept any step that lowers the cost
-
-
-class DampingRule(StrEnum):
-    CERES = "ceres"  # μ ← μ / max(1/3, 1 − (2ρ − 1)³) on success; μ ← μ/v, v ← 2v on failure
-    STBA_PAPER = "stba-paper"  # λ ← λ/3 on any decrease, λ ← 3λ otherwise (STBA, Algorithm 1)
+from sbax.enums import DampingRule as DampingRule
+from sbax.enums import DoglegType as DoglegType
+from sbax.enums import StepAcceptance as StepAcceptance
+from sbax.enums import TrustRegionStrategyType as TrustRegionStrategyType
 
 
 @dataclass(frozen=True, kw_only=True)
@@ -80,7 +64,8 @@ class TrustRegionOptions:
             raise ValueError(f"max_num_iterations must be >= 0, got {self.max_num_iterations}")
         if self.max_num_consecutive_invalid_steps < 0:
             raise ValueError("max_num_consecutive_invalid_steps must be >= 0")
-        for name in ("function_tolerance", "gradient_tolerance", "parameter_tolerance", "max_solver_time_in_seconds", "min_relative_decrease"):
+        for name in ("function_tolerance", "gradient_tolerance", "parameter_tolerance", "max_solver_time_in_seconds",
+                     "min_relative_decrease"):
             if getattr(self, name) < 0:
                 raise ValueError(f"{name} must be >= 0, got {getattr(self, name)}")
         if not 0 < self.eta <= 1:
