@@ -11,13 +11,21 @@ import re
 from dataclasses import replace
 
 from sbax.enums import (
+    ClusteringType,
+    ClusterSolveType,
     DampingRule,
+    DescriptorType,
     DoglegType,
+    EdgeWeighting,
     LinearSolverType,
     Method,
     OrderingType,
     PreconditionerType,
+    ReclusterRule,
     RotationUpdate,
+    SeparatorRule,
+    StepModel,
+    TwoLevelFrom,
 )
 from sbax.execution import DEFAULT_START_TIMEOUT_S, DEFAULT_TASK_TIMEOUT_S, ExecutorType
 
@@ -27,19 +35,6 @@ MAX_THREADS = 1024
 #: The linear solvers a person may name; cluster-schur is STBA's own, built by its plan.
 LINEAR_SOLVERS = [t.value for t in LinearSolverType if t is not LinearSolverType.CLUSTER_SCHUR]
 
-# The values of the enums that live in modules importing numba or torch (sbax.clustering,
-# sbax.decomposition, sbax.minimizers.stba, sbax.linear_solvers.cluster_schur): written out
-# here so that building the parser imports no solver; tests/test_cli.py checks them against
-# ClusteringType, EdgeWeighting, DescriptorType, SeparatorRule, ReclusterRule, TwoLevelFrom,
-# StepModel and ClusterSolveType.
-CLUSTERINGS = ["stochastic", "fixed", "louvain", "kmeans", "ncut"]
-EDGE_WEIGHTINGS = ["covisible", "jaccard"]
-DESCRIPTORS = ["rigid", "similarity"]
-SEPARATOR_RULES = ["points", "paper"]
-RECLUSTER_RULES = ["every-iteration", "after-rejection", "after-success"]
-TWO_LEVEL_FROM = ["start", "first-rejection", "adaptive"]
-STEP_MODELS = ["full", "split"]
-CLUSTER_SOLVES = ["dense", "cholmod"]
 
 
 def values(enum) -> list[str]:
@@ -110,7 +105,7 @@ def add_solve_options(p: argparse.ArgumentParser) -> None:
                    help="ddlm: clusters including the separators (default 17 = 16 blocks + separators, as DeepLM)")
     p.add_argument("--global-reinit", action="store_true",
                    help="ddlm: rigid block descriptors with the separators (Eq. 5)")
-    p.add_argument("--descriptor", default="rigid", choices=DESCRIPTORS, help="ddlm: the block descriptor")
+    p.add_argument("--descriptor", default="rigid", choices=values(DescriptorType), help="ddlm: the block descriptor")
     p.add_argument("--max-epochs", type=COUNT, default=20, help="ddlm: epochs at most")
     p.add_argument("--inner-iterations", type=AT_LEAST_ONE, default=1,
                    help="ddlm: accepted LM steps per sub-problem and epoch (DeepLM: 1)")
@@ -118,7 +113,7 @@ def add_solve_options(p: argparse.ArgumentParser) -> None:
                    help="ddlm: rejected inner steps tried again per sub-problem and epoch (DeepLM: 0)")
     p.add_argument("--acceleration-depth", type=COUNT, default=2,
                    help="ddlm: epochs spanning the secant extrapolation after each epoch (0: none, as DeepLM)")
-    p.add_argument("--separator-rule", default="points", choices=SEPARATOR_RULES,
+    p.add_argument("--separator-rule", default="points", choices=values(SeparatorRule),
                    help="ddlm: points: a point seen from two blocks is a separator, cameras stay in blocks; "
                         "paper: one random end of every cut edge (DeepLM Sec. 3.4)")
     p.add_argument("--executor", default="local", choices=values(ExecutorType),
@@ -134,25 +129,25 @@ def add_solve_options(p: argparse.ArgumentParser) -> None:
     p.add_argument("--task-timeout", type=NON_NEGATIVE, default=DEFAULT_TASK_TIMEOUT_S, metavar="SECONDS",
                    help="--executor ray: fail when no task finishes within this time (0: no limit)")
     p.add_argument("--learning-rate", type=POSITIVE, default=1e-3, help="sgd/rmsprop/adam")
-    p.add_argument("--clustering", default="stochastic", choices=CLUSTERINGS, help="STBA")
+    p.add_argument("--clustering", default="stochastic", choices=values(ClusteringType), help="STBA")
     p.add_argument("--no-correction", action="store_true", help="STBA: no steepest-descent correction (STBA*)")
-    p.add_argument("--cluster-solve", default="dense", choices=CLUSTER_SOLVES,
+    p.add_argument("--cluster-solve", default="dense", choices=values(ClusterSolveType),
                    help="STBA: dense Cholesky per cluster, or CHOLMOD")
-    p.add_argument("--edge-weighting", default="covisible", choices=EDGE_WEIGHTINGS,
+    p.add_argument("--edge-weighting", default="covisible", choices=values(EdgeWeighting),
                    help="STBA camera graph (jaccard: public code)")
     p.add_argument("--local-softmax", action="store_true", help="STBA SGC: per-cluster softmax (public code)")
     p.add_argument("--complementary", action="store_true",
                    help="STBA SGC: first merge the pairs the last clustering cut (public code)")
     p.add_argument("--positive-gain-only", action="store_true",
                    help="STBA SGC: merge only while the modularity rises (Louvain's stop)")
-    p.add_argument("--recluster", default="every-iteration", choices=RECLUSTER_RULES,
+    p.add_argument("--recluster", default="every-iteration", choices=values(ReclusterRule),
                    help="STBA: when to draw a new clustering "
                         "(after-success: the public code's, with each new linearisation)")
-    p.add_argument("--stba-model", default="full", choices=STEP_MODELS,
+    p.add_argument("--stba-model", default="full", choices=values(StepModel),
                    help="STBA: the model the step quality is measured against")
     p.add_argument("--coarse-vectors", type=int_in(0, 1024), default=16,
                    help="STBA: coarse vectors per cluster of the two-level step, besides the cluster's own split step")
-    p.add_argument("--two-level-from", default="adaptive", choices=TWO_LEVEL_FROM,
+    p.add_argument("--two-level-from", default="adaptive", choices=values(TwoLevelFrom),
                    help="STBA: take the two-level step from the start; or the split step until a step is rejected; or "
                         "the split step until it achieves less than --min-split-efficiency of LM's model decrease")
     p.add_argument("--min-split-efficiency", type=float, default=0.99,

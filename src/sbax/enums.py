@@ -72,3 +72,56 @@ class OrderingType(StrEnum):
 class RotationUpdate(StrEnum):
     ADDITIVE = "additive"  # ω + δ, as BAL and Ceres's bundle_adjuster
     MANIFOLD = "manifold"  # Log(Exp(ω) Exp(δ))
+
+
+class ClusteringType(StrEnum):
+    STOCHASTIC = "stochastic"  # SGC, a new draw every iteration (STBA)
+    FIXED = "fixed"  # one SGC draw for the whole solve (STBA-fixed)
+    LOUVAIN = "louvain"  # greedy Louvain, deterministic (NSGC)
+    KMEANS = "kmeans"  # k-means on camera centres, new random start every iteration
+    NCUT = "ncut"  # normalised cut of a new random graph every iteration
+
+
+class EdgeWeighting(StrEnum):
+    COVISIBLE = "covisible"  # number of common points (STBA, Sec. 4.4)
+    JACCARD = "jaccard"  # common / union (the public STBA code)
+
+
+class DescriptorType(StrEnum):
+    RIGID = "rigid"
+    SIMILARITY = "similarity"
+
+
+class SeparatorRule(StrEnum):
+    POINTS = "points"  # the cluster group stays in blocks; a variable seen from two blocks is a separator
+    PAPER = "paper"  # DeepLM Sec. 3.4: one random end of every edge between two blocks
+
+
+class ClusterSolveType(StrEnum):
+    DENSE = "dense"  # dense Cholesky per cluster, batched by size (large clusters: CHOLMOD)
+    CHOLMOD = "cholmod"  # all clusters in one sparse CHOLMOD factorisation of the block-diagonal S'
+
+
+class StepModel(StrEnum):
+    SPLIT = "split"  # the split system the step minimises (Eq. 7 without the constraints)
+    FULL = "full"  # the unsplit Gauss–Newton model of J, as for LM
+
+
+class TwoLevelFrom(StrEnum):
+    START = "start"  # the two-level step from the first iteration
+    # the paper's split step while every step is accepted, the two-level step from the first
+    # rejected one on: far from the solution (λ large, the split system nearly exact) the split
+    # step is as good and costs about half
+    FIRST_REJECTION = "first-rejection"
+    # the split step while it achieves at least ``min_split_efficiency`` of LM's model decrease (a
+    # lower bound measured at each step: ClusterSchurSolver.split_step_efficiency), the two-level
+    # step (which starts from the split one, in the same iteration) from the first step that does not
+    ADAPTIVE = "adaptive"
+
+
+class ReclusterRule(StrEnum):
+    EVERY_ITERATION = "every-iteration"  # Algorithm 1: a new clustering at the top of every iteration
+    AFTER_REJECTION = "after-rejection"  # keep the clustering while steps succeed, redraw after a rejection
+    # public code (StochasticBAProblem::Solve): a new clustering with each new linearisation, i.e.
+    # after an accepted step; a rejected step is retried on the same clustering with a larger λ
+    AFTER_SUCCESS = "after-success"

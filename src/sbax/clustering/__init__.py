@@ -22,7 +22,6 @@ depends on the previous clustering returned.)
 from __future__ import annotations
 
 from dataclasses import dataclass
-from enum import StrEnum
 
 import numpy as np
 
@@ -49,6 +48,7 @@ from sbax.clustering.stochastic import (
     StochasticClusteringOptions,
     stochastic_graph_clustering,
 )
+from sbax.enums import ClusteringType as ClusteringType
 
 __all__ = [
     "CameraGraph",
@@ -72,14 +72,6 @@ __all__ = [
     "singleton_clustering",
     "stochastic_graph_clustering",
 ]
-
-
-class ClusteringType(StrEnum):
-    STOCHASTIC = "stochastic"  # SGC, a new draw every iteration (STBA)
-    FIXED = "fixed"  # one SGC draw for the whole solve (STBA-fixed)
-    LOUVAIN = "louvain"  # greedy Louvain, deterministic (NSGC)
-    KMEANS = "kmeans"  # k-means on camera centres, new random start every iteration
-    NCUT = "ncut"  # normalised cut of a new random graph every iteration
 
 
 _STOCHASTIC_TYPES = (ClusteringType.STOCHASTIC, ClusteringType.KMEANS, ClusteringType.NCUT)

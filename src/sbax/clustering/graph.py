@@ -33,12 +33,12 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass
-from enum import StrEnum
 
 import numba as nb
 import numpy as np
 import scipy.sparse as sp
 
+from sbax.enums import EdgeWeighting as EdgeWeighting
 from sbax.kernels.jit import njit
 
 __all__ = [
@@ -52,11 +52,6 @@ __all__ = [
     "resolve_max_cluster_size",
     "validate_labels",
 ]
-
-
-class EdgeWeighting(StrEnum):
-    COVISIBLE = "covisible"  # number of common points (STBA, Sec. 4.4)
-    JACCARD = "jaccard"  # common / union (the public STBA code)
 
 
 @dataclass(frozen=True, eq=False)

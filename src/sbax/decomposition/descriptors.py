@@ -37,23 +37,18 @@ from __future__ import annotations
 
 from collections.abc import Callable, Mapping, Sequence
 from dataclasses import dataclass
-from enum import StrEnum
 
 import numpy as np
 import torch
 
 from sbax.cameras import ReprojectionError
 from sbax.decomposition.partition import SEPARATOR, Partition
+from sbax.enums import DescriptorType as DescriptorType
 from sbax.problem import Problem, ResidualGroup
 from sbax.residuals import AutodiffResidual
 from sbax.rotation import compose, rotate_point, rotate_point_jacobian, rotation_matrix
 
 DESCRIPTOR_GROUP = "block_transforms"
-
-
-class DescriptorType(StrEnum):
-    RIGID = "rigid"
-    SIMILARITY = "similarity"
 
 
 class TransformedReprojection:

@@ -43,20 +43,15 @@ are tested against the invariant (no residual between two blocks).
 from __future__ import annotations
 
 from dataclasses import dataclass
-from enum import StrEnum
 
 import numpy as np
 
 from sbax.clustering import CameraGraph, camera_graph
 from sbax.clustering.graph import sum_parallel_edges
+from sbax.enums import SeparatorRule as SeparatorRule
 from sbax.kernels.jit import njit
 
 SEPARATOR = -1
-
-
-class SeparatorRule(StrEnum):
-    POINTS = "points"  # the cluster group stays in blocks; a variable seen from two blocks is a separator
-    PAPER = "paper"  # DeepLM Sec. 3.4: one random end of every edge between two blocks
 
 
 @njit()

@@ -57,12 +57,12 @@ cluster_coarse.SharedColumns`); with one cluster that step is LM's.
 
 from __future__ import annotations
 
-from enum import StrEnum
-
 import numpy as np
 import scipy.sparse as sp
 import torch
 
+from sbax.enums import ClusterSolveType as ClusterSolveType
+from sbax.enums import StepModel as StepModel
 from sbax.linear_solvers.base import (
     LinearSolver,
     LinearSolverOptions,
@@ -73,16 +73,6 @@ from sbax.linear_solvers.base import (
 from sbax.linear_solvers.schur import HAVE_CHOLMOD, _cholmod, symmetric_block_csc
 
 MAX_SHARED_PARAMETERS = 64  # free parameters of the groups that cameras share (a few Jacobian products each per step)
-
-
-class StepModel(StrEnum):
-    SPLIT = "split"  # the split system the step minimises (Eq. 7 without the constraints)
-    FULL = "full"  # the unsplit Gauss–Newton model of J, as for LM
-
-
-class ClusterSolveType(StrEnum):
-    DENSE = "dense"  # dense Cholesky per cluster, batched by size (large clusters: CHOLMOD)
-    CHOLMOD = "cholmod"  # all clusters in one sparse CHOLMOD factorisation of the block-diagonal S'
 
 
 def padded_cluster_size(size: np.ndarray) -> np.ndarray:

@@ -17,35 +17,16 @@ they lose positive definiteness in floating point.
 from __future__ import annotations
 
 from dataclasses import dataclass
-from enum import StrEnum
 
 import numpy as np
 import torch
 
 from sbax.clustering import Clusterer, ClusteringOptions, camera_graph
+from sbax.enums import ReclusterRule as ReclusterRule
+from sbax.enums import TwoLevelFrom as TwoLevelFrom
 from sbax.linear_solvers.cluster_schur import ClusterSchurSolver, ClusterSolveType, StepModel
 from sbax.minimizers.state import TrustRegionState
 from sbax.rotation import rotation_matrix
-
-
-class ReclusterRule(StrEnum):
-    EVERY_ITERATION = "every-iteration"  # Algorithm 1: a new clustering at the top of every iteration
-    AFTER_REJECTION = "after-rejection"  # keep the clustering while steps succeed, redraw after a rejection
-    # public code (StochasticBAProblem::Solve): a new clustering with each new linearisation, i.e.
-    # after an accepted step; a rejected step is retried on the same clustering with a larger λ
-    AFTER_SUCCESS = "after-success"
-
-
-class TwoLevelFrom(StrEnum):
-    START = "start"  # the two-level step from the first iteration
-    # the paper's split step while every step is accepted, the two-level step from the first
-    # rejected one on: far from the solution (λ large, the split system nearly exact) the split
-    # step is as good and costs about half
-    FIRST_REJECTION = "first-rejection"
-    # the split step while it achieves at least ``min_split_efficiency`` of LM's model decrease (a
-    # lower bound measured at each step: ClusterSchurSolver.split_step_efficiency), the two-level
-    # step (which starts from the split one, in the same iteration) from the first step that does not
-    ADAPTIVE = "adaptive"
 
 
 @dataclass(frozen=True, kw_only=True)
