@@ -1,4 +1,4 @@
-"""AutodiffResidual's one-pass path for small inputs against its pass per residual dimension."""
+"""AutodiffResidual's one-pass path for small inputs against its pass per residual dimension (to a few ulp)."""
 
 from __future__ import annotations
 
@@ -23,10 +23,11 @@ def test_one_backward_pass_gives_every_jacobian_block():
     r, J = f.evaluate([x, y], data, jacobians=True)
     assert f._replicate is True
     r_ref, J_ref = _per_dimension(f).evaluate([x, y], data, jacobians=True)
-    torch.testing.assert_close(r, r_ref, rtol=0, atol=0)
+    # a few units in the last place: the stacked rows may take another of torch's kernels on another CPU
+    torch.testing.assert_close(r, r_ref, rtol=1e-15, atol=0)
     for a, b in zip(J, J_ref):
         assert a.shape == b.shape and a.is_contiguous()
-        torch.testing.assert_close(a, b, rtol=0, atol=0)
+        torch.testing.assert_close(a, b, rtol=1e-15, atol=0)
 
 
 def test_a_function_holding_per_row_tensors_falls_back():
