@@ -74,12 +74,18 @@ def warm_up_solve(options, ba_options=None) -> None:
     ba_options = ba_options or BundleAdjustmentOptions()
     if ba_options.device != "cpu" and not str(ba_options.device).startswith("cpu"):
         return  # the CUDA path is torch's; nothing to compile here
+    import sbax.evaluator as evaluator
+
     threads = torch.get_num_threads()
     rng_state = torch.random.get_rng_state()
+    # The tiny scene is below the size where J x and Jᵀy take the compiled kernels: lower it for
+    # the warm-up, so that a real solve does not load them inside its clock.
+    min_rows, evaluator.COMPILED_MIN_ROWS = evaluator.COMPILED_MIN_ROWS, 1
     try:
         problem = problem_from_scene(_tiny_scene(), ba_options)
         solve(problem, _tiny_options(options))
     finally:
+        evaluator.COMPILED_MIN_ROWS = min_rows
         torch.set_num_threads(threads)
         torch.random.set_rng_state(rng_state)
 

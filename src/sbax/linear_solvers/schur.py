@@ -48,8 +48,16 @@ except ImportError:  # pragma: no cover - depends on the machine
 @functools.lru_cache(maxsize=1)
 def _warn_no_cholmod() -> None:
     """Once a process: the fallback, and how to get CHOLMOD."""
-    log.warning("scikit-sparse (CHOLMOD) is not installed: sparse Schur falls back to SciPy's sparse LU (slower); "
+    log.warning("scikit-sparse (CHOLMOD) is not installed: sparse solves fall back to SciPy's sparse LU (slower); "
                 "install it with: apt-get install libsuitesparse-dev && pip install 'sbax[cholmod]'")
+
+
+def sparse_library_used(options) -> str:
+    """The sparse library a solver with ``options`` uses: "cholmod" where asked for and installed,
+    else "scipy" (with the one warning where CHOLMOD was asked for)."""
+    if options.sparse_library == "cholmod" and not HAVE_CHOLMOD:
+        _warn_no_cholmod()
+    return "cholmod" if (HAVE_CHOLMOD and options.sparse_library == "cholmod") else "scipy"
 
 
 def observation_pairs(e_idx: np.ndarray, num_points: int, secondary: np.ndarray | None = None):
@@ -375,9 +383,7 @@ class SparseSchurSolver(LinearSolver):
     def __init__(self, problem, options: LinearSolverOptions | None = None):
         self.options = options or LinearSolverOptions()
         self.factor = None
-        self.used = "cholmod" if (HAVE_CHOLMOD and self.options.sparse_library == "cholmod") else "scipy"
-        if self.options.sparse_library == "cholmod" and not HAVE_CHOLMOD:
-            _warn_no_cholmod()
+        self.used = sparse_library_used(self.options)
         # CHOLMOD reads the lower triangle: it gets the kernel's output as is (no gathered copy)
         self.structure = SchurStructure(problem, scalar_csr=self.used == "cholmod")
 

@@ -25,7 +25,7 @@ from sbax.linear_solvers.base import (
     OrderingType,
     TangentLayout,
 )
-from sbax.linear_solvers.schur import HAVE_CHOLMOD, _cholmod, _warn_no_cholmod
+from sbax.linear_solvers.schur import _cholmod, sparse_library_used
 
 
 class NormalStructure:
@@ -80,9 +80,7 @@ class SparseCholeskySolver(LinearSolver):
     def __init__(self, problem, options: LinearSolverOptions | None = None):
         self.options = options or LinearSolverOptions()
         self.factor = None
-        self.used = "cholmod" if (HAVE_CHOLMOD and self.options.sparse_library == "cholmod") else "scipy"
-        if self.options.sparse_library == "cholmod" and not HAVE_CHOLMOD:
-            _warn_no_cholmod()
+        self.used = sparse_library_used(self.options)
         self.structure = NormalStructure(problem)
 
     def _solve(self, A: sp.csc_matrix, rhs: np.ndarray) -> np.ndarray:
