@@ -150,7 +150,7 @@ def add_solve_options(p: argparse.ArgumentParser) -> None:
     p.add_argument("--two-level-from", default="adaptive", choices=values(TwoLevelFrom),
                    help="STBA: take the two-level step from the start; or the split step until a step is rejected; or "
                         "the split step until it achieves less than --min-split-efficiency of LM's model decrease")
-    p.add_argument("--min-split-efficiency", type=float, default=0.99,
+    p.add_argument("--min-split-efficiency", type=float_in(0.0, 1.0), default=0.99,
                    help="STBA, --two-level-from adaptive: the lower bound η on the split step's share of LM's model "
                         "decrease")
     p.add_argument("--split-step", action="store_true",
