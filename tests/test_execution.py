@@ -46,3 +46,16 @@ def test_a_task_error_reaches_the_caller():
 
     with LocalExecutor(2) as ex, pytest.raises(ValueError, match="task 2"):
         ex.map(run, iter(range(5)))
+
+
+def test_workers_share_kernels_only_where_the_threading_layer_allows(monkeypatch):
+    """The kernels release the GIL; under numba's work-queue layer (no OpenMP, no TBB) concurrent
+    launches abort the process, so the local workers then run the tasks one by one, in the caller."""
+    import sbax.execution as execution
+    from sbax.kernels.jit import concurrent_calls_safe
+
+    assert concurrent_calls_safe() == (__import__("numba").threading_layer() != "workqueue")
+    monkeypatch.setattr(execution, "_threads_may_share_kernels", lambda: False)
+    with LocalExecutor(num_workers=2) as ex:
+        seen = ex.map(lambda _: threading.get_ident(), range(4))
+    assert set(seen) == {threading.get_ident()}

@@ -17,6 +17,7 @@ the two, so the core never imports ray, and asking for it without ray installed 
 
 from __future__ import annotations
 
+import functools
 from concurrent.futures import FIRST_COMPLETED, ThreadPoolExecutor, wait
 from enum import StrEnum
 from typing import Callable, Iterable, Protocol, TypeVar
@@ -43,6 +44,21 @@ class Executor(Protocol):
     def close(self) -> None: ...
 
 
+@functools.cache
+def _threads_may_share_kernels() -> bool:
+    """False where numba's work-queue layer runs the kernels (no OpenMP or TBB): two threads
+    launching parallel kernels at once abort the process there, so the tasks run one by one."""
+    from sbax.kernels.jit import concurrent_calls_safe
+
+    safe = concurrent_calls_safe()
+    if not safe:
+        import logging
+
+        logging.getLogger("sbax").warning("numba's work-queue threading layer takes no concurrent kernels: "
+                                          "the local workers run their tasks one at a time")
+    return safe
+
+
 class LocalExecutor:
     """Threads in this process; ``num_workers = 1`` runs the tasks in order in the caller."""
 
@@ -54,7 +70,7 @@ class LocalExecutor:
 
     def map(self, fn, tasks):
         pool = self._pool
-        if pool is None:
+        if pool is None or not _threads_may_share_kernels():
             return [fn(t) for t in tasks]
         results, pending, source = {}, {}, enumerate(tasks)
 

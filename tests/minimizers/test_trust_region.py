@@ -116,6 +116,27 @@ def test_termination_by_iterations_and_gradient():
     assert s.termination_type == TerminationType.CONVERGENCE and "Gradient tolerance" in s.message
 
 
+def test_max_successful_steps_stops_before_linearizing_the_last_point(monkeypatch):
+    """K accepted steps (ddlm's sub-problems): the same iterates as the unlimited solve's first K
+    accepted ones, and no Jacobian at the K-th (one linearization per accepted step before it)."""
+    from sbax.evaluator import Evaluator
+
+    full_values, full = solve(_rosenbrock_problem(), SolverOptions(linear_solver=LinearSolverOptions(type="dense")))
+    accepted = [r for r in full.iterations if r.iteration > 0 and r.step_is_successful]
+    calls = []
+    linearize = Evaluator.linearize
+    monkeypatch.setattr(Evaluator, "linearize", lambda self, values: calls.append(1) or linearize(self, values))
+    _, s = solve(_rosenbrock_problem(), SolverOptions(linear_solver=LinearSolverOptions(type="dense"),
+                                                      trust_region=TrustRegionOptions(max_num_successful_steps=3)))
+    assert s.num_successful_steps == 3 and s.termination_type == TerminationType.NO_CONVERGENCE
+    assert "successful steps" in s.message
+    assert s.final_cost == accepted[2].cost
+    assert len(calls) == 3  # at the start and after the first two accepted steps, not after the third
+    assert math.isnan(s.iterations[-1].gradient_max_norm)
+    with pytest.raises(ValueError, match="max_num_successful_steps"):
+        TrustRegionOptions(max_num_successful_steps=0).validate()
+
+
 def test_invalid_steps_end_in_failure():
     """A residual that is NaN away from the start point: every step is rejected and the start point is kept."""
     def fn(x):

@@ -63,7 +63,7 @@ from sbax.clustering import ModularityType, StochasticClusteringOptions, stochas
 from sbax.decomposition.acceleration import chunked_cost, secant_extrapolation
 from sbax.decomposition.descriptors import DESCRIPTOR_GROUP, BlockDescriptor, DescriptorType, make_descriptor
 from sbax.decomposition.partition import SEPARATOR, Partition, SeparatorRule, VariableGraph
-from sbax.decomposition.subproblem import SubproblemTask, extract, solve_subproblem, threads_for
+from sbax.decomposition.subproblem import SubproblemTask, extract, solve_subproblem, threads, threads_for
 from sbax.execution import Executor, LocalExecutor
 from sbax.minimizers.state import TrustRegionState
 from sbax.summary import (
@@ -191,6 +191,8 @@ class DomainDecompositionMinimizer:
         if self.dd.global_reinit:
             self.descriptor = make_descriptor(self.dd.descriptor, problem, self.graph.cluster_group)
         self.times = PhaseTimes()
+        # the whole-problem passes (chunks of CHUNK residuals) on every thread when they are large
+        self.pass_threads = threads_for(problem, options.execution.num_threads, 1)
         self._fixed_labels: np.ndarray | None = None
 
     # -- partition ----------------------------------------------------------------------
@@ -213,9 +215,9 @@ class DomainDecompositionMinimizer:
         if sub is None:
             return None
         sub_problem, free_local, free_global = sub
-        threads = threads_for(sub_problem, self.options.execution.num_threads, self.executor.num_workers)
+        num_threads = threads_for(sub_problem, self.options.execution.num_threads, self.executor.num_workers)
         return SubproblemTask(sub_problem, self.inner, radius, free_local, free_global,
-                              accepted_steps=self.dd.inner_iterations, num_threads=threads)
+                              accepted_steps=self.dd.inner_iterations, num_threads=num_threads)
 
     def _run(self, tasks, values):
         results = self.executor.map(solve_subproblem, tasks)
@@ -303,13 +305,13 @@ class DomainDecompositionMinimizer:
         from sbax.evaluator import Evaluator, EvaluatorOptions
         from sbax.minimizers.trust_region import gradient_max_norm
 
-        with self.times.phase("gradient_evaluation"):
+        with self.times.phase("gradient_evaluation"), threads(self.pass_threads):
             g = Evaluator(self.problem, EvaluatorOptions(chunk_size=2 * CHUNK)).gradient(values)
             return gradient_max_norm(self.problem, values, g)
 
     def _cost(self, values) -> float:
         """The whole problem's cost, in chunks (never more residuals alive than a chunk)."""
-        with self.times.phase("residual_evaluation"):
+        with self.times.phase("residual_evaluation"), threads(self.pass_threads):
             return chunked_cost(self.problem, values)
 
     def minimize(self, values: dict[str, torch.Tensor], state: TrustRegionState | None = None, *, setup_s: float = 0.0
@@ -318,19 +320,12 @@ class DomainDecompositionMinimizer:
         ``setup_s``: time already spent preparing the solve, counted in every reported time."""
         if state is not None:
             raise ValueError("domain decomposition has no resumable state")
-        # The epochs' own work (partitions, sub-problem extraction, the chunked cost and the secant
-        # step) is many small operations: one thread (see SINGLE_THREAD_RESIDUALS); a sub-problem
-        # large enough for threads to pay sets its own count (threads_for).
-        import numba
-
-        threads, numba_threads = torch.get_num_threads(), numba.get_num_threads()
-        numba.set_num_threads(1)  # numba first: it resets the OpenMP count torch reads (sbax.solver.set_threads)
-        torch.set_num_threads(1)
-        try:
+        # The epochs' own work (partitions, sub-problem extraction, the secant step's small
+        # solves) is many small operations: one thread (see SINGLE_THREAD_RESIDUALS); a sub-problem
+        # large enough for threads to pay sets its own count (threads_for), and so do the passes
+        # over the whole problem (its cost, the secant residuals, the gradient).
+        with threads(1):
             return self._minimize(values, setup_s)
-        finally:
-            numba.set_num_threads(numba_threads)
-            torch.set_num_threads(threads)
 
     def _minimize(self, values: dict[str, torch.Tensor], setup_s: float) -> tuple[dict[str, torch.Tensor], SolverSummary]:
         dd, tr = self.dd, self.options.trust_region
@@ -374,7 +369,7 @@ class DomainDecompositionMinimizer:
             sep_radius, block_radius = (min(r, tr.max_trust_region_radius) if math.isfinite(r) else tr.initial_trust_region_radius
                                         for r in (sep_radius, block_radius))
             # The epoch's cost, and with acceleration the secant step over the last epochs.
-            with self.times.phase("acceleration" if history else "residual_evaluation"):
+            with self.times.phase("acceleration" if history else "residual_evaluation"), threads(self.pass_threads):
                 x, new_cost, _ = secant_extrapolation(self.problem, x, history)
             change = cost - new_cost
             cost = new_cost

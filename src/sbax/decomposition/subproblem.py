@@ -16,6 +16,7 @@ another process or another machine (the Ray executor).
 
 from __future__ import annotations
 
+import contextlib
 from dataclasses import dataclass
 
 import numpy as np
@@ -158,25 +159,33 @@ def threads_for(problem: Problem, num_threads: int, num_workers: int) -> int:
     return 1 if num_workers > 1 or problem.num_residuals < SINGLE_THREAD_RESIDUALS else num_threads
 
 
-def solve_subproblem(task: SubproblemTask) -> SubproblemResult:
-    """One inner trust-region solve of a sub-problem (pure: reads the task, returns new values).
-
-    Runs on ``task.num_threads`` threads (``None``: as the process is set), then sets them back.
-    torch's count is the process's, so concurrent tasks (several local workers) are all given
-    one and agree."""
-    if task.num_threads is None:
-        return _solve_subproblem(task)
+@contextlib.contextmanager
+def threads(num_threads: int):
+    """Runs the block with torch and the compiled kernels on ``num_threads`` threads, then sets
+    them back. numba first: it resets the OpenMP count torch reads (sbax.solver.set_threads).
+    numba's count is this thread's; torch's is the process's, so concurrent users (several local
+    workers) must agree on it."""
     import numba
 
     torch_threads, numba_threads = torch.get_num_threads(), numba.get_num_threads()
-    # numba first: it resets the OpenMP count torch reads (sbax.solver.set_threads)
-    numba.set_num_threads(min(task.num_threads, numba.config.NUMBA_NUM_THREADS))  # this thread's regions
-    torch.set_num_threads(task.num_threads)
+    numba.set_num_threads(min(num_threads, numba.config.NUMBA_NUM_THREADS))
+    torch.set_num_threads(num_threads)
     try:
-        return _solve_subproblem(task)
+        yield
     finally:
         numba.set_num_threads(numba_threads)
         torch.set_num_threads(torch_threads)
+
+
+def solve_subproblem(task: SubproblemTask) -> SubproblemResult:
+    """One inner trust-region solve of a sub-problem (pure: reads the task, returns new values).
+
+    Runs on ``task.num_threads`` threads (``None``: as the process is set), then sets them back;
+    concurrent tasks (several local workers) are all given one and agree."""
+    if task.num_threads is None:
+        return _solve_subproblem(task)
+    with threads(task.num_threads):
+        return _solve_subproblem(task)
 
 
 def _solve_subproblem(task: SubproblemTask) -> SubproblemResult:
@@ -187,20 +196,12 @@ def _solve_subproblem(task: SubproblemTask) -> SubproblemResult:
     from sbax.minimizers import TrustRegionMinimizer
 
     o = task.options
-    tr = replace(o.trust_region, initial_trust_region_radius=task.initial_radius)
+    # K accepted steps, the last not linearized (the trust-region loop stops before it)
+    tr = replace(o.trust_region, initial_trust_region_radius=task.initial_radius,
+                 max_num_successful_steps=task.accepted_steps)
     # DeepLM's sub-problem solver as the paper has it (PCG where nothing is eliminated), small or not
     solver = make_linear_solver(task.problem, options_for(task.problem, o.linear_solver, dense_when_small=False))
-    callbacks = []
-    if task.accepted_steps is not None:
-        accepted = 0
-
-        def stop_when_enough_accepted(record) -> bool:
-            nonlocal accepted
-            accepted += int(record.iteration > 0 and record.step_is_successful)
-            return accepted < task.accepted_steps
-
-        callbacks.append(stop_when_enough_accepted)
-    minimizer = TrustRegionMinimizer(task.problem, Evaluator(task.problem, o.evaluator), solver, tr, callbacks=callbacks)
+    minimizer = TrustRegionMinimizer(task.problem, Evaluator(task.problem, o.evaluator), solver, tr)
     values, summary = minimizer.minimize(task.problem.values())
     out = {name: values[name][torch.as_tensor(ids, device=values[name].device)] for name, ids in task.free_ids.items()}
     return SubproblemResult(

@@ -40,7 +40,10 @@ def cache_available(func) -> bool:
 
 
 def njit(**options):
-    """``numba.njit(cache=True, **options)`` where a cache folder is writable, else without a cache."""
+    """``numba.njit(cache=True, nogil=True, **options)`` where a cache folder is writable, else without
+    a cache. The kernels touch no Python object, so they release the GIL: sub-problems solved on
+    several local worker threads (ddlm's ``--workers``) run their kernels at the same time."""
+    options.setdefault("nogil", True)
     global _warned
 
     def decorate(func):
@@ -55,3 +58,28 @@ def njit(**options):
         return numba.njit(cache=cache, **options)(func)
 
     return decorate
+
+
+def concurrent_calls_safe() -> bool:
+    """True when parallel kernels may be called from several Python threads at once: the GIL is
+    released in them (``nogil``), and numba's OpenMP and TBB layers take concurrent launches; its
+    work-queue layer (the fallback where neither is installed) aborts the process on one. The
+    layer is chosen at the first parallel launch, so a tiny kernel is launched here if none was."""
+    try:
+        layer = numba.threading_layer()
+    except ValueError:  # no parallel kernel has run yet
+        _first_parallel_launch(2)
+        layer = numba.threading_layer()
+    return layer != "workqueue"
+
+
+def _first_parallel_launch(n: int) -> int:
+    return int(_prange_sum(n))
+
+
+@njit(parallel=True)
+def _prange_sum(n):
+    total = 0
+    for i in numba.prange(n):
+        total += i
+    return total

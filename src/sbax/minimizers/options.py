@@ -26,6 +26,9 @@ class TrustRegionOptions:
     max_lm_diagonal: float = 1e32
     max_num_consecutive_invalid_steps: int = 5
     max_num_iterations: int = 50
+    # stop after this many accepted steps, before linearizing at the last (ddlm's sub-problems,
+    # which take K steps each and whose Jacobian at the end nobody reads); None: no limit
+    max_num_successful_steps: int | None = None
     max_solver_time_in_seconds: float = 1e9
     function_tolerance: float = 1e-6  # stop when |Δcost| <= function_tolerance · cost
     gradient_tolerance: float = 1e-10  # stop when ‖x − (x ⊞ −g)‖∞ <= gradient_tolerance
@@ -62,6 +65,8 @@ class TrustRegionOptions:
             raise ValueError("min_lm_diagonal must be <= max_lm_diagonal")
         if self.max_num_iterations < 0:
             raise ValueError(f"max_num_iterations must be >= 0, got {self.max_num_iterations}")
+        if self.max_num_successful_steps is not None and self.max_num_successful_steps < 1:
+            raise ValueError(f"max_num_successful_steps must be >= 1 or None, got {self.max_num_successful_steps}")
         if self.max_num_consecutive_invalid_steps < 0:
             raise ValueError("max_num_consecutive_invalid_steps must be >= 0")
         for name in ("function_tolerance", "gradient_tolerance", "parameter_tolerance", "max_solver_time_in_seconds",

@@ -258,6 +258,7 @@ class TrustRegionMinimizer:
             lin = self._linearize(x)
             grad_norm = self._gradient_norm(x, lin)
         x_norm = _norm(x)
+        successful_steps = 0  # in this call (a resumed solve counts its own)
 
         def close(record, successful: bool, iter_start: float) -> bool:
             """Completes an iteration's record, stores it and tells the callbacks; False: a callback said stop."""
@@ -359,6 +360,15 @@ class TrustRegionMinimizer:
                     x_norm = _norm(x)
                     self.strategy.step_accepted(rho)
                     lin = None  # the old Jacobian freed before the new one is built: one alive at a time
+                    successful_steps += 1
+                    if o.max_num_successful_steps is not None and successful_steps >= o.max_num_successful_steps:
+                        record.cost = cost
+                        record.trust_region_radius = self.strategy.radius
+                        grad_norm = math.nan  # not linearized at the last point: nobody reads its Jacobian
+                        close(record, True, iter_start)
+                        return finish(TerminationType.NO_CONVERGENCE,
+                                      max_iterations_reached(successful_steps, "successful steps"), x, cost,
+                                      initial_cost)
                     lin = self._linearize(x)
                     grad_norm = self._gradient_norm(x, lin)
                 else:
