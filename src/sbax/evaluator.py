@@ -44,6 +44,14 @@ class Linearization:
         self.cost = cost
         self._gradient: dict[str, torch.Tensor] | None = None
         self._column_norms: dict[str, torch.Tensor] | None = None
+        # Groups held constant as a whole (the cameras of a ddlm separator problem): their Jacobian
+        # blocks are zero, so the products skip them (their share of every product is zero).
+        self.frozen = frozenset(n for n, g in problem.parameter_groups.items()
+                                if g.constant_mask is not None and bool(g.constant_mask.all()))
+
+    def _moving(self, gl: GroupLinearization):
+        """(argument, indices, Jacobian) of one residual group, without the frozen groups."""
+        return [(a, i, J) for a, i, J in zip(gl.group.arguments, gl.group.indices, gl.jacobians) if a not in self.frozen]
 
     def zeros_like_parameters(self) -> dict[str, torch.Tensor]:
         return {n: torch.zeros_like(g.values) for n, g in self.problem.parameter_groups.items()}
@@ -69,7 +77,7 @@ class Linearization:
         """Jᵀ y for ``ys`` = one ``[q, r]`` per residual group."""
         out = self.zeros_like_parameters()
         for gl, y in zip(self.groups, ys):
-            for arg, idx, J in zip(gl.group.arguments, gl.group.indices, gl.jacobians):
+            for arg, idx, J in self._moving(gl):
                 self._scatter_jt(out[arg], idx, J, y, False)
         return out
 
@@ -80,13 +88,13 @@ class Linearization:
             if gl.residuals.shape[0] < min(COMPILED_MIN_ROWS, self.CHUNK):
                 # one chunk, torch: the sum of the arguments' products (0 + a is a: no zeros to add to)
                 y = None
-                for arg, idx, J in zip(gl.group.arguments, gl.group.indices, gl.jacobians):
+                for arg, idx, J in self._moving(gl):
                     part = torch.einsum("qrd,qd->qr", J, x[arg][idx])
                     y = part if y is None else y + part
                 outs.append(torch.zeros_like(gl.residuals) if y is None else y)
                 continue
             y = torch.zeros_like(gl.residuals)
-            for arg, idx, J in zip(gl.group.arguments, gl.group.indices, gl.jacobians):
+            for arg, idx, J in self._moving(gl):
                 if idx.shape[0] >= COMPILED_MIN_ROWS and self._compiled(J, x[arg], y):
                     from sbax.kernels.products import gather_j
 
@@ -108,7 +116,7 @@ class Linearization:
         if self._column_norms is None:
             out = self.zeros_like_parameters()
             for gl in self.groups:
-                for arg, idx, J in zip(gl.group.arguments, gl.group.indices, gl.jacobians):
+                for arg, idx, J in self._moving(gl):
                     self._scatter_jt(out[arg], idx, J, gl.residuals, True)
             self._column_norms = out
         return self._column_norms
@@ -118,7 +126,7 @@ class Linearization:
         out = {n: torch.zeros(g.num_blocks, g.block_size, g.block_size, dtype=g.values.dtype, device=g.values.device)
                for n, g in self.problem.parameter_groups.items()}
         for gl in self.groups:
-            for arg, idx, J in zip(gl.group.arguments, gl.group.indices, gl.jacobians):
+            for arg, idx, J in self._moving(gl):
                 for a, b in self._ranges(idx.shape[0]):
                     out[arg].index_add_(0, idx[a:b], J[a:b].transpose(1, 2) @ J[a:b])
         return out
