@@ -181,11 +181,17 @@ class ClusterSchurSolver(LinearSolver):
         self.num_cameras = problem.parameter_groups[self.c_name].num_blocks
         self.num_points = problem.parameter_groups[e_name].num_blocks
         self.D = problem.parameter_groups[self.c_name].block_size
-        self.cam = rg.indices[self.c_pos].cpu().numpy().astype(np.int64)
-        self.cam_scalar = self.cam * self.D  # where each observation's camera starts in the camera vector
-        self.pt = rg.indices[self.e_pos].cpu().numpy().astype(np.int64)
+        # Per-observation arrays, the solver's largest after its cluster matrices: the camera and
+        # point indices are the problem's own (a view, no copy, where they are int64 on the CPU),
+        # the orders and offsets it adds are int32 where they fit (half the bytes; the kernels take either).
+        self.cam = np.asarray(rg.indices[self.c_pos].cpu().numpy(), dtype=np.int64)
+        self.pt = np.asarray(rg.indices[self.e_pos].cpu().numpy(), dtype=np.int64)
+        q = self.cam.shape[0]
+        self.index_dtype = np.int32 if max(q, self.num_cameras * self.D) < 2**31 - 1 else np.int64
+        # where each observation's camera starts in the camera vector
+        self.cam_scalar = (self.cam * self.D).astype(self.index_dtype)
         # Physical points' observations (for the point step), sorted by camera within a point.
-        self.phys_order = np.lexsort((self.cam, self.pt)).astype(np.int64)
+        self.phys_order = np.lexsort((self.cam, self.pt)).astype(self.index_dtype)
         self.phys_ptr = np.concatenate([[0], np.cumsum(np.bincount(self.pt, minlength=self.num_points))]).astype(np.int64)
         self.used = "dense" if self.cluster_solve == ClusterSolveType.DENSE else ("cholmod" if HAVE_CHOLMOD else "scipy")
         self.correct = False  # apply the steepest-descent correction in the next solve
@@ -279,25 +285,33 @@ class ClusterSchurSolver(LinearSolver):
             k = k1
         self.pad_index = np.concatenate(pad_index).ravel() if pad_index else np.zeros(0, np.int64)
 
-        # Virtual points: observations sorted by (cluster, point, camera).
+        # Virtual points: observations sorted by (cluster, point, camera). Built every iteration
+        # beside the Jacobian and the cluster matrices, so the temporaries are freed as soon as used.
+        idt = self.index_dtype
+        self.order = None  # the previous clustering's, freed before this one's is built
+        self.vid = None
         lab_obs = lab[self.cam]
         if K * max(n, 1) * max(m, 1) < 2**62:
-            order = np.argsort((lab_obs * n + self.pt) * m + self.cam, kind="stable")
+            key = (lab_obs * n + self.pt) * m + self.cam
+            order = np.argsort(key, kind="stable").astype(idt)
+            del key
         else:  # pragma: no cover - astronomically large problems
-            order = np.lexsort((self.cam, self.pt, lab_obs))
-        vkey = (lab_obs * n + self.pt)[order]
+            order = np.lexsort((self.cam, self.pt, lab_obs)).astype(idt)
+        vkey = lab_obs[order] * n + self.pt[order]
         new = np.ones(q, dtype=bool)
         new[1:] = vkey[1:] != vkey[:-1]
+        del vkey
         starts = np.flatnonzero(new)
-        self.order = order.astype(np.int64)
+        self.order = order
         self.vptr = np.concatenate([starts, [q]]).astype(np.int64)
         nv = starts.size
         self.num_virtual = int(nv)
-        vid_sorted = np.cumsum(new) - 1
-        self.vid = np.empty(q, dtype=np.int64)
-        self.vid[order] = vid_sorted
+        self.vid = np.empty(q, dtype=idt)
+        self.vid[order] = np.cumsum(new, dtype=idt) - 1
+        del new
         self.vpoint = self.pt[order[starts]].astype(np.int64)
         vlab = lab_obs[order[starts]]
+        del lab_obs
         cluster_vptr = np.searchsorted(vlab, np.arange(K + 1)).astype(np.int64)
         counts = np.diff(self.vptr)
         self.max_track = int(counts.max()) if nv else 1
@@ -575,8 +589,10 @@ class ClusterSchurSolver(LinearSolver):
                                    x["cn_p"], x["g_p"], self.correct, dc.reshape(m, D), chunks)
         split_decrease = -0.5 * (float(x["g_c"].reshape(-1) @ dc) + gdp)
         Js = lin.j(step)
-        g_step = float(sum((gl.residuals * y).sum() for gl, y in zip(lin.groups, Js)))
-        curvature = float(sum((y * y).sum() for y in Js))
+        flat = lambda t: t.reshape(-1)  # noqa: E731  # dot products: no residual-sized temporaries beside J Δ
+        g_step = float(sum(torch.dot(flat(gl.residuals), flat(y)) for gl, y in zip(lin.groups, Js)))
+        curvature = float(sum(torch.dot(flat(y), flat(y)) for y in Js))
+        del Js
         damped = float(sum((damping[n] * step[n] ** 2).sum() for n in damping if n in step))
         undamped = -(g_step + 0.5 * curvature)
         return ((undamped - 0.5 * damped) / split_decrease if split_decrease > 0 else 0.0), undamped
