@@ -136,10 +136,13 @@ class VariableGraph:
             self.offsets[name] = total
             total += size
         self.num_variables = total
-        # Global variable ids of every residual's arguments, per residual group: [q, k].
+        # Global variable ids of every residual's arguments, per residual group: [q, k], int32 where
+        # they fit (the decomposition's largest whole-problem array: 2 ids per BA observation).
+        self.id_dtype = np.int32 if total < 2**31 - 1 else np.int64
         self.residual_vars = [
-            np.stack([rg.indices[j].cpu().numpy() + self.offsets[arg] for j, arg in enumerate(rg.arguments)], 1)
-            if rg.num_residuals else np.zeros((0, len(rg.arguments)), np.int64)
+            np.stack([(rg.indices[j].cpu().numpy() + self.offsets[arg]).astype(self.id_dtype)
+                      for j, arg in enumerate(rg.arguments)], 1)
+            if rg.num_residuals else np.zeros((0, len(rg.arguments)), self.id_dtype)
             for rg in problem.residual_groups
         ]
         m = self.group_sizes[cluster_group]
@@ -224,8 +227,14 @@ class VariableGraph:
 
     def residual_blocks(self, partition: Partition) -> list[np.ndarray]:
         """Per residual group, the block each residual belongs to (−1: it touches only separators)."""
-        flat = np.concatenate([partition.labels[name] for name in self.offsets])
-        return [flat[rv].max(1) if rv.shape[0] else np.zeros(0, np.int64) for rv in self.residual_vars]
+        flat = np.concatenate([partition.labels[name] for name in self.offsets]).astype(np.int32)  # labels < blocks
+        out = []
+        for rv in self.residual_vars:
+            block = np.full(rv.shape[0], SEPARATOR, np.int32)
+            for j in range(rv.shape[1]):  # one argument at a time: no [q, k] temporary
+                np.maximum(block, flat[rv[:, j]], out=block)
+            out.append(block)
+        return out
 
 
 def default_cluster_group(problem) -> str:
