@@ -36,7 +36,8 @@ class BundleAdjustmentOptions:
 
 
 def problem_from_scene(scene: Scene, options: BundleAdjustmentOptions | None = None) -> Problem:
-    """Builds the BA problem of a scene (values copied; the scene is not changed)."""
+    """Builds the BA problem of a scene (values copied, so the scene is not changed; the
+    observations, which nothing writes, shared with the scene where the dtype allows)."""
     options = options or BundleAdjustmentOptions()
     dt, dev = options.dtype, options.device
 
@@ -47,7 +48,9 @@ def problem_from_scene(scene: Scene, options: BundleAdjustmentOptions | None = N
     manifold = AngleAxisManifold(0) if options.rotation_update == RotationUpdate.MANIFOLD else Euclidean()
     cam_idx = torch.as_tensor(scene.camera_index, dtype=torch.int64, device=dev)
     pt_idx = torch.as_tensor(scene.point_index, dtype=torch.int64, device=dev)
-    obs = tensor(scene.observations)
+    # The observations are data the solve only reads: the scene's own array where it already has
+    # the problem's dtype (no second copy of the largest input array), a converted copy otherwise.
+    obs = torch.as_tensor(np.ascontiguousarray(scene.observations), dtype=dt, device=dev)
     merged = (scene.camera_model == CameraModel.SNAVELY and scene.intrinsics.shape[0] == scene.num_cameras
               and np.array_equal(scene.camera_intrinsics_index, np.arange(scene.num_cameras)))
     p = scene.intrinsics.shape[1]
