@@ -137,7 +137,7 @@ def _read_decompressed(path: Path, f, limit, max_size: int) -> bytes:
     return bytes(out)
 
 
-def _fromstring(text: str) -> np.ndarray | None:
+def _fromstring(text: str | bytes) -> np.ndarray | None:
     with warnings.catch_warnings():
         warnings.simplefilter("error")
         try:
@@ -177,15 +177,15 @@ def parse_numbers(data: bytes) -> np.ndarray:
     with what it expects and calls :func:`line_of_token` to say where it stopped. Whatever the
     file's size, a token is a number exactly when :func:`to_float` accepts it.
     """
+    if not data or data.isspace():
+        return np.empty(0)
+    values = _fromstring(data)  # the bytes as they are: a decoded copy would double the file in memory
+    if values is not None:
+        return values
     try:
         text = data.decode("ascii")
     except UnicodeDecodeError:
         text = data.decode("latin-1")
-    if not text.strip():
-        return np.empty(0)
-    values = _fromstring(text)
-    if values is not None:
-        return values
     # Error path: parse line-aligned chunks to find the first one that fails, then its tokens.
     parts, start, chunk = [], 0, 1 << 20
     while start < len(text):
