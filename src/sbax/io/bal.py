@@ -85,7 +85,7 @@ def read_bal(path: str | os.PathLike) -> Scene:
         if out.any():
             row = int(np.argmax(out))
             fail(3 + 4 * row + k, f"{what} index {idx[row, k]:.17g} out of range [0, {limit})")
-    del data  # checked: the arrays below are built without the file's bytes alive
+    data = b""  # checked (fail is not called below): the arrays are built without the file's bytes alive
     cam_idx = idx[:, 0].astype(np.int64)
     pt_idx = idx[:, 1].astype(np.int64)
 
