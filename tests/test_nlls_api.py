@@ -67,14 +67,15 @@ def test_nothing_to_eliminate_is_pcg_when_large_or_kept_for_ddlm():
 
 
 def test_a_small_solve_runs_on_one_thread_and_gives_the_threads_back():
-    from sbax.solver import SINGLE_THREAD_MAX_RESIDUALS, set_threads
+    from sbax.chunking import MIN_PARALLEL_RESIDUALS
+    from sbax.solver import set_threads
 
     set_threads(2)
     seen = []
     p = sbax.Problem()
     p.add_variable("x", torch.full((3, 2), 2.0, dtype=torch.float64))
     p.add_residuals(lambda a, d: a * a - d, [("x", [0, 1, 2])], data=torch.ones(3, 2, dtype=torch.float64))
-    assert p.num_residuals < SINGLE_THREAD_MAX_RESIDUALS
+    assert p.num_residuals < MIN_PARALLEL_RESIDUALS
     solve(p, SolverOptions(), callbacks=[lambda it: seen.append(torch.get_num_threads())])
     assert seen and set(seen) == {1}
     assert torch.get_num_threads() == 2  # the caller's count, restored

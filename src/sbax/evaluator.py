@@ -14,6 +14,7 @@ from dataclasses import dataclass
 
 import torch
 
+from sbax.chunking import num_chunks
 from sbax.kernels import use_kernels
 from sbax.losses import triggs_correction
 from sbax.problem import Problem, ResidualGroup
@@ -36,10 +37,13 @@ class GroupLinearization:
 
 
 class Linearization:
-    """J and r at one point, block-sparse by residual group and argument."""
+    """J and r at one point, block-sparse by residual group and argument. The compiled products
+    split their rows into chunks for ``num_threads`` threads (:mod:`sbax.chunking`)."""
 
-    def __init__(self, problem: Problem, groups: list[GroupLinearization], cost: torch.Tensor):
+    def __init__(self, problem: Problem, groups: list[GroupLinearization], cost: torch.Tensor, *,
+                 num_threads: int = 1):
         self.problem = problem
+        self.num_threads = num_threads
         self.groups = groups
         self.cost = cost
         self._gradient: dict[str, torch.Tensor] | None = None
@@ -71,7 +75,8 @@ class Linearization:
 
     def _scatter_jt(self, out, idx, J, y, squared: bool) -> None:
         """out += Jᵀ y (or diag(JᵀJ) with ``squared``) for one argument's block column."""
-        scatter_jt_into(out, idx, J, y, squared, compiled=self.use_compiled, chunk=self.CHUNK)
+        scatter_jt_into(out, idx, J, y, squared, compiled=self.use_compiled, chunk=self.CHUNK,
+                        num_threads=self.num_threads)
 
     def jt(self, ys: list[torch.Tensor]) -> dict[str, torch.Tensor]:
         """Jᵀ y for ``ys`` = one ``[q, r]`` per residual group."""
@@ -138,15 +143,16 @@ class Linearization:
 COMPILED_MIN_ROWS = 4096
 
 
-def scatter_jt_into(out, idx, J, y, squared: bool, *, compiled: bool = True, chunk: int = 1 << 18) -> None:
+def scatter_jt_into(out, idx, J, y, squared: bool, *, compiled: bool = True, chunk: int = 1 << 18,
+                    num_threads: int = 1) -> None:
     """out[idx[i]] += J_iᵀ y_i (or the squared column norms with ``squared``): the compiled kernel
-    for CPU tensors of at least ``COMPILED_MIN_ROWS`` rows, else the torch reference (``einsum`` +
-    ``index_add_``, ``chunk`` rows at a time)."""
+    for CPU tensors of at least ``COMPILED_MIN_ROWS`` rows, its rows chunked for ``num_threads``
+    (:mod:`sbax.chunking`), else the torch reference (``einsum`` + ``index_add_``, ``chunk`` rows at a time)."""
     if (compiled and idx.shape[0] >= COMPILED_MIN_ROWS and use_kernels(J, y, out)
             and all(t.dtype in (torch.float32, torch.float64) for t in (J, y, out))):
         from sbax.kernels.products import scatter_jt
 
-        chunks = max(1, min(torch.get_num_threads(), idx.shape[0] // 4096))
+        chunks = num_chunks(idx.shape[0], num_threads, parallel_from=COMPILED_MIN_ROWS)
         out += torch.from_numpy(scatter_jt(_host(J), _host(y), _host(idx), out.shape[0], squared, chunks))
         return
     for a in range(0, idx.shape[0], chunk):
@@ -167,9 +173,10 @@ def _cat(parts: list[torch.Tensor]) -> torch.Tensor:
 class Evaluator:
     """Evaluates a problem at given parameter values (a dict of ``[k, d]`` tensors)."""
 
-    def __init__(self, problem: Problem, options: EvaluatorOptions | None = None):
+    def __init__(self, problem: Problem, options: EvaluatorOptions | None = None, *, num_threads: int = 1):
         self.problem = problem
         self.options = options or EvaluatorOptions()
+        self.num_threads = num_threads  # the solve's threads, for the chunks of the products (sbax.chunking)
         self.options.validate()
 
     def _chunks(self, q: int):
@@ -270,4 +277,4 @@ class Evaluator:
             groups.append(GroupLinearization(rg, _cat(res_parts), [_cat(p) for p in jac_parts]))
         if total is None:
             total = torch.zeros((), dtype=self._dtype(), device=next(iter(values.values())).device)
-        return Linearization(self.problem, groups, total)
+        return Linearization(self.problem, groups, total, num_threads=self.num_threads)

@@ -114,7 +114,7 @@ def _trust_region_plan(problem, options, given, callbacks, state_callbacks, line
     """LM and Dog-leg: the loop with the evaluator and the linear solver the options name."""
     options = replace(options, linear_solver=options_for(problem, options.linear_solver))
     solver = linear_solver or make_linear_solver(problem, options.linear_solver)
-    minimizer = TrustRegionMinimizer(problem, Evaluator(problem, options.evaluator), solver, options.trust_region,
+    minimizer = TrustRegionMinimizer(problem, Evaluator(problem, options.evaluator, num_threads=options.execution.num_threads), solver, options.trust_region,
                                      callbacks, before_iteration, state_callbacks=state_callbacks)
     used = {**given, "linear_solver": str(options.linear_solver.type)}
     components = [solver] if options.linear_solver.type in (LinearSolverType.SPARSE_SCHUR, LinearSolverType.SPARSE_CHOLESKY) else []
@@ -144,7 +144,7 @@ def _stba_plan(problem, options, given, callbacks, state_callbacks, before_itera
         closers.append(parts.close)
         evaluator, driver, components = parts.evaluator, parts.driver, [parts]
     else:
-        evaluator = Evaluator(problem, options.evaluator)
+        evaluator = Evaluator(problem, options.evaluator, num_threads=options.execution.num_threads)
         driver = StbaDriver(problem, options.clustering, options.stba, options.linear_solver, holds_radius=holds_radius)
         components = [driver]
     minimizer = TrustRegionMinimizer(problem, evaluator, driver.solver, options.trust_region, callbacks,
@@ -168,7 +168,7 @@ def _ddlm_plan(problem, options, given, callbacks) -> MethodPlan:
 def _first_order_plan(problem, options, given, callbacks) -> MethodPlan:
     """The torch.optim baselines (DeepLM Fig. 8) on the problem's cost."""
     tr = options.trust_region
-    minimizer = FirstOrderMinimizer(problem, Evaluator(problem, options.evaluator), str(options.method),
+    minimizer = FirstOrderMinimizer(problem, Evaluator(problem, options.evaluator, num_threads=options.execution.num_threads), str(options.method),
                                     options.first_order,
                                     tr.max_num_iterations, tr.max_solver_time_in_seconds, callbacks)
     used = {**given, "linear_solver": "-", "learning_rate": f"{options.first_order.learning_rate:g}"}

@@ -16,6 +16,7 @@ import time
 
 import torch
 
+from sbax.chunking import MIN_PARALLEL_RESIDUALS, threads_for
 from sbax.minimizers.state import TrustRegionState
 from sbax.options import FIRST_ORDER_METHODS, ExecutionOptions, Method, SolverOptions
 from sbax.plans import make_plan, with_method_rewrites
@@ -40,17 +41,6 @@ def set_threads(num_threads: int) -> None:
     torch.set_num_threads(num_threads)
 
 
-# Below this many residuals a solve runs on one thread: waking a second thread for an operation on a
-# few numbers costs more than the operation (a batched 2 × 2 Cholesky: 1.9 µs on one thread, 7 ms on
-# two of a busy 2-core machine), and such problems have nothing to share out.
-SINGLE_THREAD_MAX_RESIDUALS = 4096
-
-
-def threads_for(problem: Problem, num_threads: int) -> int:
-    """The threads a solve of ``problem`` uses when ``num_threads`` are given."""
-    return 1 if problem.num_residuals < SINGLE_THREAD_MAX_RESIDUALS else num_threads
-
-
 def solve(problem: Problem, options: SolverOptions | None = None, callbacks=None, linear_solver=None,
           before_iteration=None, *, state_callbacks=None, resume: TrustRegionState | None = None, verbose: int = 0,
           ) -> tuple[dict[str, torch.Tensor], SolverSummary]:
@@ -73,7 +63,7 @@ def solve(problem: Problem, options: SolverOptions | None = None, callbacks=None
         print(TABLE_HEADER, flush=True)
         callbacks = [*(callbacks or []), lambda record: print(format_iteration(record), flush=True)]
     previous = torch.get_num_threads()
-    set_threads(threads_for(problem, options.execution.num_threads))
+    set_threads(threads_for(problem.num_residuals, options.execution.num_threads))
     plan = make_plan(problem, options, callbacks=callbacks, state_callbacks=state_callbacks,
                      resumable=bool(state_callbacks) or resume is not None, linear_solver=linear_solver,
                      before_iteration=before_iteration)
@@ -85,7 +75,7 @@ def solve(problem: Problem, options: SolverOptions | None = None, callbacks=None
         values, summary = plan.minimizer.minimize(problem.values(), state=resume, setup_s=time.perf_counter() - started)
     finally:
         plan.close()
-        if problem.num_residuals < SINGLE_THREAD_MAX_RESIDUALS:
+        if problem.num_residuals < MIN_PARALLEL_RESIDUALS:
             set_threads(previous)  # the caller's torch and numba threads as they were
     summary.options_given = given
     summary.options_used = plan.options_used()

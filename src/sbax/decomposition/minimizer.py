@@ -59,11 +59,12 @@ import scipy.sparse as sp
 import torch
 from scipy.sparse.csgraph import connected_components
 
+from sbax.chunking import MIN_PARALLEL_DDLM_RESIDUALS, threads_for
 from sbax.clustering import ModularityType, StochasticClusteringOptions, stochastic_graph_clustering
 from sbax.decomposition.acceleration import chunked_cost, secant_extrapolation
 from sbax.decomposition.descriptors import DESCRIPTOR_GROUP, BlockDescriptor, DescriptorType, make_descriptor
 from sbax.decomposition.partition import SEPARATOR, Partition, SeparatorRule, VariableGraph
-from sbax.decomposition.subproblem import SubproblemTask, extract, solve_subproblem, threads, threads_for
+from sbax.decomposition.subproblem import SubproblemTask, extract, solve_subproblem, threads
 from sbax.execution import Executor, LocalExecutor
 from sbax.minimizers.state import TrustRegionState
 from sbax.summary import (
@@ -192,7 +193,8 @@ class DomainDecompositionMinimizer:
             self.descriptor = make_descriptor(self.dd.descriptor, problem, self.graph.cluster_group)
         self.times = PhaseTimes()
         # the whole-problem passes (chunks of CHUNK residuals) on every thread when they are large
-        self.pass_threads = threads_for(problem, options.execution.num_threads, 1)
+        self.pass_threads = threads_for(problem.num_residuals, options.execution.num_threads,
+                                        parallel_from=MIN_PARALLEL_DDLM_RESIDUALS)
         self._fixed_labels: np.ndarray | None = None
 
     # -- partition ----------------------------------------------------------------------
@@ -215,7 +217,8 @@ class DomainDecompositionMinimizer:
         if sub is None:
             return None
         sub_problem, free_local, free_global = sub
-        num_threads = threads_for(sub_problem, self.options.execution.num_threads, self.executor.num_workers)
+        num_threads = threads_for(sub_problem.num_residuals, self.options.execution.num_threads,
+                                  parallel_from=MIN_PARALLEL_DDLM_RESIDUALS, num_workers=self.executor.num_workers)
         return SubproblemTask(sub_problem, self.inner, radius, free_local, free_global,
                               accepted_steps=self.dd.inner_iterations, num_threads=num_threads)
 
@@ -321,7 +324,7 @@ class DomainDecompositionMinimizer:
         if state is not None:
             raise ValueError("domain decomposition has no resumable state")
         # The epochs' own work (partitions, sub-problem extraction, the secant step's small
-        # solves) is many small operations: one thread (see SINGLE_THREAD_RESIDUALS); a sub-problem
+        # solves) is many small operations: one thread (sbax.chunking); a sub-problem
         # large enough for threads to pay sets its own count (threads_for), and so do the passes
         # over the whole problem (its cost, the secant residuals, the gradient).
         with threads(1):

@@ -143,22 +143,6 @@ def _relabel(idx: torch.Tensor, num_blocks: int) -> tuple[torch.Tensor, torch.Te
     return torch.from_numpy(ids), torch.from_numpy(local[idx_np])
 
 
-# Sub-problems with fewer residuals run on one thread (torch's and the compiled kernels'): a
-# parallel region costs a wake-up and a join of every thread per operation, and a sub-problem
-# is many small operations (a PCG iteration, a Jacobian product of a block), so the joins cost
-# more than the work they split, by far on a busy machine. Measured on 2 busy cores, 6 epochs
-# with 17 clusters: Ladybug-49 (31843 residuals) 3.3 s on two threads before and after; the
-# synthetic community-300 scene (73463 residuals, a 51k-residual separator chunk) 24.4 s on two
-# threads for that chunk, 7.0 s on one. The blocks of a 3M-observation scene (16 of about 190k
-# residuals) still use every thread. Several blocks at once: ``--workers``.
-SINGLE_THREAD_RESIDUALS = 1 << 17
-
-
-def threads_for(problem: Problem, num_threads: int, num_workers: int) -> int:
-    """Threads for one sub-problem: one when it is small or when several run at once."""
-    return 1 if num_workers > 1 or problem.num_residuals < SINGLE_THREAD_RESIDUALS else num_threads
-
-
 @contextlib.contextmanager
 def threads(num_threads: int):
     """Runs the block with torch and the compiled kernels on ``num_threads`` threads, then sets
@@ -201,7 +185,7 @@ def _solve_subproblem(task: SubproblemTask) -> SubproblemResult:
                  max_num_successful_steps=task.accepted_steps)
     # DeepLM's sub-problem solver as the paper has it (PCG where nothing is eliminated), small or not
     solver = make_linear_solver(task.problem, options_for(task.problem, o.linear_solver, dense_when_small=False))
-    minimizer = TrustRegionMinimizer(task.problem, Evaluator(task.problem, o.evaluator), solver, tr)
+    minimizer = TrustRegionMinimizer(task.problem, Evaluator(task.problem, o.evaluator, num_threads=task.num_threads or o.execution.num_threads), solver, tr)
     values, summary = minimizer.minimize(task.problem.values())
     out = {name: values[name][torch.as_tensor(ids, device=values[name].device)] for name, ids in task.free_ids.items()}
     return SubproblemResult(

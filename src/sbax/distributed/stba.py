@@ -222,7 +222,7 @@ class ShardWorker:
         self.c_name, self.e_name = data.camera_group, data.point_group
         self.c_pos, self.e_pos = data.arguments.index(self.c_name), data.arguments.index(self.e_name)
         self.point_index = index_of[self.e_name]
-        self.evaluator = Evaluator(p, options.evaluator)
+        self.evaluator = Evaluator(p, options.evaluator, num_threads=options.linear_solver.num_threads)
         self.solver = ClusterSchurSolver(p, options.linear_solver, cluster_solve=options.cluster_solve,
                                          max_dense_cluster_size=options.max_dense_cluster_size, model=options.model)
         self.key = None

@@ -50,6 +50,8 @@ import numpy as np
 import scipy.linalg as sla
 import torch
 
+from sbax.chunking import num_chunks
+
 
 def _symmetric(lower: np.ndarray) -> np.ndarray:
     return np.tril(lower) + np.tril(lower, -1).T
@@ -243,7 +245,7 @@ def coarse_matrix(solver, x, Ucam: np.ndarray, Se: ExactBlocks, Cpi: np.ndarray,
         else:
             G[k * nc : (k + 1) * nc, k * nc : (k + 1) * nc] = U.T @ Se.cluster(g, j) @ U
     pv_ptr, pv_idx, vcluster, _ = _split_structure(solver)
-    chunks = max(1, min(solver.options.num_threads * 4, pv_ptr.size - 1))
+    chunks = num_chunks(pv_ptr.size - 1, solver.options.num_threads, parallel_from=0, per_thread=4)
     coarse_cross_terms(x["W"], x["V"], solver.order, solver.vptr, solver.vpoint, solver.cam, vcluster, Ucam.reshape(m, D, nc),
                        np.arange(K, dtype=np.int64) * nc, Cpi, pv_ptr, pv_idx, chunks, G)
     return G

@@ -61,6 +61,7 @@ import numpy as np
 import scipy.sparse as sp
 import torch
 
+from sbax import chunking
 from sbax.enums import ClusterSolveType as ClusterSolveType
 from sbax.enums import StepModel as StepModel
 from sbax.linear_solvers.base import (
@@ -304,7 +305,7 @@ class ClusterSchurSolver(LinearSolver):
         # Chunks of whole dense clusters with about equal work (observation pairs).
         work = np.concatenate([[0], np.cumsum(counts * (counts + 1) // 2)])
         cw = work[cluster_vptr[: Kd + 1]]
-        num_chunks = min(Kd, 4 * max(1, self.options.num_threads)) if Kd else 0
+        num_chunks = chunking.num_chunks(Kd, self.options.num_threads, parallel_from=0, per_thread=4) if Kd else 0
         if num_chunks:
             cuts = np.searchsorted(cw, np.linspace(0, cw[-1], num_chunks + 1)[1:-1])
             bounds = np.unique(np.concatenate([[0], np.clip(cuts, 0, Kd), [Kd]]))
@@ -399,7 +400,7 @@ class ClusterSchurSolver(LinearSolver):
             damp_v = np.where(cn_p > 0, damp_p * cn_v / np.where(cn_p > 0, cn_p, 1.0), damp_p)
             ge = (cn_v + damp_v) * np.where(cn_p + damp_p > 0, x["g_p"][vp] / (cn_p + damp_p), 0.0) if self.correct else np.zeros((1, 3))
         ms = self.sparse_cams.size
-        chunks = max(1, self.options.num_threads) if ptr.size > 1000 else 1
+        chunks = chunking.num_chunks(ptr.size, self.options.num_threads, parallel_from=chunking.MIN_PARALLEL_POINTS)
         Ssp, rsp, _, _, ok = schur_eliminate_ba(
             x["W"], V, x["r"], ptr, order, sp_["row_ptr"], sp_["col"], sp_["blk"], damp_v, sp_["f_scalar"], ms * self.D,
             sp_["flat_size"], chunks, self.max_track, np.arange(ptr.size - 1, dtype=np.int64), ge, self.correct,
@@ -570,7 +571,8 @@ class ClusterSchurSolver(LinearSolver):
         from sbax.kernels.cluster import split_model_terms
 
         m, D = self.num_cameras, self.D
-        chunks = max(1, self.options.num_threads) * 4 if self.num_virtual > 1000 else 1
+        chunks = chunking.num_chunks(self.num_virtual, self.options.num_threads,
+                                     parallel_from=chunking.MIN_PARALLEL_POINTS, per_thread=4)
         gdp, _ = split_model_terms(x["W"], x["V"], x["r"], self.order, self.vptr, self.vpoint, self.cam, x["damp_p"],
                                    x["cn_p"], x["g_p"], self.correct, dc.reshape(m, D), chunks)
         split_decrease = -0.5 * (float(x["g_c"].reshape(-1) @ dc) + gdp)
@@ -607,7 +609,8 @@ class ClusterSchurSolver(LinearSolver):
         from sbax.kernels.cluster import split_model_terms
 
         m, D = self.num_cameras, self.D
-        chunks = max(1, self.options.num_threads) * 4 if self.num_virtual > 1000 else 1
+        chunks = chunking.num_chunks(self.num_virtual, self.options.num_threads,
+                                     parallel_from=chunking.MIN_PARALLEL_POINTS, per_thread=4)
         gdp, ddp = split_model_terms(x["W"], x["V"], x["r"], self.order, self.vptr, self.vpoint, self.cam, x["damp_p"],
                                      x["cn_p"], x["g_p"], self.correct, dc.reshape(m, D), chunks)
         gdc = float(x["g_c"].reshape(-1) @ dc)

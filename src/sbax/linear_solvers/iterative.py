@@ -22,6 +22,7 @@ from dataclasses import dataclass
 import numpy as np
 import torch
 
+from sbax.chunking import MIN_PARALLEL_PCG_POINTS, num_chunks
 from sbax.linear_solvers.base import (
     LinearSolver,
     LinearSolverOptions,
@@ -103,9 +104,11 @@ def _apply_blocks(inv: dict, r: dict) -> dict:
 
 
 class ImplicitSchur:
-    """Products with S = B + D_f − E C⁻¹ Eᵀ through the Jacobian blocks (one residual group)."""
+    """Products with S = B + D_f − E C⁻¹ Eᵀ through the Jacobian blocks (one residual group);
+    the compiled product splits the points as :mod:`sbax.chunking` says for ``num_threads``."""
 
-    def __init__(self, problem, lin, damping):
+    def __init__(self, problem, lin, damping, *, num_threads: int):
+        self.num_threads = num_threads
         e_name = problem.eliminate
         if e_name is None:
             raise ValueError("iterative Schur needs an eliminated parameter group")
@@ -166,7 +169,7 @@ class ImplicitSchur:
         Cinv = self.Cinv.contiguous().numpy()
         cam = self.rg.indices[self.f_pos[0]].numpy()
         damp = self.damping[name].contiguous().numpy()
-        chunks = 2 if Cinv.shape[0] > 2000 else 1
+        chunks = num_chunks(Cinv.shape[0], self.num_threads, parallel_from=MIN_PARALLEL_PCG_POINTS)
 
         def apply(x):
             y = implicit_schur_apply(W, V, Cinv, ptr, order, cam, damp, x[name].contiguous().numpy(), chunks, max_track)
@@ -300,7 +303,7 @@ class IterativeSchurSolver(LinearSolver):
         return self._order
 
     def solve(self, lin, damping, eta: float = 0.1):
-        S_op = ImplicitSchur(self.problem, lin, damping)
+        S_op = ImplicitSchur(self.problem, lin, damping, num_threads=self.options.num_threads)
         if S_op.ok:
             S_op.compiled(self._point_order(S_op))
         if not S_op.ok:

@@ -25,6 +25,7 @@ import numpy as np
 import scipy.sparse as sp
 import torch
 
+from sbax.chunking import MIN_PARALLEL_POINTS, num_chunks
 from sbax.linear_solvers.base import (
     LinearSolver,
     LinearSolverOptions,
@@ -345,7 +346,7 @@ def eliminate(structure: SchurStructure, lin, damping, num_threads: int = 2):
     V = host(gl.jacobians[structure.e_pos])
     r = host(gl.residuals)
     damp_e = host(damping[structure.e_name])
-    chunks = max(1, num_threads) if structure.num_points > 1000 else 1
+    chunks = num_chunks(structure.num_points, num_threads, parallel_from=MIN_PARALLEL_POINTS)
     if structure.compact:
         S, rhs, Cinv, ge, ok = schur_eliminate_ba(
             W, V, r, structure.ptr, structure.order, structure.block_row_ptr, structure.block_col, structure.blk,
