@@ -64,8 +64,8 @@ def solve(problem, clustering: str, num_epochs: int, num_clusters: int = 3, seed
     """Domain decomposition into ``num_clusters − 1`` blocks and the separators, ``num_epochs`` epochs:
     the paper's epochs (``DecompositionOptions.deeplm_paper``), with the secant acceleration over
     the last ``acceleration_depth`` epochs if asked (sbax's default is 2; the paper has none)."""
-    options = sbax.SolverOptions(method="ddlm", decomposition=sbax.DecompositionOptions.deeplm_paper(
-        num_clusters=num_clusters, clustering=clustering, max_num_epochs=num_epochs, function_tolerance=0.0, seed=seed,
+    options = sbax.SolverOptions(method="ddlm", seed=seed, decomposition=sbax.DecompositionOptions.deeplm_paper(
+        num_clusters=num_clusters, clustering=clustering, max_num_epochs=num_epochs, function_tolerance=0.0,
         acceleration_depth=acceleration_depth))
     return sbax.solve(problem, options)
 
@@ -100,8 +100,8 @@ class CutChain(DomainDecompositionMinimizer):
 
 def paper_options(num_epochs: int = 12, global_reinit: bool = False, seed: int = 0) -> sbax.SolverOptions:
     """The paper's epochs (one LM step per sub-problem), two domains, the translation descriptor."""
-    return sbax.SolverOptions(method="ddlm", decomposition=sbax.DecompositionOptions.deeplm_paper(
-        num_clusters=3, max_num_epochs=num_epochs, function_tolerance=0.0, seed=seed,
+    return sbax.SolverOptions(method="ddlm", seed=seed, decomposition=sbax.DecompositionOptions.deeplm_paper(
+        num_clusters=3, max_num_epochs=num_epochs, function_tolerance=0.0,
         global_reinit=global_reinit, descriptor=TRANSLATION))
 
 

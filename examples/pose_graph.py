@@ -76,9 +76,9 @@ POSE_DESCRIPTOR = sbax.Descriptor(size=3, transforms={"poses": rigid_2d}, name="
 
 def ddlm_options(global_reinit: bool = True, num_clusters: int = 17, max_num_epochs: int = 20, seed: int = 0) -> sbax.SolverOptions:
     """ddlm on the pose graph, with the 2-D rigid descriptor when ``global_reinit``."""
-    return sbax.SolverOptions(method="ddlm", decomposition=sbax.DecompositionOptions(
+    return sbax.SolverOptions(method="ddlm", seed=seed, decomposition=sbax.DecompositionOptions(
         num_clusters=num_clusters, max_num_epochs=max_num_epochs, global_reinit=global_reinit,
-        descriptor=POSE_DESCRIPTOR, seed=seed))
+        descriptor=POSE_DESCRIPTOR))
 
 
 def build_problem(num_poses: int = 400, seed: int = 0) -> sbax.Problem:

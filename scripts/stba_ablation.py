@@ -48,9 +48,9 @@ def run(path, method, *, gamma=None, correction=True, min_lambda_for_correction=
         tr = replace(tr, max_trust_region_radius=1.0 / lambda_floor,
                      initial_trust_region_radius=min(tr.initial_trust_region_radius, 1.0 / lambda_floor))
     options = SolverOptions(
-        method=method, trust_region=tr, execution=ExecutionOptions(num_threads=1),
+        method=method, seed=seed, trust_region=tr, execution=ExecutionOptions(num_threads=1),
         clustering=ClusteringOptions(stochastic=StochasticClusteringOptions(max_cluster_size=gamma)),
-        stba=StbaOptions(correction=correction, seed=seed, coarse_vectors=coarse_vectors,
+        stba=StbaOptions(correction=correction, coarse_vectors=coarse_vectors,
                          min_lambda=0.0 if coarse_vectors is None else 1e-6,
                          min_lambda_for_correction=min_lambda_for_correction),
     )

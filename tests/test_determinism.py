@@ -14,14 +14,13 @@ from sbax.ba import problem_from_scene
 from sbax.clustering import ClusteringOptions, StochasticClusteringOptions
 from sbax.io.bal import read_bal
 from sbax.minimizers import TrustRegionOptions
-from sbax.minimizers.stba import StbaOptions
 from sbax.solver import SolverOptions, solve
 from tests.conftest import LADYBUG_SUBSET, require
 
 TR = TrustRegionOptions(max_num_iterations=8, function_tolerance=1e-14)
 CONFIGS = {
     "lm": SolverOptions(trust_region=TR),
-    "stba": SolverOptions(method="stba", trust_region=TR, stba=StbaOptions(seed=5),
+    "stba": SolverOptions(method="stba", seed=5, trust_region=TR,
                           clustering=ClusteringOptions(stochastic=StochasticClusteringOptions(max_cluster_size=10))),
 }
 
@@ -48,7 +47,7 @@ def test_another_stba_seed_draws_other_clusterings():
 
     base = CONFIGS["stba"]
     _, s1 = _run(base)
-    _, s2 = _run(replace(base, stba=StbaOptions(seed=6)))
+    _, s2 = _run(replace(base, seed=6))
     assert [it.cost for it in s1.iterations[1:]] != [it.cost for it in s2.iterations[1:]]
 
 

@@ -111,3 +111,20 @@ def test_solve_has_no_branch_per_method():
     names = {n.attr for n in ast.walk(tree) if isinstance(n, ast.Attribute)}
     assert not names & {m.name for m in Method}, "solve() names a method: its assembly belongs in sbax.plans"
     assert not any(isinstance(n, ast.Constant) and n.value in {str(m) for m in Method} for n in ast.walk(tree))
+
+
+def test_threads_and_seed_have_one_owner_each(problem):
+    """The linear solver's threads come from ``execution.num_threads``, every component's seed from
+    ``SolverOptions.seed``; a component's own seed (deprecated) still holds, with a warning."""
+    from sbax.minimizers.stba import StbaOptions
+    from sbax.options import ExecutionOptions
+
+    clusters = ClusteringOptions(stochastic=StochasticClusteringOptions(max_cluster_size=10))
+    plan = _plan(problem, method="stba", seed=7, clustering=clusters, execution=ExecutionOptions(num_threads=3))
+    o = plan.options
+    assert o.linear_solver.num_threads == 3 and plan.minimizer.evaluator.num_threads == 3
+    assert o.stba.seed == o.decomposition.seed == o.linear_solver.seed == 7
+    assert plan.components[0].clusterer.seed == 7
+    with pytest.warns(DeprecationWarning, match="StbaOptions.seed is deprecated"):
+        plan = _plan(problem, method="stba", clustering=clusters, stba=StbaOptions(seed=4))
+    assert plan.components[0].clusterer.seed == 4

@@ -226,7 +226,6 @@ def options_from_args(args):
     ls = LinearSolverOptions(
         type=args.linear_solver, preconditioner=args.preconditioner, ordering=args.ordering,
         sparse_library=args.sparse_library, max_num_iterations=args.max_linear_iterations,
-        num_threads=args.threads, seed=args.seed,
     )
     from sbax.clustering import ClusteringOptions, StochasticClusteringOptions
     from sbax.minimizers.stba import StbaOptions
@@ -236,7 +235,7 @@ def options_from_args(args):
         stochastic=StochasticClusteringOptions(
             max_cluster_size=(100 if args.max_cluster_size is None else args.max_cluster_size) or None,
             local_softmax=args.local_softmax, positive_gain_only=args.positive_gain_only))
-    stba = StbaOptions(correction=not args.no_correction, seed=args.seed, cluster_solve=args.cluster_solve,
+    stba = StbaOptions(correction=not args.no_correction, cluster_solve=args.cluster_solve,
                        recluster=args.recluster, model=args.stba_model,
                        coarse_vectors=None if args.split_step else args.coarse_vectors,
                        two_level_from=args.two_level_from, min_split_efficiency=args.min_split_efficiency,
@@ -245,22 +244,23 @@ def options_from_args(args):
         tr = replace(tr, max_trust_region_radius=1.0 / args.min_lambda,
                      initial_trust_region_radius=min(tr.initial_trust_region_radius, 1.0 / args.min_lambda))
     from sbax.decomposition import DecompositionOptions
+    from sbax.decomposition.minimizer import DECOMPOSITION_CLUSTERINGS
     from sbax.minimizers.first_order import FirstOrderOptions
 
-    clustering_dd = "fixed" if args.clustering == "fixed" else "stochastic"
-    if args.method == "ddlm" and args.clustering not in ("stochastic", "fixed"):
+    if args.method == "ddlm" and args.clustering not in DECOMPOSITION_CLUSTERINGS:
         raise ValueError(f"--method ddlm: --clustering must be stochastic or fixed, got {args.clustering}")
+    clustering_dd = args.clustering if args.clustering in DECOMPOSITION_CLUSTERINGS else ClusteringType.STOCHASTIC
     num_clusters = args.num_clusters if args.num_clusters is not None else (None if args.max_cluster_size else 17)
     decomposition = DecompositionOptions(
         num_clusters=num_clusters, max_cluster_size=args.max_cluster_size or None, clustering=clustering_dd,
         global_reinit=args.global_reinit, descriptor=args.descriptor, max_num_epochs=args.max_epochs,
         inner_iterations=args.inner_iterations, inner_retries=args.inner_retries,
         acceleration_depth=args.acceleration_depth, separator_rule=args.separator_rule,
-        function_tolerance=args.function_tolerance, seed=args.seed)
+        function_tolerance=args.function_tolerance)
     execution = ExecutionOptions(num_threads=args.threads, executor=args.executor, num_workers=args.workers,
                                  address=args.address, start_timeout_s=args.start_timeout,
                                  task_timeout_s=args.task_timeout or None)
-    return SolverOptions(method=args.method, trust_region=tr, linear_solver=ls, execution=execution,
+    return SolverOptions(method=args.method, seed=args.seed, trust_region=tr, linear_solver=ls, execution=execution,
                          clustering=clustering, stba=stba, decomposition=decomposition,
                          first_order=FirstOrderOptions(learning_rate=args.learning_rate))
 

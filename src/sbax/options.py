@@ -26,7 +26,7 @@ SPARSE_FACTORISATIONS = (LinearSolverType.SPARSE_SCHUR, LinearSolverType.SPARSE_
 
 @dataclass(frozen=True, kw_only=True)
 class ExecutionOptions:
-    num_threads: int = 2
+    num_threads: int = 2  # the one owner: a solve's plan gives it to the linear solver and the evaluator
     executor: ExecutorType = ExecutorType.LOCAL  # where independent sub-problems run (ddlm)
     num_workers: int = 1  # threads of the local executor, or Ray workers
     address: str | None = None  # Ray: HOST:PORT of a running cluster (None: start a local one)
@@ -50,6 +50,7 @@ class SolverOptions:
     """All options of a solve, nested by component."""
 
     method: Method = Method.LM
+    seed: int = 0  # of every random choice (STBA's clusterings, ddlm's decompositions): the one owner
     trust_region: TrustRegionOptions = field(default_factory=TrustRegionOptions)
     linear_solver: LinearSolverOptions = field(default_factory=LinearSolverOptions)
     evaluator: EvaluatorOptions = field(default_factory=EvaluatorOptions)
@@ -61,6 +62,8 @@ class SolverOptions:
 
     def validate(self) -> None:
         Method(self.method)
+        if int(self.seed) != self.seed or self.seed < 0:
+            raise ValueError(f"seed must be a non-negative integer, got {self.seed}")
         self.clustering.validate()
         self.stba.validate()
         self.decomposition.validate()

@@ -26,6 +26,7 @@ The four plans:
 
 from __future__ import annotations
 
+import warnings
 from dataclasses import dataclass, field, replace
 from typing import Any, Callable, Protocol, Sequence
 
@@ -93,6 +94,7 @@ def make_plan(problem: Problem, options: SolverOptions, *, callbacks=None, state
         raise ValueError("--checkpoint / --resume work with the trust-region methods "
                          f"(lm, dogleg, stba), not with --method {method}")
     given = options.given()
+    options = with_derived_options(options)
     if method in FIRST_ORDER_METHODS:
         return _first_order_plan(problem, options, given, callbacks)
     if method == Method.DDLM:
@@ -109,12 +111,35 @@ def with_method_rewrites(options: SolverOptions) -> SolverOptions:
     return options
 
 
+def with_derived_options(options: SolverOptions) -> SolverOptions:
+    """The options with every copy set from its one owner: the linear solver's thread count from
+    ``execution.num_threads``, the components' seeds from ``SolverOptions.seed``. A component's
+    own seed (deprecated) is kept where given, with a warning when it differs."""
+    def seed_of(component: str, seed: int | None) -> int:
+        if seed is None or seed == options.seed:
+            return options.seed
+        warnings.warn(f"{component}.seed is deprecated: set SolverOptions.seed (used here: {component}.seed = {seed})",
+                      DeprecationWarning, stacklevel=4)
+        return seed
+
+    ls, stba, dd = options.linear_solver, options.stba, options.decomposition
+    return replace(options,
+                   linear_solver=replace(ls, num_threads=options.execution.num_threads,
+                                         seed=seed_of("LinearSolverOptions", ls.seed)),
+                   stba=replace(stba, seed=seed_of("StbaOptions", stba.seed)),
+                   decomposition=replace(dd, seed=seed_of("DecompositionOptions", dd.seed)))
+
+
+def _evaluator(problem: Problem, options: SolverOptions) -> Evaluator:
+    return Evaluator(problem, options.evaluator, num_threads=options.execution.num_threads)
+
+
 def _trust_region_plan(problem, options, given, callbacks, state_callbacks, linear_solver,
                        before_iteration) -> MethodPlan:
     """LM and Dog-leg: the loop with the evaluator and the linear solver the options name."""
     options = replace(options, linear_solver=options_for(problem, options.linear_solver))
     solver = linear_solver or make_linear_solver(problem, options.linear_solver)
-    minimizer = TrustRegionMinimizer(problem, Evaluator(problem, options.evaluator, num_threads=options.execution.num_threads), solver, options.trust_region,
+    minimizer = TrustRegionMinimizer(problem, _evaluator(problem, options), solver, options.trust_region,
                                      callbacks, before_iteration, state_callbacks=state_callbacks)
     used = {**given, "linear_solver": str(options.linear_solver.type)}
     components = [solver] if options.linear_solver.type in (LinearSolverType.SPARSE_SCHUR, LinearSolverType.SPARSE_CHOLESKY) else []
@@ -144,7 +169,7 @@ def _stba_plan(problem, options, given, callbacks, state_callbacks, before_itera
         closers.append(parts.close)
         evaluator, driver, components = parts.evaluator, parts.driver, [parts]
     else:
-        evaluator = Evaluator(problem, options.evaluator, num_threads=options.execution.num_threads)
+        evaluator = _evaluator(problem, options)
         driver = StbaDriver(problem, options.clustering, options.stba, options.linear_solver, holds_radius=holds_radius)
         components = [driver]
     minimizer = TrustRegionMinimizer(problem, evaluator, driver.solver, options.trust_region, callbacks,
@@ -168,7 +193,7 @@ def _ddlm_plan(problem, options, given, callbacks) -> MethodPlan:
 def _first_order_plan(problem, options, given, callbacks) -> MethodPlan:
     """The torch.optim baselines (DeepLM Fig. 8) on the problem's cost."""
     tr = options.trust_region
-    minimizer = FirstOrderMinimizer(problem, Evaluator(problem, options.evaluator, num_threads=options.execution.num_threads), str(options.method),
+    minimizer = FirstOrderMinimizer(problem, _evaluator(problem, options), str(options.method),
                                     options.first_order,
                                     tr.max_num_iterations, tr.max_solver_time_in_seconds, callbacks)
     used = {**given, "linear_solver": "-", "learning_rate": f"{options.first_order.learning_rate:g}"}

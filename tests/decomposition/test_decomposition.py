@@ -177,11 +177,20 @@ def test_options_validate_and_the_paper_preset():
         SeparatorRule.PAPER, 1, 0, 0)
     assert paper.num_clusters == 17 and paper.max_num_epochs == 20
     for bad in (dict(inner_iterations=0), dict(inner_retries=-1), dict(acceleration_depth=-1),
-                dict(acceleration_depth=1.5), dict(separator_rule="paper", global_reinit=True)):
+                dict(acceleration_depth=1.5), dict(separator_rule="paper", global_reinit=True),
+                dict(clustering="louvain")):
         with pytest.raises(ValueError):
             DecompositionOptions(**bad).validate()
     with pytest.raises(ValueError):
         DecompositionOptions(separator_rule="nearest")
+
+
+def test_ddlm_clustering_is_the_shared_clustering_type():
+    from sbax.clustering import ClusteringType
+    from sbax.decomposition import DecompositionClustering  # the deprecated name: the same enum
+
+    assert DecompositionOptions(clustering="fixed").clustering is ClusteringType.FIXED
+    assert DecompositionClustering.STOCHASTIC is ClusteringType.STOCHASTIC
 
 
 # -- the epoch's cost and the secant acceleration ----------------------------------------------

@@ -279,7 +279,7 @@ def test_stba_on_ray_equals_partitioned_local_stba(connected, problem):
     assert summary.num_iterations == 6
     rg = problem.residual_groups[0]
     shard_of_camera = camera_partition(rg.indices[0].numpy(), rg.indices[1].numpy(),
-                                       problem.parameter_groups["cameras"].num_blocks, 2, seed=options.stba.seed)
+                                       problem.parameter_groups["cameras"].num_blocks, 2, seed=options.seed)
     want, _ = partitioned_local_stba(problem, options, shard_of_camera)
     assert_same_costs(got, want)
 

@@ -21,10 +21,10 @@ COLMAP = DATA / "colmap"
 
 def _stba(max_cluster_size, clustering="stochastic", correction=True, iterations=12):
     return SolverOptions(
-        method="stba", trust_region=TrustRegionOptions(max_num_iterations=iterations),
+        method="stba", seed=3, trust_region=TrustRegionOptions(max_num_iterations=iterations),
         clustering=ClusteringOptions(clustering_type=clustering,
                                      stochastic=StochasticClusteringOptions(max_cluster_size=max_cluster_size)),
-        stba=StbaOptions(correction=correction, seed=3),
+        stba=StbaOptions(correction=correction),
     )
 
 
@@ -68,9 +68,8 @@ def test_cli_stba(ladybug_subset, tmp_path):
 
 def test_stba_paper_rule_accepts_by_cost_decrease(ladybug_subset):
     """Algorithm 1's rule: steps whose model does not decrease are still tried and kept when the cost falls."""
-    opts = SolverOptions(method="stba", trust_region=TrustRegionOptions.stba_paper(max_num_iterations=20),
-                         clustering=ClusteringOptions(stochastic=StochasticClusteringOptions(max_cluster_size=8)),
-                         stba=StbaOptions(seed=1))
+    opts = SolverOptions(method="stba", seed=1, trust_region=TrustRegionOptions.stba_paper(max_num_iterations=20),
+                         clustering=ClusteringOptions(stochastic=StochasticClusteringOptions(max_cluster_size=8)))
     _, s = solve(problem_from_scene(read_bal(ladybug_subset)), opts)
     costs = [it.cost for it in s.iterations]
     assert all(b <= a for a, b in zip(costs, costs[1:]))
@@ -104,10 +103,10 @@ def test_public_code_options_are_wired(ladybug_subset, monkeypatch):
     monkeypatch.setattr(ClusterSchurSolver, "set_clustering",
                         lambda self, labels: (calls.append(1), original(self, labels)))
     opts = SolverOptions(
-        method="stba", trust_region=TrustRegionOptions(max_num_iterations=12),
+        method="stba", seed=2, trust_region=TrustRegionOptions(max_num_iterations=12),
         clustering=ClusteringOptions(edge_weighting="jaccard", complementary=True,
                                      stochastic=StochasticClusteringOptions(max_cluster_size=10, local_softmax=True)),
-        stba=StbaOptions(seed=2, recluster="after-rejection", cluster_solve="cholmod"),
+        stba=StbaOptions(recluster="after-rejection", cluster_solve="cholmod"),
     )
     _, s = solve(problem_from_scene(read_bal(ladybug_subset)), opts)
     rejected = sum(1 for it in s.iterations[1:-1] if not it.step_is_successful)  # each followed by another iteration
@@ -130,10 +129,10 @@ def _lm_final(problem, iterations=100):
 
 
 def _small_clusters(gamma, iterations=100, seed=0, **stba):
-    return SolverOptions(method="stba", trust_region=TrustRegionOptions(max_num_iterations=iterations),
+    return SolverOptions(method="stba", seed=seed, trust_region=TrustRegionOptions(max_num_iterations=iterations),
                          execution=ONE_THREAD,
                          clustering=ClusteringOptions(stochastic=StochasticClusteringOptions(max_cluster_size=gamma)),
-                         stba=StbaOptions(seed=seed, **stba))
+                         stba=StbaOptions(**stba))
 
 
 def test_small_clusters_reach_lm_on_the_subset(ladybug_subset):

@@ -52,7 +52,6 @@ import logging
 import math
 import time
 from dataclasses import dataclass, replace
-from enum import StrEnum
 
 import numpy as np
 import scipy.sparse as sp
@@ -60,7 +59,7 @@ import torch
 from scipy.sparse.csgraph import connected_components
 
 from sbax.chunking import MIN_PARALLEL_DDLM_RESIDUALS, threads_for
-from sbax.clustering import ModularityType, StochasticClusteringOptions, stochastic_graph_clustering
+from sbax.clustering import ClusteringType, ModularityType, StochasticClusteringOptions, stochastic_graph_clustering
 from sbax.decomposition.acceleration import chunked_cost, secant_extrapolation
 from sbax.decomposition.descriptors import DESCRIPTOR_GROUP, BlockDescriptor, DescriptorType, make_descriptor
 from sbax.decomposition.partition import SEPARATOR, Partition, SeparatorRule, VariableGraph
@@ -85,9 +84,12 @@ from sbax.timing import PhaseTimes
 log = logging.getLogger(__name__)
 
 
-class DecompositionClustering(StrEnum):
-    STOCHASTIC = "stochastic"  # a new clustering every epoch (Ours-B, Ours-BG)
-    FIXED = "fixed"  # one clustering for all epochs (Ours-B-Fixed, Ours-BG-Fixed)
+#: The clusterings ddlm draws, in the shared vocabulary (:class:`~sbax.clustering.ClusteringType`):
+#: ``stochastic``, a new clustering every epoch (Ours-B, Ours-BG); ``fixed``, one for all epochs
+#: (Ours-B-Fixed, Ours-BG-Fixed). Both are the seeded SGC with DeepLM's modularity.
+DECOMPOSITION_CLUSTERINGS = (ClusteringType.STOCHASTIC, ClusteringType.FIXED)
+#: Deprecated: ddlm's clustering is a :class:`~sbax.clustering.ClusteringType` (the same values).
+DecompositionClustering = ClusteringType
 
 
 @dataclass(frozen=True, kw_only=True)
@@ -97,7 +99,7 @@ class DecompositionOptions:
 
     num_clusters: int | None = 17
     max_cluster_size: int | None = None  # largest block, in variables of the cluster group
-    clustering: DecompositionClustering = DecompositionClustering.STOCHASTIC
+    clustering: ClusteringType = ClusteringType.STOCHASTIC  # one of DECOMPOSITION_CLUSTERINGS
     beta: float = 10.0  # Eq. 16 of STBA, with DeepLM's modularity
     max_block_imbalance: float = 1.5  # with num_clusters: a block holds at most this × the mean
     global_reinit: bool = False  # Eq. 5 (Ours-BG)
@@ -110,10 +112,10 @@ class DecompositionOptions:
     function_tolerance: float = 1e-6  # stop when |Δcost| / cost of an epoch is below this
     cluster_group: str | None = None  # default: the cameras in BA
     max_separator_residuals: int = 1 << 16  # a chunk costs about what LM costs per residual (~1 KB)
-    seed: int = 0
+    seed: int | None = None  # deprecated alias of SolverOptions.seed (None: that one, as a solve's plan sets it)
 
     def __post_init__(self):
-        object.__setattr__(self, "clustering", DecompositionClustering(self.clustering))
+        object.__setattr__(self, "clustering", ClusteringType(self.clustering))
         if not isinstance(self.descriptor, BlockDescriptor):
             object.__setattr__(self, "descriptor", DescriptorType(self.descriptor))
         object.__setattr__(self, "separator_rule", SeparatorRule(self.separator_rule))
@@ -127,6 +129,9 @@ class DecompositionOptions:
         return cls(**base)
 
     def validate(self) -> None:
+        if self.clustering not in DECOMPOSITION_CLUSTERINGS:
+            raise ValueError(f"clustering must be one of {[str(c) for c in DECOMPOSITION_CLUSTERINGS]}, "
+                             f"got {self.clustering!r}")
         if self.num_clusters is not None and (int(self.num_clusters) != self.num_clusters or self.num_clusters < 2):
             raise ValueError(f"num_clusters must be an integer >= 2 (blocks + separators), got {self.num_clusters!r}")
         if self.max_cluster_size is not None and (int(self.max_cluster_size) != self.max_cluster_size or self.max_cluster_size < 1):
@@ -150,8 +155,8 @@ class DecompositionOptions:
             raise ValueError(f"function_tolerance must be >= 0, got {self.function_tolerance}")
         if self.max_separator_residuals < 1:
             raise ValueError(f"max_separator_residuals must be >= 1, got {self.max_separator_residuals}")
-        if int(self.seed) != self.seed or self.seed < 0:
-            raise ValueError(f"seed must be a non-negative integer, got {self.seed}")
+        if self.seed is not None and (int(self.seed) != self.seed or self.seed < 0):
+            raise ValueError(f"seed must be None or a non-negative integer, got {self.seed}")
 
     def clustering_options(self, num_nodes: int) -> StochasticClusteringOptions:
         if self.num_clusters is not None:
@@ -179,6 +184,8 @@ class DomainDecompositionMinimizer:
         self.options = options
         self.dd: DecompositionOptions = options.decomposition
         self.dd.validate()
+        # the plan derives the seed from SolverOptions.seed (sbax.plans.with_derived_options)
+        self.seed: int = options.seed if self.dd.seed is None else self.dd.seed
         self.executor = executor or LocalExecutor(1)
         self.callbacks = list(callbacks or [])
         self.graph = VariableGraph(problem, self.dd.cluster_group)
@@ -200,16 +207,16 @@ class DomainDecompositionMinimizer:
     # -- partition ----------------------------------------------------------------------
     def cluster_labels(self, epoch: int) -> np.ndarray:
         """Labels of the cluster group for this epoch (seeded by ``[seed, epoch]``)."""
-        if self.dd.clustering == DecompositionClustering.FIXED:
+        if self.dd.clustering == ClusteringType.FIXED:
             if self._fixed_labels is None:
                 self._fixed_labels = stochastic_graph_clustering(self.graph.graph, self.cluster_options,
-                                                                 np.random.default_rng([self.dd.seed]))
+                                                                 np.random.default_rng([self.seed]))
             return self._fixed_labels
-        return stochastic_graph_clustering(self.graph.graph, self.cluster_options, np.random.default_rng([self.dd.seed, epoch]))
+        return stochastic_graph_clustering(self.graph.graph, self.cluster_options, np.random.default_rng([self.seed, epoch]))
 
     def partition(self, epoch: int) -> Partition:
         labels = self.cluster_labels(epoch)
-        return self.graph.partition(labels, np.random.default_rng([self.dd.seed, epoch, 1]), self.dd.separator_rule)
+        return self.graph.partition(labels, np.random.default_rng([self.seed, epoch, 1]), self.dd.separator_rule)
 
     # -- steps --------------------------------------------------------------------------
     def _task(self, problem, values, free, rows, radius):

@@ -185,7 +185,8 @@ def _solve_subproblem(task: SubproblemTask) -> SubproblemResult:
                  max_num_successful_steps=task.accepted_steps)
     # DeepLM's sub-problem solver as the paper has it (PCG where nothing is eliminated), small or not
     solver = make_linear_solver(task.problem, options_for(task.problem, o.linear_solver, dense_when_small=False))
-    minimizer = TrustRegionMinimizer(task.problem, Evaluator(task.problem, o.evaluator, num_threads=task.num_threads or o.execution.num_threads), solver, tr)
+    evaluator = Evaluator(task.problem, o.evaluator, num_threads=task.num_threads or o.execution.num_threads)
+    minimizer = TrustRegionMinimizer(task.problem, evaluator, solver, tr)
     values, summary = minimizer.minimize(task.problem.values())
     out = {name: values[name][torch.as_tensor(ids, device=values[name].device)] for name, ids in task.free_ids.items()}
     return SubproblemResult(

@@ -633,7 +633,8 @@ def build_distributed_stba(problem: Problem, options, num_shards: int, *, backen
     cam = rg.indices[rg.arguments.index(c_name)].cpu().numpy()
     pt = rg.indices[rg.arguments.index(e_name)].cpu().numpy()
     m = problem.parameter_groups[c_name].num_blocks
-    shard_of_camera = camera_partition(cam, pt, m, num_shards, seed=options.stba.seed)
+    seed = options.seed if options.stba.seed is None else options.stba.seed  # derived by the plan
+    shard_of_camera = camera_partition(cam, pt, m, num_shards, seed=seed)
     shards, datas = make_shards(problem, shard_of_camera)
     ls = options.linear_solver
     shard_options = ShardOptions(evaluator=options.evaluator, linear_solver=LinearSolverOptions(

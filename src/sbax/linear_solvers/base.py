@@ -35,9 +35,11 @@ class LinearSolverOptions:
     min_num_iterations: int = 0  # PCG
     max_num_iterations: int = 500  # PCG, Ceres's max_linear_solver_iterations
     r_tolerance: float = 0.0  # PCG: also stop once |r| <= r_tolerance |b| (Ceres's r_tolerance)
+    # A solve's plan sets this from ExecutionOptions.num_threads, its one owner (give it here only
+    # to a linear solver used on its own): the chunks of the kernels (sbax.chunking).
     num_threads: int = 2
     cluster_size: int = 16  # cameras per cluster for the cluster-Jacobi preconditioner
-    seed: int = 0
+    seed: int | None = None  # deprecated alias of SolverOptions.seed (None: that one, as a solve's plan sets it)
 
     def validate(self) -> None:
         LinearSolverType(self.type)

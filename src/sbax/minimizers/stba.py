@@ -34,7 +34,7 @@ class StbaOptions:
     """STBA's own options (the clustering has its own, :class:`~sbax.clustering.ClusteringOptions`)."""
 
     correction: bool = True  # the steepest-descent correction (False: STBA*)
-    seed: int = 0
+    seed: int | None = None  # deprecated alias of SolverOptions.seed (None: that one, as a solve's plan sets it)
     cluster_solve: ClusterSolveType = ClusterSolveType.DENSE  # dense Cholesky per cluster, or one CHOLMOD factorisation
     max_dense_cluster_size: int = 256  # larger clusters (e.g. Γ = ∞) are factored by CHOLMOD
     model: StepModel = StepModel.FULL  # which quadratic model the step quality ρ is measured against
@@ -64,8 +64,8 @@ class StbaOptions:
         object.__setattr__(self, "model", StepModel(self.model))
 
     def validate(self) -> None:
-        if int(self.seed) != self.seed or self.seed < 0:
-            raise ValueError(f"seed must be a non-negative integer, got {self.seed}")
+        if self.seed is not None and (int(self.seed) != self.seed or self.seed < 0):
+            raise ValueError(f"seed must be None or a non-negative integer, got {self.seed}")
         if self.max_dense_cluster_size < 1:
             raise ValueError(f"max_dense_cluster_size must be >= 1, got {self.max_dense_cluster_size}")
         if self.coarse_vectors is not None and (int(self.coarse_vectors) != self.coarse_vectors or self.coarse_vectors < 0):
@@ -105,7 +105,7 @@ class StbaDriver:
         centres = camera_centres(problem, cam_group) if problem.parameter_groups[cam_group].block_size >= 6 else None
         # Γ = ∞ is one cluster of all cameras (STBA Appendix B), where STBA is exactly LM.
         self.single = not clustering.max_cluster_size
-        self.clusterer = None if self.single else Clusterer(clustering, graph, centres, seed=stba.seed)
+        self.clusterer = None if self.single else Clusterer(clustering, graph, centres, seed=stba.seed or 0)
         self.num_cameras = num
         self.stba = stba
         self.holds_radius = holds_radius
