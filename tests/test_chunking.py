@@ -25,7 +25,7 @@ def test_the_compiled_jt_chunks_by_the_given_threads_not_torch(monkeypatch):
     seen = []
     original = products.scatter_jt
     monkeypatch.setattr(products, "scatter_jt", lambda *a: (seen.append(a[-1]), original(*a))[1])
-    q = 2 * evaluator.COMPILED_MIN_ROWS
+    q = 3 * evaluator.COMPILED_MIN_ROWS
     g = torch.Generator().manual_seed(0)
     J, y = torch.randn(q, 2, 3, generator=g, dtype=torch.float64), torch.randn(q, 2, generator=g, dtype=torch.float64)
     idx = torch.randint(0, 50, (q,), generator=g)
@@ -41,3 +41,8 @@ def test_the_compiled_jt_chunks_by_the_given_threads_not_torch(monkeypatch):
         torch.set_num_threads(before)
     assert seen == [1, 3]
     torch.testing.assert_close(outs[0], outs[1], rtol=1e-12, atol=1e-12)
+    # at least COMPILED_MIN_ROWS rows a chunk: a smaller call sums in one order whatever the threads
+    seen.clear()
+    few = 2 * evaluator.COMPILED_MIN_ROWS - 1
+    evaluator.scatter_jt_into(torch.zeros(50, 3, dtype=torch.float64), idx[:few], J[:few], y[:few], False, num_threads=3)
+    assert seen == [1]

@@ -147,12 +147,14 @@ def scatter_jt_into(out, idx, J, y, squared: bool, *, compiled: bool = True, chu
                     num_threads: int = 1) -> None:
     """out[idx[i]] += J_iᵀ y_i (or the squared column norms with ``squared``): the compiled kernel
     for CPU tensors of at least ``COMPILED_MIN_ROWS`` rows, its rows chunked for ``num_threads``
-    (:mod:`sbax.chunking`), else the torch reference (``einsum`` + ``index_add_``, ``chunk`` rows at a time)."""
+    (:mod:`sbax.chunking`, at least ``COMPILED_MIN_ROWS`` rows a chunk), else the torch reference (``einsum`` + ``index_add_``, ``chunk`` rows at a time)."""
     if (compiled and idx.shape[0] >= COMPILED_MIN_ROWS and use_kernels(J, y, out)
             and all(t.dtype in (torch.float32, torch.float64) for t in (J, y, out))):
         from sbax.kernels.products import scatter_jt
 
-        chunks = num_chunks(idx.shape[0], num_threads, parallel_from=COMPILED_MIN_ROWS)
+        # chunks of at least COMPILED_MIN_ROWS rows: a small problem sums in one order whatever the
+        # threads (a solve and a minimizer built by hand with another thread count agree to the bit)
+        chunks = num_chunks(idx.shape[0] // COMPILED_MIN_ROWS, num_threads, parallel_from=1)
         out += torch.from_numpy(scatter_jt(_host(J), _host(y), _host(idx), out.shape[0], squared, chunks))
         return
     for a in range(0, idx.shape[0], chunk):
