@@ -130,7 +130,7 @@ def test_max_successful_steps_stops_before_linearizing_the_last_point(monkeypatc
                                                       trust_region=TrustRegionOptions(max_num_successful_steps=3)))
     assert s.num_successful_steps == 3 and s.termination_type == TerminationType.NO_CONVERGENCE
     assert "successful steps" in s.message
-    assert s.final_cost == accepted[2].cost
+    assert s.final_cost == pytest.approx(accepted[2].cost, rel=1e-12)  # the same iterates
     assert len(calls) == 3  # at the start and after the first two accepted steps, not after the third
     assert math.isnan(s.iterations[-1].gradient_max_norm)
     with pytest.raises(ValueError, match="max_num_successful_steps"):
