@@ -145,7 +145,7 @@ def _relabel(idx: torch.Tensor, num_blocks: int) -> tuple[torch.Tensor, torch.Te
 
 @contextlib.contextmanager
 def threads(num_threads: int):
-    """Runs the block with torch and the compiled kernels on ``num_threads`` threads, then sets
+    """Runs the ``with`` body with torch and the compiled kernels on ``num_threads`` threads, then sets
     them back. numba first: it resets the OpenMP count torch reads (sbax.solver.set_threads).
     numba's count is this thread's; torch's is the process's, so concurrent users (several local
     workers) must agree on it."""
