@@ -163,6 +163,19 @@ def scatter_jt_into(out, idx, J, y, squared: bool, *, compiled: bool = True, chu
         out.index_add_(0, idx[a:b], prod)
 
 
+def _in_order(rg: ResidualGroup, values) -> tuple[bool, ...]:
+    """Per argument of ``rg``: are its indices 0, 1, …, k − 1 for a group of k blocks (residual i
+    uses block i, as in a Rosenbrock chain or a prior per pose)? Then the gathered argument is
+    the values array itself, and the evaluation skips a gather. Found once per group."""
+    found = getattr(rg, "_in_order", None)
+    if found is None:
+        found = tuple(idx.shape[0] == values[arg].shape[0]
+                      and bool(torch.equal(idx, torch.arange(idx.shape[0], device=idx.device)))
+                      for arg, idx in zip(rg.arguments, rg.indices))
+        rg._in_order = found  # type: ignore[attr-defined]
+    return found
+
+
 def _host(t: torch.Tensor):
     """A CPU tensor as a contiguous NumPy array (no copy when it already is one)."""
     return t.detach().contiguous().numpy()
@@ -207,7 +220,11 @@ class Evaluator:
             out = fast([values[arg] for arg in rg.arguments], indices, data, jacobians)
             if out is not None:
                 return out
-        args = [values[arg][idx] for arg, idx in zip(rg.arguments, indices)]
+        if whole:  # an argument whose rows are its group's blocks in order is the values themselves
+            args = [values[arg] if same else values[arg][idx]
+                    for arg, idx, same in zip(rg.arguments, indices, _in_order(rg, values))]
+        else:
+            args = [values[arg][idx] for arg, idx in zip(rg.arguments, indices)]
         return rg.function.evaluate(args, data, jacobians)
 
     def _dtype(self):

@@ -3,6 +3,9 @@ tested against. Only for small problems (the matrix has (Σ k d)² entries)."""
 
 from __future__ import annotations
 
+import weakref
+
+import numpy as np
 import torch
 
 from sbax.linear_solvers.base import LinearSolver, LinearSolverSummary, LinearSolverTermination, TangentLayout
@@ -35,22 +38,67 @@ def dense_normal_matrix(lin, layout: TangentLayout, positions=None) -> torch.Ten
 
 
 class DenseSolver(LinearSolver):
+    """(JᵀJ + D) Δ = −g by Cholesky of the dense matrix. JᵀJ and g are built once per
+    linearization: a rejected step's retry at the same point only changes D. On the CPU the
+    factorisation and the model decrease are NumPy's (a few microseconds on the small systems
+    this solver is for, where each torch call costs more than the arithmetic); elsewhere torch's."""
+
     used = "dense-cholesky"
 
     def __init__(self, problem, options=None):
         self.layout = TangentLayout(problem)
         self.positions = normal_positions(problem, self.layout)
 
+    # (weak reference to the linearization, JᵀJ, g): weak, so the loop still frees the old
+    # Jacobian before it builds the next one
+    _normal: tuple | None = None
+
+    def _normal_equations(self, lin):
+        cached = self._normal
+        if cached is None or cached[0]() is not lin:
+            H = dense_normal_matrix(lin, self.layout, self.positions)
+            g = self.layout.flatten(lin.gradient)
+            if H.device.type == "cpu":
+                H, g = H.numpy(), g.numpy()
+            cached = self._normal = (weakref.ref(lin), H, g)
+        return cached[1], cached[2]
+
     def solve(self, lin, damping, eta: float = 0.1):
-        H = dense_normal_matrix(lin, self.layout, self.positions)
-        H.diagonal().add_(self.layout.flatten(damping))
-        g = self.layout.flatten(lin.gradient)
-        L, info = torch.linalg.cholesky_ex(H)
+        H, g = self._normal_equations(lin)
+        d = self.layout.flatten(damping)
+        if isinstance(H, np.ndarray):
+            return self._solve_numpy(H, g, d.numpy())
+        A = H.clone()
+        A.diagonal().add_(d)
+        L, info = torch.linalg.cholesky_ex(A)
         if int(info) != 0:
-            return None, LinearSolverSummary(LinearSolverTermination.FAILURE, 1,
-                                             f"dense Cholesky failed: leading minor {int(info)} not positive")
+            return None, _not_positive(int(info))
         x = torch.cholesky_solve(-g[:, None], L)[:, 0]
         if not torch.isfinite(x).all():
-            return None, LinearSolverSummary(LinearSolverTermination.FAILURE, 1,
-                                             "dense solve produced non-finite values")
+            return None, _not_finite()
         return self.layout.unflatten(x), LinearSolverSummary(LinearSolverTermination.SUCCESS, 1, "dense Cholesky")
+
+    def _solve_numpy(self, H, g, d):
+        A = H + np.diag(d)
+        try:
+            np.linalg.cholesky(A)  # the test that A is positive definite
+        except np.linalg.LinAlgError:
+            return None, _not_positive(None)
+        # then LAPACK's general solve: on these small systems one call costs less than the two
+        # triangular solves' call overheads
+        x = np.linalg.solve(A, -g)
+        if not np.isfinite(x).all():
+            return None, _not_finite()
+        # the model decrease −(gᵀΔ + ½ ΔᵀJᵀJΔ), here where JᵀJ is at hand (the loop's J Δ is a pass over J)
+        model = -float(g @ x + 0.5 * (x @ (H @ x)))
+        return (self.layout.unflatten(torch.from_numpy(x)),
+                LinearSolverSummary(LinearSolverTermination.SUCCESS, 1, "dense Cholesky", model_cost_change=model))
+
+
+def _not_positive(minor: int | None) -> LinearSolverSummary:
+    where = f": leading minor {minor} not positive" if minor is not None else ": the matrix is not positive definite"
+    return LinearSolverSummary(LinearSolverTermination.FAILURE, 1, "dense Cholesky failed" + where)
+
+
+def _not_finite() -> LinearSolverSummary:
+    return LinearSolverSummary(LinearSolverTermination.FAILURE, 1, "dense solve produced non-finite values")

@@ -20,7 +20,8 @@ max_lm_diagonal):
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass
+import weakref
+from dataclasses import dataclass, replace
 
 import torch
 
@@ -71,11 +72,20 @@ class LevenbergMarquardtStrategy(TrustRegionStrategy):
         self.decrease_factor = 2.0
 
     def compute_step(self, lin, scaling) -> StepResult:
-        squared = {n: scaling[n] ** 2 for n in scaling}
-        diag = self._scaled_diagonal(lin, scaling, squared)
-        damping = {n: diag[n] / (self.radius * squared[n]) for n in diag}
+        # S⁻² D̃² depends only on the linearization (S is fixed): a rejected step's retry, at
+        # the same point with a smaller radius, divides the same diagonal by the new radius.
+        cached = self._unit_damping
+        if cached is None or cached[0]() is not lin or cached[1] is not scaling:
+            squared = {n: scaling[n] ** 2 for n in scaling}
+            diag = self._scaled_diagonal(lin, scaling, squared)
+            # a weak reference: the loop frees the old Jacobian before it builds the next one
+            self._unit_damping = cached = (weakref.ref(lin), scaling, {n: diag[n] / squared[n] for n in diag})
+        damping = {n: d / self.radius for n, d in cached[2].items()}
         step, summary = self.linear_solver.solve(lin, damping, eta=self.options.eta)
         return StepResult(step, summary)
+
+    # (weak reference to the linearization, scaling, S⁻² D̃²) of the last step, identity-compared
+    _unit_damping: tuple | None = None
 
     def state_dict(self) -> dict[str, float | bool]:
         return {"radius": self.radius, "decrease_factor": self.decrease_factor}
@@ -154,10 +164,10 @@ class DoglegStrategy(TrustRegionStrategy):
             self.mu *= self.mu_increase_factor
         if gn is not None:
             self.mu = max(self.min_mu, 2.0 * self.mu / self.mu_increase_factor)
-        self._cache = (D, g_hat, alpha, gn, summary, lin)
+        self._cache = (D, g_hat, alpha, gn, summary, weakref.ref(lin))  # weak: the old Jacobian is freed on success
 
     def compute_step(self, lin, scaling) -> StepResult:
-        if not (self.reuse and self._cache is not None and self._cache[5] is lin):
+        if not (self.reuse and self._cache is not None and self._cache[5]() is lin):
             self._prepare(lin, scaling)
         self.reuse = False
         D, g_hat, alpha, gn, summary, _ = self._cache
@@ -168,6 +178,10 @@ class DoglegStrategy(TrustRegionStrategy):
         else:
             z = self._traditional_step(g_hat, alpha, gn)
         self.step_norm = float(torch.sqrt(dot(z, z)))
+        # the step is a point of the dog-leg path, not the solver's own solution: the loop judges
+        # it against the model of J, so whatever model decrease the solver gave for its step goes
+        if summary.model_cost_change is not None:
+            summary = replace(summary, model_cost_change=None)
         return StepResult({n: scaling[n] * z[n] / D[n] for n in z}, summary)
 
     def _traditional_step(self, g, alpha, gn):
