@@ -12,6 +12,7 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 
+import numpy as np
 import torch
 
 from sbax.chunking import num_chunks
@@ -137,6 +138,83 @@ class Linearization:
         return out
 
 
+class DenseLinearization(Linearization):
+    """A small problem's J as one dense ``[rows, parameters]`` NumPy array (CPU only), built once:
+    its products are one matrix call each instead of a torch call per block column, which on a
+    problem of a few parameters costs more than the arithmetic. The blocks stay in ``groups``
+    for what reads them (the Schur solvers' ``block_diagonal``). ``columns`` is a
+    :class:`DenseColumns` of the problem; the dense solver takes ``J`` itself."""
+
+    def __init__(self, problem: Problem, groups: list[GroupLinearization], cost: torch.Tensor, *,
+                 columns: DenseColumns, num_threads: int = 1):
+        super().__init__(problem, groups, cost, num_threads=num_threads)
+        self.columns = columns
+        self.J = columns.assemble(groups)
+        self.r = np.concatenate([gl.residuals.reshape(-1).numpy() for gl in groups]) if groups else np.zeros(0)
+
+    def _split(self, y: np.ndarray) -> list[torch.Tensor]:
+        out, start = [], 0
+        for gl in self.groups:
+            n = gl.residuals.numel()
+            out.append(torch.from_numpy(y[start:start + n]).view(gl.residuals.shape))
+            start += n
+        return out
+
+    def j(self, x: dict[str, torch.Tensor]) -> list[torch.Tensor]:
+        return self._split(self.J @ self.columns.layout.flatten(x).numpy())
+
+    def jt(self, ys: list[torch.Tensor]) -> dict[str, torch.Tensor]:
+        y = np.concatenate([t.reshape(-1).numpy() for t in ys]) if ys else np.zeros(0)
+        return self.columns.layout.unflatten(torch.from_numpy(self.J.T @ y))
+
+    @property
+    def gradient(self) -> dict[str, torch.Tensor]:
+        if self._gradient is None:
+            self._gradient = self.columns.layout.unflatten(torch.from_numpy(self.J.T @ self.r))
+        return self._gradient
+
+    def jacobian_column_norms_squared(self) -> dict[str, torch.Tensor]:
+        if self._column_norms is None:
+            self._column_norms = self.columns.layout.unflatten(torch.from_numpy(np.einsum("ij,ij->j", self.J, self.J)))
+        return self._column_norms
+
+
+class DenseColumns:
+    """Where each residual group's Jacobian blocks land in a dense J: rows in group order (row
+    ``i r + k`` of a group is residual i's dimension k), columns as the dense solver's
+    :class:`~sbax.linear_solvers.base.TangentLayout`. Computed once per problem."""
+
+    # up to this many entries (8 MB in float64) a dense J is built; above, the blocks alone
+    MAX_ENTRIES = 1 << 20
+
+    def __init__(self, problem: Problem):
+        from sbax.linear_solvers.base import TangentLayout
+
+        self.layout = TangentLayout(problem)
+        self.rows, self.places = 0, []
+        for rg in problem.residual_groups:
+            q, r = rg.num_residuals, rg.function.residual_dim
+            rows = (self.rows + np.arange(q * r)).reshape(q, r)
+            self.places.append([(rows[:, :, None], self.layout.scalar_index(arg, idx).numpy()[:, None, :])
+                                for arg, idx in zip(rg.arguments, rg.indices)])
+            self.rows += q * r
+
+    @classmethod
+    def fits(cls, problem: Problem) -> bool:
+        """A CPU problem small enough for a dense J."""
+        rows = sum(rg.num_residuals * rg.function.residual_dim for rg in problem.residual_groups)
+        return (rows * problem.num_parameters <= cls.MAX_ENTRIES
+                and all(g.values.device.type == "cpu" for g in problem.parameter_groups.values()))
+
+    def assemble(self, groups: list[GroupLinearization]) -> np.ndarray:
+        first = groups[0].residuals if groups else torch.zeros(())
+        J = np.zeros((self.rows, self.layout.size), dtype=torch.empty(0, dtype=first.dtype).numpy().dtype)
+        for gl, places in zip(groups, self.places):
+            for (rows, cols), block in zip(places, gl.jacobians):
+                J[rows, cols] += _host(block)  # one argument's (row, column) pairs are distinct
+        return J
+
+
 # Below this many residual rows the torch reference serves J x and Jᵀ y: a parallel numba kernel
 # costs a thread-pool launch per call (measured 7–15 ms on a busy 2-core machine, ~70 % of a
 # 2-parameter Rosenbrock solve), torch's einsum + index_add_ a few microseconds.
@@ -188,11 +266,15 @@ def _cat(parts: list[torch.Tensor]) -> torch.Tensor:
 class Evaluator:
     """Evaluates a problem at given parameter values (a dict of ``[k, d]`` tensors)."""
 
-    def __init__(self, problem: Problem, options: EvaluatorOptions | None = None, *, num_threads: int = 1):
+    def __init__(self, problem: Problem, options: EvaluatorOptions | None = None, *, num_threads: int = 1,
+                 dense: bool = False):
+        """``dense``: linearize into a :class:`DenseLinearization` where the problem fits one
+        (:meth:`DenseColumns.fits`; the plan asks for it with the dense solver)."""
         self.problem = problem
         self.options = options or EvaluatorOptions()
         self.num_threads = num_threads  # the solve's threads, for the chunks of the products (sbax.chunking)
         self.options.validate()
+        self.columns = DenseColumns(problem) if dense and DenseColumns.fits(problem) else None
 
     def _chunks(self, q: int):
         size = self.options.chunk_size
@@ -296,4 +378,6 @@ class Evaluator:
             groups.append(GroupLinearization(rg, _cat(res_parts), [_cat(p) for p in jac_parts]))
         if total is None:
             total = torch.zeros((), dtype=self._dtype(), device=next(iter(values.values())).device)
+        if self.columns is not None:
+            return DenseLinearization(self.problem, groups, total, columns=self.columns, num_threads=self.num_threads)
         return Linearization(self.problem, groups, total, num_threads=self.num_threads)

@@ -130,8 +130,8 @@ def with_derived_options(options: SolverOptions) -> SolverOptions:
                    decomposition=replace(dd, seed=seed_of("DecompositionOptions", dd.seed)))
 
 
-def _evaluator(problem: Problem, options: SolverOptions) -> Evaluator:
-    return Evaluator(problem, options.evaluator, num_threads=options.execution.num_threads)
+def _evaluator(problem: Problem, options: SolverOptions, *, dense: bool = False) -> Evaluator:
+    return Evaluator(problem, options.evaluator, num_threads=options.execution.num_threads, dense=dense)
 
 
 def _trust_region_plan(problem, options, given, callbacks, state_callbacks, linear_solver,
@@ -139,8 +139,9 @@ def _trust_region_plan(problem, options, given, callbacks, state_callbacks, line
     """LM and Dog-leg: the loop with the evaluator and the linear solver the options name."""
     options = replace(options, linear_solver=options_for(problem, options.linear_solver))
     solver = linear_solver or make_linear_solver(problem, options.linear_solver)
-    minimizer = TrustRegionMinimizer(problem, _evaluator(problem, options), solver, options.trust_region,
-                                     callbacks, before_iteration, state_callbacks=state_callbacks)
+    dense = linear_solver is None and options.linear_solver.type == LinearSolverType.DENSE  # J as one dense array
+    minimizer = TrustRegionMinimizer(problem, _evaluator(problem, options, dense=dense), solver,
+                                     options.trust_region, callbacks, before_iteration, state_callbacks=state_callbacks)
     used = {**given, "linear_solver": str(options.linear_solver.type)}
     components = [solver] if options.linear_solver.type in (LinearSolverType.SPARSE_SCHUR, LinearSolverType.SPARSE_CHOLESKY) else []
     return MethodPlan(Method(options.method), options, minimizer, used, components)

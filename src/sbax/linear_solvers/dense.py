@@ -49,6 +49,9 @@ class DenseSolver(LinearSolver):
         self.layout = TangentLayout(problem)
         self.positions = normal_positions(problem, self.layout)
 
+    # False: torch's factorisation on the CPU too (the CUDA path, which the tests hold NumPy's to)
+    use_numpy = True
+
     # (weak reference to the linearization, JᵀJ, g): weak, so the loop still frees the old
     # Jacobian before it builds the next one
     _normal: tuple | None = None
@@ -56,10 +59,14 @@ class DenseSolver(LinearSolver):
     def _normal_equations(self, lin):
         cached = self._normal
         if cached is None or cached[0]() is not lin:
-            H = dense_normal_matrix(lin, self.layout, self.positions)
-            g = self.layout.flatten(lin.gradient)
-            if H.device.type == "cpu":
-                H, g = H.numpy(), g.numpy()
+            J = getattr(lin, "J", None) if self.use_numpy else None  # a DenseLinearization's (this layout's columns)
+            if J is not None:
+                H, g = J.T @ J, J.T @ lin.r
+            else:
+                H = dense_normal_matrix(lin, self.layout, self.positions)
+                g = self.layout.flatten(lin.gradient)
+                if H.device.type == "cpu" and self.use_numpy:
+                    H, g = H.numpy(), g.numpy()
             cached = self._normal = (weakref.ref(lin), H, g)
         return cached[1], cached[2]
 

@@ -34,6 +34,7 @@ import threading
 import time
 from typing import Any, Callable
 
+import numpy as np
 import torch
 
 from sbax.minimizers.options import StepAcceptance, TrustRegionOptions, TrustRegionStrategyType
@@ -117,12 +118,32 @@ def _plus(problem, values, step):
     return out
 
 
+# Up to this many entries a CPU tensor's norm and finiteness are NumPy's: a torch call's overhead
+# is more than such a small array's arithmetic (most of a small solve's time is such calls).
+_SMALL = 4096
+
+
+def _small_host(v: torch.Tensor):
+    """The tensor as a flat NumPy array where it is a small CPU tensor, else None."""
+    if v.numel() <= _SMALL and v.device.type == "cpu" and not v.requires_grad:
+        return v.numpy().reshape(-1)
+    return None
+
+
 def _norm(d) -> float:
-    return math.sqrt(sum(float((v * v).sum()) for v in d.values()))
+    total = 0.0
+    for v in d.values():
+        a = _small_host(v)
+        total += float(a @ a) if a is not None else float((v * v).sum())
+    return math.sqrt(total)
 
 
 def _all_finite(d) -> bool:
-    return all(bool(torch.isfinite(v).all()) for v in d.values())
+    for v in d.values():
+        a = _small_host(v)
+        if not (bool(np.isfinite(a).all()) if a is not None else bool(torch.isfinite(v).all())):
+            return False
+    return True
 
 
 

@@ -1,0 +1,102 @@
+"""A small problem's dense J (``DenseLinearization``) against the block products of
+``Linearization``, and the dense solver's NumPy path against its torch (CUDA) path."""
+
+from __future__ import annotations
+
+import sys
+from pathlib import Path
+
+import pytest
+import torch
+
+import sbax
+from sbax.evaluator import DenseColumns, DenseLinearization, Evaluator, Linearization
+from sbax.linear_solvers import DenseSolver
+from sbax.losses import HuberLoss
+
+sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "examples"))
+import pose_graph  # noqa: E402
+
+
+def _problems():
+    """A pose graph (one group used twice by every residual, the first pose constant), the same
+    with a Huber loss (corrected blocks), and a Rosenbrock chain (indices 0..k-1)."""
+    plain = pose_graph.build_problem(12)
+    robust = pose_graph.build_problem(12)
+    robust.residual_groups[0].loss = HuberLoss(0.5)
+    chain = sbax.Problem()
+    chain.add_variable("x", torch.tensor([[-1.2, 1.0], [0.3, -0.7], [2.0, 1.5]], dtype=torch.float64))
+    chain.add_residuals(lambda x: torch.stack([10 * (x[:, 1] - x[:, 0] ** 2), 1 - x[:, 0]], 1), [("x", [0, 1, 2])])
+    return {"pose-graph": plain, "pose-graph-huber": robust, "rosenbrock-chain": chain}
+
+
+def _close(a: dict, b: dict) -> None:
+    assert a.keys() == b.keys()
+    for k in a:
+        torch.testing.assert_close(a[k], b[k], rtol=1e-12, atol=1e-12)
+
+
+@pytest.mark.parametrize("name", ["pose-graph", "pose-graph-huber", "rosenbrock-chain"])
+def test_dense_products_equal_the_block_products(name):
+    problem = _problems()[name]
+    values = {n: v + 0.05 * torch.randn_like(v, generator=torch.Generator().manual_seed(1)) if v.is_floating_point()
+              else v for n, v in problem.values().items()}
+    blocks = Evaluator(problem).linearize(values)
+    dense = Evaluator(problem, dense=True).linearize(values)
+    assert type(blocks) is Linearization and isinstance(dense, DenseLinearization)
+    assert dense.J.shape == (sum(gl.residuals.numel() for gl in blocks.groups), problem.num_parameters)
+    _close(dense.gradient, blocks.gradient)
+    _close(dense.jacobian_column_norms_squared(), blocks.jacobian_column_norms_squared())
+    gen = torch.Generator().manual_seed(2)
+    x = {n: torch.randn(g.values.shape, dtype=torch.float64, generator=gen) for n, g in problem.parameter_groups.items()}
+    for got, want in zip(dense.j(x), blocks.j(x)):
+        torch.testing.assert_close(got, want, rtol=1e-12, atol=1e-12)
+    ys = [torch.randn(gl.residuals.shape, dtype=torch.float64, generator=gen) for gl in blocks.groups]
+    _close(dense.jt(ys), blocks.jt(ys))
+
+
+@pytest.mark.parametrize("name", ["pose-graph", "pose-graph-huber", "rosenbrock-chain"])
+def test_the_numpy_dense_solve_equals_the_torch_one(name):
+    problem = _problems()[name]
+    lin = Evaluator(problem, dense=True).linearize(problem.values())
+    damping = {k: torch.clamp(v, 1e-6, 1e32) * 1e-3 for k, v in lin.jacobian_column_norms_squared().items()}
+    step, summary = DenseSolver(problem).solve(lin, damping)
+    reference = DenseSolver(problem)
+    reference.use_numpy = False
+    ref, _ = reference.solve(Evaluator(problem).linearize(problem.values()), damping)
+    assert isinstance(reference._normal[1], torch.Tensor)  # the torch path really ran
+    _close(step, ref)
+    # its model decrease is the loop's −(r + ½ JΔ)ᵀ JΔ
+    Js = lin.j(step)
+    loop_model = -float(sum(((gl.residuals + 0.5 * y) * y).sum() for gl, y in zip(lin.groups, Js)))
+    assert summary.model_cost_change == pytest.approx(loop_model, rel=1e-10)
+
+
+def test_a_retried_step_reuses_the_normal_matrix_and_the_old_one_is_freed():
+    import gc
+    import weakref
+
+    problem = _problems()["rosenbrock-chain"]
+    solver = DenseSolver(problem)
+    lin = Evaluator(problem, dense=True).linearize(problem.values())
+    damping = {k: torch.ones_like(v) for k, v in lin.jacobian_column_norms_squared().items()}
+    solver.solve(lin, damping)
+    H = solver._normal[1]
+    solver.solve(lin, {k: 2 * v for k, v in damping.items()})
+    assert solver._normal[1] is H  # the same point: JᵀJ not rebuilt
+    gone = weakref.ref(lin)
+    del lin
+    gc.collect()
+    assert gone() is None  # the solver's cache does not keep the linearization alive
+
+
+def test_large_problems_keep_the_blocks():
+    problem = pose_graph.build_problem(12)
+    rows = sum(rg.num_residuals * rg.function.residual_dim for rg in problem.residual_groups)
+    assert DenseColumns.fits(problem)
+    old = DenseColumns.MAX_ENTRIES
+    try:
+        DenseColumns.MAX_ENTRIES = rows * problem.num_parameters - 1
+        assert type(Evaluator(problem, dense=True).linearize(problem.values())) is Linearization
+    finally:
+        DenseColumns.MAX_ENTRIES = old
