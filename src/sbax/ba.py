@@ -4,6 +4,18 @@ BAL/Snavely scenes have one parameter group ``cameras [m, 9]`` (ω, t, f, k1, k2
 ``points [n, 3]``; scenes with intrinsics shared across images (COLMAP, libmv) have
 ``poses [m, 6]``, ``intrinsics [k, p]`` and ``points [n, 3]``. Points are the eliminated
 group for the Schur solvers.
+
+Rigs (COLMAP ≥ 3.12): where some frame of a COLMAP scene holds several images (a rig with
+several cameras), the pose variables are the frames instead, ``frames [F, 6]``, each frame's
+``rig_from_world`` (ω, t, the same rotation parameterisation as ``poses``), and an image's pose
+is ``sensor_from_rig ∘ rig_from_world`` (:class:`~sbax.cameras.RigReprojectionError`; the
+reference sensor's image has the frame's pose itself). sbax holds ``sensor_from_rig`` fixed (it
+does not refine the rig's calibration, which COLMAP can). The residual group, its arguments
+(frames, intrinsics, points) and the eliminated points are as for ``poses``, so every linear
+solver and method serves it; only its Jacobians are torch (no compiled kernel). Scenes without
+such frames (every frame one image, a legacy model, other formats) are built exactly as before,
+with the compiled kernel. ``BundleAdjustmentOptions(rigs=False)`` refines every image on its own
+(such a result cannot be written back as COLMAP frames).
 """
 
 from __future__ import annotations
@@ -13,7 +25,7 @@ from dataclasses import dataclass, replace
 import numpy as np
 import torch
 
-from sbax.cameras import ReprojectionError, principal_point_columns
+from sbax.cameras import ReprojectionError, RigReprojectionError, principal_point_columns
 from sbax.enums import RotationUpdate as RotationUpdate
 from sbax.io.scene import CameraModel, Scene
 from sbax.losses import LossFunction, TrivialLoss
@@ -31,6 +43,7 @@ class BundleAdjustmentOptions:
     refine_principal_point: bool = False  # COLMAP's default
     fixed_cameras: tuple[int, ...] = ()
     fix_points: bool = False
+    rigs: bool = True  # a COLMAP frame of several images refined as one pose (see the module docstring)
     dtype: torch.dtype = torch.float64
     device: str | torch.device = "cpu"
 
@@ -64,12 +77,18 @@ def problem_from_scene(scene: Scene, options: BundleAdjustmentOptions | None = N
         problem.add_parameter_group("cameras", tensor(cams), constant_mask=mask if mask.any() else None,
                                     manifold=manifold)
     else:
-        poses = np.concatenate([scene.rotations, scene.translations], axis=1)
+        frames = rig_frames(scene) if options.rigs else None
+        if frames is None:
+            poses = np.concatenate([scene.rotations, scene.translations], axis=1)
+            fixed = list(options.fixed_cameras)
+        else:  # one pose per frame; a fixed image fixes its frame
+            poses = np.concatenate([frames.rotations, frames.translations], axis=1)
+            fixed = frames.frame_of_image[list(options.fixed_cameras)].tolist()
         mask = torch.zeros(poses.shape, dtype=torch.bool, device=dev)
-        if options.fixed_cameras:
-            mask[list(options.fixed_cameras)] = True
-        problem.add_parameter_group("poses", tensor(poses), constant_mask=mask if mask.any() else None,
-                                    manifold=manifold)
+        if fixed:
+            mask[fixed] = True
+        problem.add_parameter_group("poses" if frames is None else "frames", tensor(poses),
+                                    constant_mask=mask if mask.any() else None, manifold=manifold)
         imask = torch.zeros((scene.intrinsics.shape[0], p), dtype=torch.bool, device=dev)
         if not options.refine_intrinsics:
             imask[:] = True
@@ -88,6 +107,16 @@ def problem_from_scene(scene: Scene, options: BundleAdjustmentOptions | None = N
     if merged:
         problem.add_residual_group("reprojection", function, ["cameras", "points"], [cam_idx, pt_idx], data=obs,
                                    loss=options.loss)
+    elif frames is not None:
+        # Each observation carries its image's sensor_from_rig (RigReprojectionError's data).
+        image = np.asarray(scene.camera_index, dtype=np.int64)
+        data = np.concatenate([np.asarray(scene.observations, dtype=np.float64),
+                               frames.sensor_rotations.reshape(-1, 9)[image], frames.sensor_translations[image]], 1)
+        frame_idx = torch.as_tensor(frames.frame_of_image[image], dtype=torch.int64, device=dev)
+        intr_idx = torch.as_tensor(scene.camera_intrinsics_index, dtype=torch.int64, device=dev)[cam_idx]
+        problem.add_residual_group("reprojection", RigReprojectionError(scene.camera_model),
+                                   ["frames", "intrinsics", "points"], [frame_idx, intr_idx, pt_idx],
+                                   data=tensor(data), loss=options.loss)
     else:
         intr_idx = torch.as_tensor(scene.camera_intrinsics_index, dtype=torch.int64, device=dev)[cam_idx]
         problem.add_residual_group(
@@ -98,10 +127,31 @@ def problem_from_scene(scene: Scene, options: BundleAdjustmentOptions | None = N
     return problem
 
 
+def rig_frames(scene: Scene):
+    """The scene's COLMAP frames (:class:`sbax.io.colmap.ImageFrames`) where some frame holds
+    several images, else None (the scene is refined image by image, as it always was)."""
+    if not (scene.extras.get("colmap_rigs") or scene.extras.get("colmap_frames")):
+        return None
+    from sbax.io.colmap import image_frames
+
+    frames = image_frames(scene)
+    return frames if frames is not None and frames.shares_poses else None
+
+
 def scene_with_values(scene: Scene, values: dict[str, torch.Tensor]) -> Scene:
-    """A copy of ``scene`` holding the parameter values of a solved problem."""
+    """A copy of ``scene`` holding the parameter values of a solved problem (of a rig problem: the
+    frames' ``rig_from_world`` and the image poses derived from them)."""
     to_np = lambda t: t.detach().to("cpu", torch.float64).numpy().copy()  # noqa: E731
     points = to_np(values["points"])
+    if "frames" in values:
+        from sbax.io.colmap import scene_with_frame_poses
+
+        frames = rig_frames(scene)
+        if frames is None or frames.num_frames != values["frames"].shape[0]:
+            raise ValueError("these values hold one pose per COLMAP frame, but the scene's frames do not match them")
+        poses = to_np(values["frames"])
+        moved = replace(scene, intrinsics=to_np(values["intrinsics"]), points=points)
+        return scene_with_frame_poses(moved, frames, poses[:, :3], poses[:, 3:6])
     if "cameras" in values:
         cams = to_np(values["cameras"])
         return replace(scene, rotations=cams[:, :3].copy(), translations=cams[:, 3:6].copy(),

@@ -193,3 +193,74 @@ class ReprojectionError:
         if not (kernels.use_kernels(*tables) and all(t.dtype == torch.float64 for t in tables)):
             return None
         return self._evaluate_compiled(tables, indices, data, jacobians)
+
+
+class RigReprojectionError:
+    """Residual function ``pred(sensor_from_rig ∘ rig_from_world, intrinsics, X) − observed`` of
+    an image taken by one camera of a rig (COLMAP ≥ 3.12's rigs and frames).
+
+    The pose variable is the frame's ``rig_from_world`` (ω, t); the sensor's ``sensor_from_rig``
+    (R_s, t_s) is held fixed and travels with each observation. Arguments ``frame [q, 6]``,
+    ``intrinsics [q, p]``, ``point [q, 3]``; ``data [q, 14]`` holds the observation (2), R_s
+    row-major (9) and t_s (3): the identity and 0 for the rig's reference sensor, whose pose is the
+    frame's own (``R_s P + t_s`` is then ``P`` to the bit). With P_r = R(ω) X + t,
+    P = R_s P_r + t_s and J_P = ∂pred/∂P (:func:`distort_and_project`), by the chain rule
+
+        ∂r/∂ω = J_P R_s ∂(R(ω) X)/∂ω,   ∂r/∂t = J_P R_s,   ∂r/∂X = J_P R_s R(ω),
+
+    and ∂r/∂intrinsics as :class:`ReprojectionError`. Torch, vectorised over observations (no
+    compiled kernel: ordinary scenes keep :class:`ReprojectionError` and its kernel).
+
+    >>> import torch
+    >>> f = RigReprojectionError(CameraModel.PINHOLE)
+    >>> frame = torch.tensor([[0, 0, 0, 0, 0, 10.0]], dtype=torch.float64)
+    >>> K = torch.tensor([[100.0, 100.0, 0, 0]], dtype=torch.float64)
+    >>> X = torch.tensor([[1.0, 2.0, 0.0]], dtype=torch.float64)
+    >>> shift = torch.tensor([[0, 0, *torch.eye(3).flatten().tolist(), 1.0, 0, 0]], dtype=torch.float64)
+    >>> f.evaluate([frame, K, X], shift)[0].tolist()  # the sensor 1 to the right of the rig
+    [[20.0, 20.0]]
+    """
+
+    residual_dim = 2
+    DATA_COLUMNS = 14  # observation (2), R_s (9), t_s (3)
+
+    def __init__(self, model: CameraModel):
+        self.model = CameraModel(model)
+        self.num_intrinsics = NUM_INTRINSICS[self.model]
+        self.sign = model_sign(self.model)
+        self.argument_dims = (6, self.num_intrinsics, 3)
+        self._projection = ReprojectionError(self.model, merged_camera=False)
+
+    def __repr__(self) -> str:
+        return f"RigReprojectionError({self.model})"
+
+    @staticmethod
+    def _sensor(data: torch.Tensor):
+        return data[:, 2:11].reshape(-1, 3, 3), data[:, 11:14]
+
+    def _camera_point(self, omega, t, X, data):
+        Rs, ts = self._sensor(data)
+        P_rig = rotate_point(omega, X) + t
+        return torch.einsum("qij,qj->qi", Rs, P_rig) + ts, Rs
+
+    def residual(self, args, data):
+        """Residuals only, written with differentiable torch ops (the autodiff reference)."""
+        frame, intr, X = args
+        P, _ = self._camera_point(frame[:, :3], frame[:, 3:6], X, data)
+        pred, _, _ = distort_and_project(P, intr @ self._projection._M(intr).T, self.sign, False)
+        return pred - data[:, :2]
+
+    def evaluate(self, args, data, jacobians: bool = False):
+        """Returns ``(residuals [q, 2], jacobians or None)``, one ``[q, 2, d]`` block per argument."""
+        frame, intr, X = args
+        omega, t = frame[:, :3], frame[:, 3:6]
+        M = self._projection._M(intr)
+        P, Rs = self._camera_point(omega, t, X, data)
+        pred, dP, dg = distort_and_project(P, intr @ M.T, self.sign, jacobians)
+        residual = pred - data[:, :2]
+        if not jacobians:
+            return residual, None
+        R = rotation_matrix(omega)
+        dP_rig = dP @ Rs  # [q, 2, 3]: ∂pred/∂P_r
+        J_frame = torch.cat([dP_rig @ rotate_point_jacobian(omega, X, R), dP_rig], -1)
+        return residual, [J_frame, dg @ M, dP_rig @ R]

@@ -1278,27 +1278,71 @@ RIG_TOLERANCE = 1e-9  # radians, and relative to 1 + |t| in translation
 _RigModel = tuple[list[ColmapRig], list[ColmapFrame]]
 
 
+def _scene_links(scene: Scene) -> tuple[list[ColmapRig], list[ColmapFrame], _Links | str] | None:
+    """The scene's rigs and frames and how its images hang off them; in place of the links, why
+    they no longer fit the images (a string); None where the scene has no rigs and no frames."""
+    rigs, frames = scene.extras.get("colmap_rigs"), scene.extras.get("colmap_frames")
+    if not rigs and not frames:
+        return None
+    rigs, frames = list(rigs or []), list(frames or [])
+    m, k = scene.num_cameras, scene.intrinsics.shape[0]
+    image_ids, camera_ids = _extra(scene, "colmap_image_ids", m), _extra(scene, "colmap_camera_ids", k)
+    if image_ids is None:
+        return rigs, frames, "the ids of its images were not kept"
+    camera_ids = (np.asarray(camera_ids, dtype=np.int64) if camera_ids is not None
+                  else np.arange(1, k + 1, dtype=np.int64))[scene.camera_intrinsics_index]
+    try:
+        return rigs, frames, _link_images(rigs, frames, np.asarray(image_ids, dtype=np.int64), camera_ids)
+    except _LinkError as exc:
+        return rigs, frames, exc.message
+
+
+@dataclass
+class _FramePoses:
+    """Each frame's ``rig_from_world`` as its images' poses give it, and how far apart they are."""
+
+    qvecs: np.ndarray  # [m, 4] each image's candidate rig_from_world
+    tvecs: np.ndarray  # [m, 3]
+    chosen: np.ndarray  # [F] the image that gives each frame its pose (-1: a frame without images)
+    angle: np.ndarray  # [m] each image's candidate against its frame's chosen one, radians
+    dist: np.ndarray  # [m] and in translation
+    scale: np.ndarray  # [m] 1 + |t| of the chosen candidate
+
+    def apart(self) -> np.ndarray:
+        """[m] images farther from their frame's pose than ``RIG_TOLERANCE``."""
+        return (self.angle > RIG_TOLERANCE) | (self.dist > RIG_TOLERANCE * self.scale)
+
+
+def _frame_poses_from_images(qvecs: np.ndarray, tvecs: np.ndarray, links: _Links, num_frames: int) -> _FramePoses:
+    """Each image's candidate rig_from_world: its own pose for the reference sensor (the same
+    bits), ``sensor_from_rig⁻¹ ∘ cam_from_world`` for another sensor; each frame takes the
+    candidate of its reference sensor's image, else of its last image."""
+    cq, ct = np.array(qvecs, dtype=np.float64), np.array(tvecs, dtype=np.float64)
+    other = ~links.is_ref
+    if other.any():
+        iq, it = invert_poses(links.sensor_q[other], links.sensor_t[other])
+        cq[other], ct[other] = compose_poses(iq, it, cq[other], ct[other])
+    chosen = np.full(num_frames, -1, dtype=np.int64)
+    js = np.arange(cq.shape[0])
+    chosen[links.frame_index[other]] = js[other]
+    chosen[links.frame_index[links.is_ref]] = js[links.is_ref]  # the reference sensor's image first
+    ref = chosen[links.frame_index]
+    return _FramePoses(cq, ct, chosen, rotation_angle_between(cq[ref], cq), np.linalg.norm(ct - ct[ref], axis=1),
+                       1 + np.linalg.norm(ct[ref], axis=1))
+
+
 def _scene_frames(scene: Scene, imgs: _Images) -> _RigModel | None:
     """The rigs and frames to write with ``scene``, each frame's ``rig_from_world`` derived from
     its images' poses as written; None where the scene has none (a legacy model is written) or
     they no longer fit its images (a warning says so). ValueError where the images of one frame
     were refined apart (see the module docstring)."""
-    rigs, frames = scene.extras.get("colmap_rigs"), scene.extras.get("colmap_frames")
-    if not rigs and not frames:
+    found = _scene_links(scene)
+    if found is None:
         return None
-    rigs, frames = list(rigs or []), list(frames or [])
-    m = imgs.ids.size
-    why = None
-    if _extra(scene, "colmap_image_ids", m) is None:
-        why = "the ids of its images were not kept"
-    else:
-        try:
-            links = _link_images(rigs, frames, imgs.ids, imgs.camera_ids)
-        except _LinkError as exc:
-            why = exc.message
-    if why is not None:
+    rigs, frames, links = found
+    if isinstance(links, str):
         log.warning("the scene's COLMAP rigs and frames no longer fit its images (%s): writing a model without them, "
-                    "for which COLMAP makes one rig per camera and one frame per image", why)
+                    "for which COLMAP makes one rig per camera and one frame per image", links)
         return None
     q_read, t_read = _frame_image_poses(frames, links)
     rotations = np.asarray(scene.rotations, dtype=np.float64)
@@ -1306,35 +1350,101 @@ def _scene_frames(scene: Scene, imgs: _Images) -> _RigModel | None:
     unchanged = np.all(quaternion_to_angle_axis(q_read) == rotations, axis=1) & np.all(t_read == translations, axis=1)
     changed = np.bincount(links.frame_index[~unchanged], minlength=len(frames)) > 0
     if not changed.any():
-        return rigs, frames  # every frame as read, same bits
-    # Each image's candidate rig_from_world: its own pose for the reference sensor (the same
-    # bits as the images file), sensor_from_rig⁻¹ ∘ cam_from_world for another sensor.
-    cq, ct = np.array(imgs.qvecs, dtype=np.float64), translations.copy()
-    other = ~links.is_ref
-    if other.any():
-        iq, it = invert_poses(links.sensor_q[other], links.sensor_t[other])
-        cq[other], ct[other] = compose_poses(iq, it, cq[other], ct[other])
-    chosen = np.full(len(frames), -1, dtype=np.int64)  # the image that gives each frame its pose
-    js = np.arange(m)
-    chosen[links.frame_index[other]] = js[other]
-    chosen[links.frame_index[links.is_ref]] = js[links.is_ref]  # the reference sensor's image first
-    ref = chosen[links.frame_index]
-    angle = rotation_angle_between(cq[ref], cq)
-    dist = np.linalg.norm(ct - ct[ref], axis=1)
-    scale = 1 + np.linalg.norm(ct[ref], axis=1)
-    apart = changed[links.frame_index] & ((angle > RIG_TOLERANCE) | (dist > RIG_TOLERANCE * scale))
+        return rigs, frames  # every frame as read (or as a rig solve left them: scene_with_frame_poses), same bits
+    poses = _frame_poses_from_images(imgs.qvecs, translations, links, len(frames))
+    apart = changed[links.frame_index] & poses.apart()
     if apart.any():
         j = int(np.argmax(apart))
         frame = frames[links.frame_index[j]]
-        raise ValueError(f"frame {frame.frame_id} of rig {frame.rig_id}: images {imgs.ids[ref[j]]} and {imgs.ids[j]} "
-                         f"were refined apart ({angle[j]:.1e} rad, {dist[j]:.1e} in translation) but share one rig "
-                         "pose in COLMAP; sbax refines each image on its own and does not keep a rig rigid, so it "
-                         "cannot write them as one frame")
+        first = poses.chosen[links.frame_index[j]]
+        raise ValueError(f"frame {frame.frame_id} of rig {frame.rig_id}: images {imgs.ids[first]} and {imgs.ids[j]} "
+                         f"were refined apart ({poses.angle[j]:.1e} rad, {poses.dist[j]:.1e} in translation) but "
+                         "share one rig pose in COLMAP; sbax keeps a rig rigid only in its own solve (one pose per "
+                         "frame), and these images were moved apart some other way, so it cannot write them as one "
+                         "frame")
     out = list(frames)
     for i in np.flatnonzero(changed).tolist():
-        j = int(chosen[i])
-        out[i] = replace(frames[i], qvec=tuple(float(v) for v in cq[j]), tvec=tuple(float(v) for v in ct[j]))
+        j = int(poses.chosen[i])
+        out[i] = replace(frames[i], qvec=tuple(float(v) for v in poses.qvecs[j]),
+                         tvec=tuple(float(v) for v in poses.tvecs[j]))
     return rigs, out
+
+
+@dataclass(frozen=True)
+class ImageFrames:
+    """How the images of a scene read from a COLMAP ≥ 3.12 model hang off its frames
+    (:func:`image_frames`): what a solve needs to refine one ``rig_from_world`` per frame."""
+
+    frames: np.ndarray  # [F] the frames that hold images, as indices into extras["colmap_frames"]
+    frame_of_image: np.ndarray  # [m] each image's frame, as an index into ``frames``
+    sensor_rotations: np.ndarray  # [m, 3, 3] each image's sensor_from_rig (the identity: the reference sensor)
+    sensor_translations: np.ndarray  # [m, 3]
+    rotations: np.ndarray  # [F, 3] each frame's rig_from_world (angle-axis), from its images' poses
+    translations: np.ndarray  # [F, 3]
+
+    @property
+    def num_frames(self) -> int:
+        return int(self.frames.shape[0])
+
+    @property
+    def shares_poses(self) -> bool:
+        """Some frame holds more than one image: refined on their own, those images would come apart."""
+        return bool(np.bincount(self.frame_of_image, minlength=self.num_frames).max(initial=0) > 1)
+
+
+def image_frames(scene: Scene) -> ImageFrames | None:
+    """The frames of the scene's images, each frame's ``rig_from_world`` taken from its images'
+    poses (the reference sensor's image, to the bit, else ``sensor_from_rig⁻¹ ∘ cam_from_world``);
+    None where the scene has no rigs and frames or they no longer fit its images. ValueError, one
+    line naming the frame, where the images of one frame are apart (no one rig pose holds them)."""
+    found = _scene_links(scene)
+    if found is None or isinstance(found[2], str):
+        return None
+    _, frames, links = found
+    rotations = np.asarray(scene.rotations, dtype=np.float64)
+    translations = np.asarray(scene.translations, dtype=np.float64)
+    poses = _frame_poses_from_images(angle_axis_to_quaternion(rotations), translations, links, len(frames))
+    apart = poses.apart()
+    if apart.any():
+        j = int(np.argmax(apart))
+        frame = frames[links.frame_index[j]]
+        ids = scene.extras["colmap_image_ids"]
+        first = poses.chosen[links.frame_index[j]]
+        raise ValueError(f"frame {frame.frame_id} of rig {frame.rig_id}: images {ids[first]} and {ids[j]} are apart "
+                         f"({poses.angle[j]:.1e} rad, {poses.dist[j]:.1e} in translation), so no "
+                         "one rig pose holds them; refine each image on its own "
+                         "(BundleAdjustmentOptions(rigs=False))")
+    used = np.flatnonzero(poses.chosen >= 0)
+    position = np.full(len(frames), -1, dtype=np.int64)
+    position[used] = np.arange(used.size)
+    chosen = poses.chosen[used]
+    frame_rotations = quaternion_to_angle_axis(poses.qvecs[chosen])
+    ref = links.is_ref[chosen]
+    frame_rotations[ref] = rotations[chosen[ref]]  # the reference sensor's pose itself, same bits
+    sensor_R = quaternion_to_rotation_matrix(links.sensor_q)
+    sensor_R[links.is_ref] = np.eye(3)
+    sensor_t = np.where(links.is_ref[:, None], 0.0, links.sensor_t)
+    return ImageFrames(used, position[links.frame_index], sensor_R, sensor_t, frame_rotations,
+                       poses.tvecs[chosen].copy())
+
+
+def scene_with_frame_poses(scene: Scene, frames: ImageFrames, rotations: np.ndarray,
+                           translations: np.ndarray) -> Scene:
+    """A copy of ``scene`` whose frames ``frames.frames`` have the ``rig_from_world`` given
+    (angle-axis ``[F, 3]``, ``[F, 3]``) and whose images have the poses COLMAP derives from them
+    (``sensor_from_rig ∘ rig_from_world``), so that the model is written with these frames."""
+    found = _scene_links(scene)
+    if found is None or isinstance(found[2], str):
+        raise ValueError(f"the scene's COLMAP rigs and frames do not fit its images ({found and found[2]})")
+    _, records, links = found
+    records = list(records)
+    qvecs = angle_axis_to_quaternion(np.asarray(rotations, dtype=np.float64))
+    for i, f in enumerate(frames.frames.tolist()):
+        records[f] = replace(records[f], qvec=tuple(float(v) for v in qvecs[i]),
+                             tvec=tuple(float(v) for v in translations[i]))
+    q, t = _frame_image_poses(records, links)
+    return replace(scene, rotations=quaternion_to_angle_axis(q), translations=t,
+                   extras={**scene.extras, "colmap_frames": records})
 
 
 def _check_rig_model(rig_model: _RigModel) -> None:

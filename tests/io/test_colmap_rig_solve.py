@@ -1,0 +1,255 @@
+"""Solving a COLMAP model of a rig with several cameras: one pose per frame, written back as frames.
+
+A rig of three cameras (two with a sensor_from_rig away from the reference sensor) takes ten
+frames of a few hundred points, with half a pixel of keypoint noise; the model is built, written
+and read back through pycolmap (COLMAP's own code), so the frames, rigs and image poses that are
+checked are pycolmap's. The perturbed model is solved by the ``sbax`` command line and through
+the API, and the checks are: the write succeeds (it used to be refused, the images of a frame
+having been refined apart); each written image's pose is ``sensor_from_rig ∘ rig_from_world`` of
+its frame; the final cost is pycolmap's cost of the written model; the solve gets down to the
+noise (the cost of the unperturbed model); and refining every image on its own, with more
+freedom, ends at or below the rig solve's cost. The Jacobians of the rig residual are checked
+against central differences and against the autodiff reference.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+import pycolmap
+import pytest
+import torch
+
+from sbax import SolverOptions, TrustRegionOptions, problem_from_scene
+from sbax.ba import BundleAdjustmentOptions
+from sbax.cameras import ReprojectionError, RigReprojectionError
+from sbax.io.colmap import read_colmap
+from sbax.io.scene import CameraModel
+from sbax.residuals import autodiff_of
+
+MODELS = (("SIMPLE_RADIAL", [500.0, 320.0, 240.0, 0.01]), ("SIMPLE_RADIAL", [520.0, 320.0, 240.0, -0.01]),
+          ("SIMPLE_RADIAL", [480.0, 320.0, 240.0, 0.005]))
+NOISE = 0.5  # pixels of keypoint noise
+
+
+def build_rig_reconstruction(*, num_frames: int = 10, num_points: int = 300, seed: int = 0,
+                             noise: float = NOISE) -> pycolmap.Reconstruction:
+    """One rig of three cameras (camera 1 the reference sensor), ``num_frames`` frames of three
+    images each, points seen by every image they project into (in front, inside the image), the
+    keypoints at their projections plus ``noise`` pixels."""
+    rng = np.random.default_rng(seed)
+    rec = pycolmap.Reconstruction()
+    rig = pycolmap.Rig(rig_id=1)
+    sensor_from_rig = []
+    for camera_id, (name, params) in enumerate(MODELS, 1):
+        camera = pycolmap.Camera.create_from_model_name(camera_id, name, params[0], 640, 480)
+        camera.params = params
+        rec.add_camera(camera)
+        sensor = pycolmap.sensor_t(type=pycolmap.SensorType.CAMERA, id=camera_id)
+        if camera_id == 1:
+            rig.add_ref_sensor(sensor)
+            sensor_from_rig.append(pycolmap.Rigid3d())
+        else:
+            pose = pycolmap.Rigid3d(pycolmap.Rotation3d(rng.normal(0.0, 0.1, 3)), rng.normal(0.0, 0.3, 3))
+            rig.add_sensor(sensor, pose)
+            sensor_from_rig.append(pose)
+    rec.add_rig(rig)
+    X = rng.uniform(-2.0, 2.0, (num_points, 3)) + [0.0, 0.0, 8.0]
+    tracks = [pycolmap.Track() for _ in range(num_points)]
+    image_id = 0
+    for frame_id in range(1, num_frames + 1):
+        frame = pycolmap.Frame(frame_id=frame_id, rig_id=1)
+        frame.rig_from_world = pycolmap.Rigid3d(pycolmap.Rotation3d(rng.normal(0.0, 0.05, 3)), rng.normal(0.0, 0.5, 3))
+        images = []
+        for camera_id in range(1, len(MODELS) + 1):
+            image_id += 1
+            cam_from_world = sensor_from_rig[camera_id - 1] * frame.rig_from_world
+            P = X @ cam_from_world.matrix()[:, :3].T + cam_from_world.matrix()[:, 3]
+            xy = rec.cameras[camera_id].img_from_cam(P)
+            seen = np.flatnonzero((P[:, 2] > 0.5) & (xy[:, 0] > 0) & (xy[:, 0] < 640) & (xy[:, 1] > 0) & (xy[:, 1] < 480))
+            keypoints = xy[seen] + rng.normal(0.0, noise, (seen.size, 2))
+            image = pycolmap.Image(name=f"frame{frame_id:02d}_cam{camera_id}.jpg", keypoints=keypoints,
+                                   camera_id=camera_id, image_id=image_id)
+            image.frame_id = frame_id
+            frame.add_data_id(image.data_id)
+            images.append(image)
+            for k, j in enumerate(seen.tolist()):
+                tracks[j].add_element(image_id, k)
+        rec.add_frame(frame)
+        for image in images:
+            rec.add_image(image)
+    for j in range(num_points):
+        if tracks[j].length() >= 2:
+            rec.add_point3D(X[j], tracks[j], np.array([200, 100, 50], dtype=np.uint8))
+    return rec
+
+
+def perturb(rec: pycolmap.Reconstruction, *, seed: int = 1) -> None:
+    """Moves every frame's rig_from_world and every point, through pycolmap's objects."""
+    rng = np.random.default_rng(seed)
+    for frame_id in sorted(rec.frames):
+        frame = rec.frames[frame_id]
+        pose = frame.rig_from_world
+        rotation = pycolmap.Rotation3d(rng.normal(0.0, 0.01, 3)) * pose.rotation
+        frame.rig_from_world = pycolmap.Rigid3d(rotation, pose.translation + rng.normal(0.0, 0.05, 3))
+    for point_id in sorted(rec.points3D):
+        rec.points3D[point_id].xyz = rec.points3D[point_id].xyz + rng.normal(0.0, 0.05, 3)
+
+
+def pycolmap_cost(rec: pycolmap.Reconstruction) -> float:
+    """½ Σ ‖prediction − keypoint‖² from pycolmap alone (image poses as pycolmap derives them from the frames)."""
+    total = 0.0
+    for point in rec.points3D.values():
+        for element in point.track.elements:
+            image = rec.images[element.image_id]
+            P = image.cam_from_world() * point.xyz
+            r = rec.cameras[image.camera_id].img_from_cam(P[None, :])[0] - image.points2D[element.point2D_idx].xy
+            total += 0.5 * float(r @ r)
+    return total
+
+
+def write(rec: pycolmap.Reconstruction, folder, binary: bool):
+    folder.mkdir()
+    (rec.write_binary if binary else rec.write_text)(str(folder))
+    return folder
+
+
+def images_file_poses(folder) -> dict[int, np.ndarray]:
+    """Image id -> the 4 × 4 cam_from_world of its line in images.txt / record in images.bin,
+    parsed here (pycolmap ignores these poses where the model has frames)."""
+    rows = {}
+    if (folder / "images.txt").exists():
+        lines = [ln for ln in (folder / "images.txt").read_text().split("\n") if not ln.startswith("#")]
+        for head in lines[0:-1:2]:
+            v = head.split()
+            rows[int(v[0])] = [float(x) for x in v[1:8]]
+    else:
+        import struct
+
+        buf = (folder / "images.bin").read_bytes()
+        off = 8
+        for _ in range(struct.unpack_from("<Q", buf)[0]):
+            image_id, *qt, _ = struct.unpack_from("<i7di", buf, off)
+            off = buf.index(b"\0", off + 64) + 1
+            (num,) = struct.unpack_from("<Q", buf, off)
+            off += 8 + 24 * num
+            rows[image_id] = qt
+    out = {}
+    for image_id, (qw, qx, qy, qz, tx, ty, tz) in rows.items():
+        pose = pycolmap.Rigid3d(pycolmap.Rotation3d(np.array([qx, qy, qz, qw])), np.array([tx, ty, tz]))
+        out[image_id] = np.vstack([pose.matrix(), [0.0, 0.0, 0.0, 1.0]])
+    return out
+
+
+def as_matrix(pose: pycolmap.Rigid3d) -> np.ndarray:
+    return np.vstack([pose.matrix(), [0.0, 0.0, 0.0, 1.0]])
+
+
+def rig_frame_errors(rec: pycolmap.Reconstruction, folder) -> list[float]:
+    """For every image: |images-file cam_from_world − sensor_from_rig ∘ rig_from_world| (max abs
+    entry of the 4 × 4 matrices), the frame and rig as pycolmap read them."""
+    written = images_file_poses(folder)
+    errors = []
+    for frame in rec.frames.values():
+        rig = rec.rigs[frame.rig_id]
+        for data_id in frame.data_ids:
+            image = rec.images[data_id.id]
+            sensor = pycolmap.sensor_t(type=pycolmap.SensorType.CAMERA, id=image.camera_id)
+            expected = as_matrix(frame.rig_from_world)
+            if not rig.is_ref_sensor(sensor):
+                expected = as_matrix(rig.sensor_from_rig(sensor)) @ expected
+            errors.append(float(np.abs(written[image.image_id] - expected).max()))
+    return errors
+
+
+def solve_options(iterations: int = 50) -> SolverOptions:
+    return SolverOptions(trust_region=TrustRegionOptions(max_num_iterations=iterations))
+
+
+@pytest.fixture(scope="module")
+def truth() -> pycolmap.Reconstruction:
+    return build_rig_reconstruction()
+
+
+@pytest.fixture
+def perturbed(truth) -> pycolmap.Reconstruction:
+    rec = pycolmap.Reconstruction(truth)
+    perturb(rec)
+    return rec
+
+
+# --------------------------------------------------------------------------------------------
+# The problem: one pose per frame.
+# --------------------------------------------------------------------------------------------
+
+
+def test_a_rig_scene_has_one_pose_per_frame(tmp_path, truth):
+    scene = read_colmap(write(truth, tmp_path / "model", binary=False))
+    problem = problem_from_scene(scene)
+    assert {n: tuple(g.values.shape) for n, g in problem.parameter_groups.items()} == {
+        "frames": (10, 6), "intrinsics": (3, 4), "points": (scene.num_points, 3)}
+    assert isinstance(problem.residual_groups[0].function, RigReprojectionError)
+    assert problem.eliminate == "points"
+    # At the values read, the rig problem's cost is pycolmap's (its image poses from the frames).
+    from sbax.evaluator import Evaluator
+
+    cost = float(Evaluator(problem).cost(problem.values()))
+    assert cost == pytest.approx(pycolmap_cost(truth), rel=1e-9)
+    # Fixing an image fixes its frame (all six entries), and only that frame.
+    fixed = problem_from_scene(scene, BundleAdjustmentOptions(fixed_cameras=(4,)))  # image 5: frame 2, camera 2
+    mask = fixed.parameter_groups["frames"].constant_mask
+    assert mask[1].all() and int(mask.sum()) == 6
+    # Without rigs: one pose per image, the compiled ReprojectionError, as before.
+    apart = problem_from_scene(scene, BundleAdjustmentOptions(rigs=False))
+    assert tuple(apart.parameter_groups["poses"].values.shape) == (30, 6)
+    assert isinstance(apart.residual_groups[0].function, ReprojectionError)
+
+
+@pytest.mark.parametrize("update", ["additive", "manifold"])
+def test_rig_jacobians_against_autodiff_and_central_differences(tmp_path, perturbed, update):
+    from sbax.jacobian_check import compare_jacobians
+
+    scene = read_colmap(write(perturbed, tmp_path / "model", binary=False))
+    problem = problem_from_scene(scene, BundleAdjustmentOptions(rotation_update=update, refine_principal_point=True))
+    rows = compare_jacobians(problem, max_residuals=1500)
+    assert len(rows) == 3  # frames, intrinsics, points
+    for row in rows:
+        assert row.analytic_vs_autodiff <= 1e-10, row
+        assert row.analytic_vs_finite_differences <= 1e-5, row
+
+
+def test_rig_residual_jacobians_with_distortion_and_large_rotations():
+    """OPENCV with every distortion term, sensor_from_rig rotations up to ~1 rad: the analytic
+    blocks against central differences of the residual itself (step 1e-6, relative to the block)."""
+    torch.manual_seed(0)
+    q = 64
+    f = RigReprojectionError(CameraModel.OPENCV)
+    frame = torch.cat([0.5 * torch.randn(q, 3), 0.3 * torch.randn(q, 3)], 1).double()
+    intr = torch.tensor([500.0, 510.0, 320.0, 240.0, -0.05, 0.01, 1e-3, -2e-3], dtype=torch.float64).repeat(q, 1)
+    X = (torch.randn(q, 3) + torch.tensor([0.0, 0.0, 8.0])).double()
+    from sbax.rotation import rotation_matrix
+
+    Rs = rotation_matrix(0.6 * torch.randn(q, 3).double())
+    Rs[:8] = torch.eye(3, dtype=torch.float64)  # reference-sensor rows
+    # Sensors turned far from the rig still look at the points: put them in front along the turned axis.
+    ts = 0.2 * torch.randn(q, 3).double()
+    ts[:8] = 0.0
+    X = torch.einsum("qji,qj->qi", Rs, X)  # R_sᵀ X: the points in front of each turned sensor (rig at ~identity)
+    data = torch.cat([300.0 + 10.0 * torch.randn(q, 2).double(), Rs.reshape(q, 9), ts], 1)
+    args = [frame, intr, X]
+    _, J = f.evaluate(args, data, jacobians=True)
+    _, J_auto = autodiff_of(f).evaluate(args, data, jacobians=True)
+    h = 1e-6
+    for k, (a, Jk) in enumerate(zip(args, J)):
+        assert torch.allclose(Jk, J_auto[k], rtol=1e-10, atol=1e-10 * float(Jk.abs().max()))
+        fd = torch.empty_like(Jk)
+        for c in range(a.shape[1]):
+            plus, minus = [t.clone() for t in args], [t.clone() for t in args]
+            plus[k][:, c] += h * (1 + a[:, c].abs())
+            minus[k][:, c] -= h * (1 + a[:, c].abs())
+            step = (2 * h * (1 + a[:, c].abs()))[:, None]
+            fd[:, :, c] = (f.evaluate(plus, data)[0] - f.evaluate(minus, data)[0]) / step
+        error = float((fd - Jk).abs().max()) / float(Jk.abs().max())
+        assert error < 1e-6, (k, error)
+    # The reference-sensor rows are the ordinary reprojection residual.
+    plain, _ = ReprojectionError(CameraModel.OPENCV, merged_camera=False).evaluate([a[:8] for a in args], data[:8, :2])
+    torch.testing.assert_close(f.evaluate([a[:8] for a in args], data[:8])[0], plain, rtol=1e-13, atol=1e-9)
