@@ -41,7 +41,7 @@ from dataclasses import dataclass
 import numpy as np
 import torch
 
-from sbax.cameras import ReprojectionError
+from sbax.cameras import ReprojectionError, RigReprojectionError
 from sbax.decomposition.partition import SEPARATOR, Partition
 from sbax.enums import DescriptorType as DescriptorType
 from sbax.problem import Problem, ResidualGroup
@@ -323,7 +323,16 @@ class RigidBlockTransform(BlockDescriptor):
     @staticmethod
     def supports(problem: Problem) -> bool:
         return (problem.eliminate is not None and len(problem.residual_groups) == 1
-                and isinstance(problem.residual_groups[0].function, ReprojectionError))
+                and isinstance(problem.residual_groups[0].function, (ReprojectionError, RigReprojectionError)))
+
+    @staticmethod
+    def check_rigs(problem: Problem, similarity: bool) -> None:
+        """A rig's frames move rigidly with a block (the image poses, sensor_from_rig ∘ rig_from_world,
+        move with them), but a similarity would have to scale sensor_from_rig, which stays fixed."""
+        if similarity and isinstance(problem.residual_groups[0].function, RigReprojectionError):
+            raise ValueError("--global-reinit with descriptor='similarity' would scale the camera rigs, whose "
+                             "sensor_from_rig sbax holds fixed (a COLMAP model with frames of several images); use "
+                             "--descriptor rigid")
 
     def _scale(self, d):
         return torch.exp(d[:, 6:7]) if self.similarity else torch.ones_like(d[:, :1])
@@ -345,6 +354,7 @@ class RigidBlockTransform(BlockDescriptor):
             raise ValueError("the rigid/similarity descriptor needs a bundle-adjustment problem (one reprojection residual "
                              "group with an eliminated point group); give DecompositionOptions(descriptor=...) a "
                              "sbax.Descriptor for other problems")
+        self.check_rigs(problem, self.similarity)
         super().validate(problem)
 
     def residual_group(self, problem, rg, descriptor_index):
@@ -372,4 +382,5 @@ def make_descriptor(descriptor, problem: Problem, cluster_group: str) -> BlockDe
         raise ValueError(f"--global-reinit with descriptor={kind.value!r} needs a bundle-adjustment problem (one reprojection "
                          "residual group with an eliminated point group); for other problems give "
                          "DecompositionOptions(descriptor=sbax.Descriptor(...))")
+    RigidBlockTransform.check_rigs(problem, kind == DescriptorType.SIMILARITY)
     return RigidBlockTransform(cluster_group, problem.eliminate, similarity=kind == DescriptorType.SIMILARITY)
