@@ -14,15 +14,24 @@ against central differences and against the autodiff reference.
 
 from __future__ import annotations
 
+import json
+import logging
+import subprocess
+import sys
+from dataclasses import replace
+
 import numpy as np
 import pycolmap
 import pytest
 import torch
 
-from sbax import SolverOptions, TrustRegionOptions, problem_from_scene
+from sbax import SolverOptions, TrustRegionOptions, problem_from_scene, scene_with_values, solve
 from sbax.ba import BundleAdjustmentOptions
 from sbax.cameras import ReprojectionError, RigReprojectionError
-from sbax.io.colmap import read_colmap
+from sbax.clustering import ClusteringOptions
+from sbax.clustering.stochastic import StochasticClusteringOptions
+from sbax.decomposition.minimizer import DecompositionOptions
+from sbax.io.colmap import read_colmap, write_colmap
 from sbax.io.scene import CameraModel
 from sbax.residuals import autodiff_of
 
@@ -177,6 +186,15 @@ def perturbed(truth) -> pycolmap.Reconstruction:
     return rec
 
 
+@pytest.fixture(scope="module")
+def noise_level(truth, tmp_path_factory) -> float:
+    """The rig solve's final cost from the unperturbed model: what the keypoint noise leaves."""
+    scene = read_colmap(write(truth, tmp_path_factory.mktemp("truth") / "model", binary=False))
+    _, summary = solve(problem_from_scene(scene), solve_options())
+    assert summary.final_cost < pycolmap_cost(truth)  # the fit absorbs some of the noise
+    return summary.final_cost
+
+
 # --------------------------------------------------------------------------------------------
 # The problem: one pose per frame.
 # --------------------------------------------------------------------------------------------
@@ -253,3 +271,94 @@ def test_rig_residual_jacobians_with_distortion_and_large_rotations():
     # The reference-sensor rows are the ordinary reprojection residual.
     plain, _ = ReprojectionError(CameraModel.OPENCV, merged_camera=False).evaluate([a[:8] for a in args], data[:8, :2])
     torch.testing.assert_close(f.evaluate([a[:8] for a in args], data[:8])[0], plain, rtol=1e-13, atol=1e-9)
+
+
+# --------------------------------------------------------------------------------------------
+# Solving and writing back.
+# --------------------------------------------------------------------------------------------
+
+
+@pytest.mark.parametrize("binary", [False, True], ids=["text", "binary"])
+def test_a_rig_model_solved_in_place_is_written_as_frames(tmp_path, perturbed, noise_level, binary, caplog):
+    folder = write(perturbed, tmp_path / "model", binary)
+    before = pycolmap.Reconstruction(str(folder))
+    initial_cost = pycolmap_cost(before)
+    report_path = tmp_path / "report.json"
+    out = subprocess.run([sys.executable, "-m", "sbax.cli", "solve", str(folder), "--output", str(folder),
+                          "--overwrite", "--verbose", "0", "--report-json", str(report_path)],
+                         capture_output=True, text=True)
+    assert out.returncode == 0, out.stderr  # the write used to be refused: the frames' images came apart
+    report = json.loads(report_path.read_text())
+    assert report["initial_cost"] == pytest.approx(initial_cost, rel=1e-9)
+
+    ext = ".bin" if binary else ".txt"
+    assert {p.name for p in folder.iterdir()} == {n + ext for n in ("cameras", "images", "points3D", "rigs", "frames")}
+    after = pycolmap.Reconstruction(str(folder))
+    assert after.num_frames() == 10 and after.num_rigs() == 1 and after.num_images() == 30
+    for sensor in before.rigs[1].non_ref_sensors:  # sensor_from_rig as read (sbax does not refine it)
+        np.testing.assert_array_equal(after.rigs[1].sensor_from_rig(sensor).matrix(),
+                                      before.rigs[1].sensor_from_rig(sensor).matrix())
+    assert min(np.abs(after.frames[f].rig_from_world.matrix() - before.frames[f].rig_from_world.matrix()).max()
+               for f in before.frames) > 1e-4  # every frame moved
+    # The images file holds each image as its frame gives it: sensor_from_rig ∘ rig_from_world.
+    assert max(rig_frame_errors(after, folder)) < 1e-9
+    with caplog.at_level(logging.WARNING, logger="sbax.io.colmap"):
+        read_colmap(folder)
+    assert "differs from their frame's" not in caplog.text
+    # The cost of the written model, by pycolmap, is the solve's; down to the noise from far above.
+    final_cost = pycolmap_cost(after)
+    assert final_cost == pytest.approx(report["final_cost"], rel=1e-9)
+    assert report["final_cost"] <= report["initial_cost"]
+    assert initial_cost > 100 * noise_level
+    assert final_cost == pytest.approx(noise_level, rel=1e-4)
+
+
+def test_refining_each_image_on_its_own_ends_lower_and_cannot_be_written(tmp_path, perturbed):
+    """Without the rig (30 poses instead of 10) the cost ends at or below the rig solve's, and the
+    images of a frame come apart: that result is the one the writer still refuses."""
+    scene = read_colmap(write(perturbed, tmp_path / "model", binary=False))
+    rig_values, rig = solve(problem_from_scene(scene), solve_options())
+    apart_values, apart = solve(problem_from_scene(scene, BundleAdjustmentOptions(rigs=False)), solve_options())
+    assert apart.final_cost <= rig.final_cost
+    assert apart.final_cost < rig.final_cost * (1 - 1e-4)  # 120 more parameters fit some of the noise
+    write_colmap(tmp_path / "rig", scene_with_values(scene, rig_values))
+    refined_apart = scene_with_values(scene, apart_values)
+    with pytest.raises(ValueError, match=r"^frame \d+ of rig 1: images \d+ and \d+ were refined apart .* "
+                                         r"cannot write them as one frame$"):
+        write_colmap(tmp_path / "apart", refined_apart)
+    assert not (tmp_path / "apart").exists()
+    # Nor is it one rig pose per frame any more: a rig problem from it says which frame.
+    with pytest.raises(ValueError, match=r"^frame \d+ of rig 1: images \d+ and \d+ are apart .*BundleAdjustmentOptions\(rigs=False\)\)$"):
+        problem_from_scene(refined_apart)
+
+
+METHODS = {
+    "dogleg": SolverOptions(method="dogleg", trust_region=TrustRegionOptions(max_num_iterations=50)),
+    "stba": SolverOptions(method="stba", clustering=ClusteringOptions(stochastic=StochasticClusteringOptions(max_cluster_size=3)),
+                          trust_region=TrustRegionOptions(max_num_iterations=50)),
+    "ddlm": SolverOptions(method="ddlm", decomposition=DecompositionOptions(num_clusters=3, max_num_epochs=20)),
+    "ddlm-rigid": SolverOptions(method="ddlm", decomposition=DecompositionOptions(
+        num_clusters=3, max_num_epochs=20, global_reinit=True, descriptor="rigid")),
+    "iterative-schur": SolverOptions(linear_solver=replace(SolverOptions().linear_solver, type="iterative-schur")),
+}
+
+
+@pytest.mark.parametrize("name", list(METHODS))
+def test_every_method_solves_a_rig_model(tmp_path, perturbed, noise_level, name):
+    scene = read_colmap(write(perturbed, tmp_path / "model", binary=False))
+    values, summary = solve(problem_from_scene(scene), METHODS[name])
+    assert summary.final_cost <= summary.initial_cost
+    assert summary.final_cost == pytest.approx(noise_level, rel=1e-3), summary.message
+    write_colmap(tmp_path / "out", scene_with_values(scene, values))
+    after = pycolmap.Reconstruction(str(tmp_path / "out"))
+    assert max(rig_frame_errors(after, tmp_path / "out")) < 1e-9
+    assert pycolmap_cost(after) == pytest.approx(summary.final_cost, rel=1e-9)
+
+
+def test_a_similarity_descriptor_is_refused_on_a_rig(tmp_path, perturbed):
+    scene = read_colmap(write(perturbed, tmp_path / "model", binary=False))
+    options = SolverOptions(method="ddlm", decomposition=DecompositionOptions(
+        num_clusters=3, global_reinit=True, descriptor="similarity"))
+    with pytest.raises(ValueError, match=r"^--global-reinit with descriptor='similarity' would scale the camera rigs.*"
+                                         r"use --descriptor rigid$"):
+        solve(problem_from_scene(scene), options)
