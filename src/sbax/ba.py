@@ -12,10 +12,15 @@ is ``sensor_from_rig ∘ rig_from_world`` (:class:`~sbax.cameras.RigReprojection
 reference sensor's image has the frame's pose itself). sbax holds ``sensor_from_rig`` fixed (it
 does not refine the rig's calibration, which COLMAP can). The residual group, its arguments
 (frames, intrinsics, points) and the eliminated points are as for ``poses``, so every linear
-solver and method serves it; only its Jacobians are torch (no compiled kernel). Scenes without
-such frames (every frame one image, a legacy model, other formats) are built exactly as before,
-with the compiled kernel. ``BundleAdjustmentOptions(rigs=False)`` refines every image on its own
-(such a result cannot be written back as COLMAP frames).
+solver (sparse and iterative Schur, dense, cg) and every method serves it: lm, dogleg, stba
+(frames are the clustered group), ddlm (its rigid descriptor moves a block's frames; the
+similarity descriptor is refused in one line, as it would scale ``sensor_from_rig``) and the
+first-order ones. Its residuals and Jacobians are torch, vectorised (no compiled kernel), so an
+evaluation is slower than the compiled one. Scenes without such frames (every frame one image,
+a legacy model, other formats) are built exactly as before, with the compiled kernel.
+``BundleAdjustmentOptions(rigs=False)`` refines every image on its own (such a result cannot be
+written back as COLMAP frames). :func:`scene_with_values` of a rig problem gives the scene the
+refined frames and the image poses derived from them (``sbax.io.colmap.scene_with_frame_poses``).
 """
 
 from __future__ import annotations

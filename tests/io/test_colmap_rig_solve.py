@@ -74,7 +74,8 @@ def build_rig_reconstruction(*, num_frames: int = 10, num_points: int = 300, see
             cam_from_world = sensor_from_rig[camera_id - 1] * frame.rig_from_world
             P = X @ cam_from_world.matrix()[:, :3].T + cam_from_world.matrix()[:, 3]
             xy = rec.cameras[camera_id].img_from_cam(P)
-            seen = np.flatnonzero((P[:, 2] > 0.5) & (xy[:, 0] > 0) & (xy[:, 0] < 640) & (xy[:, 1] > 0) & (xy[:, 1] < 480))
+            inside = (xy[:, 0] > 0) & (xy[:, 0] < 640) & (xy[:, 1] > 0) & (xy[:, 1] < 480)
+            seen = np.flatnonzero((P[:, 2] > 0.5) & inside)
             keypoints = xy[seen] + rng.normal(0.0, noise, (seen.size, 2))
             image = pycolmap.Image(name=f"frame{frame_id:02d}_cam{camera_id}.jpg", keypoints=keypoints,
                                    camera_id=camera_id, image_id=image_id)
@@ -105,7 +106,8 @@ def perturb(rec: pycolmap.Reconstruction, *, seed: int = 1) -> None:
 
 
 def pycolmap_cost(rec: pycolmap.Reconstruction) -> float:
-    """½ Σ ‖prediction − keypoint‖² from pycolmap alone (image poses as pycolmap derives them from the frames)."""
+    """½ Σ ‖prediction − keypoint‖² from pycolmap alone (image poses as pycolmap derives them from
+    the frames)."""
     total = 0.0
     for point in rec.points3D.values():
         for element in point.track.elements:
@@ -328,13 +330,15 @@ def test_refining_each_image_on_its_own_ends_lower_and_cannot_be_written(tmp_pat
         write_colmap(tmp_path / "apart", refined_apart)
     assert not (tmp_path / "apart").exists()
     # Nor is it one rig pose per frame any more: a rig problem from it says which frame.
-    with pytest.raises(ValueError, match=r"^frame \d+ of rig 1: images \d+ and \d+ are apart .*BundleAdjustmentOptions\(rigs=False\)\)$"):
+    with pytest.raises(ValueError, match=r"^frame \d+ of rig 1: images \d+ and \d+ are apart .*"
+                                         r"BundleAdjustmentOptions\(rigs=False\)\)$"):
         problem_from_scene(refined_apart)
 
 
 METHODS = {
     "dogleg": SolverOptions(method="dogleg", trust_region=TrustRegionOptions(max_num_iterations=50)),
-    "stba": SolverOptions(method="stba", clustering=ClusteringOptions(stochastic=StochasticClusteringOptions(max_cluster_size=3)),
+    "stba": SolverOptions(method="stba",
+                          clustering=ClusteringOptions(stochastic=StochasticClusteringOptions(max_cluster_size=3)),
                           trust_region=TrustRegionOptions(max_num_iterations=50)),
     "ddlm": SolverOptions(method="ddlm", decomposition=DecompositionOptions(num_clusters=3, max_num_epochs=20)),
     "ddlm-rigid": SolverOptions(method="ddlm", decomposition=DecompositionOptions(
@@ -362,3 +366,13 @@ def test_a_similarity_descriptor_is_refused_on_a_rig(tmp_path, perturbed):
     with pytest.raises(ValueError, match=r"^--global-reinit with descriptor='similarity' would scale the camera rigs.*"
                                          r"use --descriptor rigid$"):
         solve(problem_from_scene(scene), options)
+
+
+def test_bal_and_bundler_say_that_the_rigs_are_not_kept(tmp_path, truth):
+    from sbax.io.convert import convert_for_format
+
+    scene = read_colmap(write(truth, tmp_path / "model", binary=False))
+    for fmt in ("bal", "bundler"):
+        _, notes = convert_for_format(scene, fmt)
+        assert "COLMAP rigs and frames are not kept (each image keeps its own pose; the images of 10 frames of " \
+               "several cameras are refined apart from now on, their rigs no longer rigid)" in notes, notes

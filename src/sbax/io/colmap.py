@@ -47,15 +47,25 @@ or empty) is a legacy model, whose image poses are those of ``images``. Otherwis
 belongs to exactly one frame, and its pose is the frame's: ``cam_from_world = rig_from_world``
 for the rig's reference sensor, ``sensor_from_rig ∘ rig_from_world`` for another sensor; the
 pose in ``images`` is then ignored (as COLMAP ignores it; a warning says when they differ).
-Written back, each frame's ``rig_from_world`` is derived from its images' refined poses (the
-reference sensor's image, else ``sensor_from_rig⁻¹ ∘ cam_from_world``); the rigs are written as
-read (sbax does not refine ``sensor_from_rig``). sbax refines every image on its own, so where
-the images of one frame were refined apart (more than 1e-9 rad or 1e-9 relative in
-translation) no single rig pose holds them and the write is refused with one line naming the
-frame, rather than writing a model in which COLMAP would move some images back. A scene
-without rigs and frames (a legacy model, another format) is written as a legacy model, and a
-``rigs``/``frames`` file of the same format already in the folder is removed in the same
-all-or-nothing replacement: it would otherwise give COLMAP the old poses.
+
+Solving a rig: where a frame holds several images (a rig of several cameras), a solve refines
+one ``rig_from_world`` per frame (:mod:`sbax.ba`, from :func:`image_frames`) with every
+``sensor_from_rig`` held fixed (sbax does not refine a rig's calibration; COLMAP can), with any
+method (lm, dogleg, stba, ddlm, the first-order ones). :func:`scene_with_frame_poses` then gives
+the scene the refined frames and the image poses COLMAP derives from them, so the frames are
+written from the frame variables and each image line holds ``sensor_from_rig ∘ rig_from_world``.
+Frames of one image each are refined image by image, as before (the same freedom).
+
+Written back otherwise, each changed frame's ``rig_from_world`` is derived from its images' poses
+(the reference sensor's image, else ``sensor_from_rig⁻¹ ∘ cam_from_world``); the rigs are written
+as read. Where the images of one frame were moved apart some other way (each refined on its own
+with ``BundleAdjustmentOptions(rigs=False)``, or changed by hand: more than 1e-9 rad or 1e-9
+relative in translation) no single rig pose holds them and the write is refused with one line
+naming the frame, rather than writing a model in which COLMAP would move some images back. A
+scene without rigs and frames (a legacy model, another format) is written as a legacy model, and
+a ``rigs``/``frames`` file of the same format already in the folder is removed in the same
+all-or-nothing replacement: it would otherwise give COLMAP the old poses. BAL and Bundler hold
+one pose per image: converting a rig model to them says that its rigs are not kept.
 
 The ``ERROR`` column is written as each point's mean reprojection error in pixels at the
 written values (COLMAP's definition, :func:`point_errors`); points without a track keep the

@@ -156,7 +156,11 @@ def convert_for_format(scene: Scene, fmt: str) -> tuple[Scene, list[str]]:
         notes.append(f"{in_file - scene.num_cameras} unregistered Bundler cameras (f = 0) are not kept")
     if (fmt not in ("colmap", "colmap-binary")
             and (scene.extras.get("colmap_rigs") or scene.extras.get("colmap_frames"))):
-        notes.append("COLMAP rigs and frames are not kept (each image keeps its own pose)")
+        shared = [f for f in scene.extras.get("colmap_frames") or []
+                  if sum(kind == "CAMERA" for kind, _, _ in f.data_ids) > 1]
+        notes.append("COLMAP rigs and frames are not kept (each image keeps its own pose" + (
+            f"; the images of {len(shared)} frame{'s' if len(shared) != 1 else ''} of several cameras are refined "
+            "apart from now on, their rigs no longer rigid)" if shared else ")"))
     return converted, notes
 
 
