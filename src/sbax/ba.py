@@ -15,9 +15,9 @@ does not refine the rig's calibration, which COLMAP can). The residual group, it
 solver (sparse and iterative Schur, dense, cg) and every method serves it: lm, dogleg, stba
 (frames are the clustered group), ddlm (its rigid descriptor moves a block's frames; the
 similarity descriptor is refused in one line, as it would scale ``sensor_from_rig``) and the
-first-order ones. Its residuals and Jacobians are torch, vectorised (no compiled kernel), so an
-evaluation is slower than the compiled one. Scenes without such frames (every frame one image,
-a legacy model, other formats) are built exactly as before, with the compiled kernel.
+first-order ones. Its residuals and Jacobians have a compiled kernel of their own (float64 on
+the CPU; torch, vectorised, otherwise). Scenes without such frames (every frame one image, a
+legacy model, other formats) are built exactly as before.
 ``BundleAdjustmentOptions(rigs=False)`` refines every image on its own (such a result cannot be
 written back as COLMAP frames). :func:`scene_with_values` of a rig problem gives the scene the
 refined frames and the image poses derived from them (``sbax.io.colmap.scene_with_frame_poses``).

@@ -208,8 +208,9 @@ class RigReprojectionError:
 
         ∂r/∂ω = J_P R_s ∂(R(ω) X)/∂ω,   ∂r/∂t = J_P R_s,   ∂r/∂X = J_P R_s R(ω),
 
-    and ∂r/∂intrinsics as :class:`ReprojectionError`. Torch, vectorised over observations (no
-    compiled kernel: ordinary scenes keep :class:`ReprojectionError` and its kernel).
+    and ∂r/∂intrinsics as :class:`ReprojectionError`. Float64 CPU tensors take the compiled kernel
+    (:func:`sbax.kernels.reprojection.rig_reprojection_kernel`, on the tables in place, as
+    :class:`ReprojectionError` does); the torch code below is its reference and the other paths.
 
     >>> import torch
     >>> f = RigReprojectionError(CameraModel.PINHOLE)
@@ -252,6 +253,9 @@ class RigReprojectionError:
 
     def evaluate(self, args, data, jacobians: bool = False):
         """Returns ``(residuals [q, 2], jacobians or None)``, one ``[q, 2, d]`` block per argument."""
+        if kernels.use_kernels(*args, data) and all(a.dtype == torch.float64 for a in (*args, data)):
+            identity = torch.arange(args[0].shape[0])
+            return self._evaluate_compiled(args, [identity] * 3, data, jacobians)
         frame, intr, X = args
         omega, t = frame[:, :3], frame[:, 3:6]
         M = self._projection._M(intr)
@@ -264,3 +268,23 @@ class RigReprojectionError:
         dP_rig = dP @ Rs  # [q, 2, 3]: ∂pred/∂P_r
         J_frame = torch.cat([dP_rig @ rotate_point_jacobian(omega, X, R), dP_rig], -1)
         return residual, [J_frame, dg @ M, dP_rig @ R]
+
+    def _evaluate_compiled(self, tables, indices, data, jacobians):
+        from sbax.kernels.reprojection import rig_reprojection_kernel
+
+        q = data.shape[0]
+        np_ = lambda a: a.detach().contiguous().numpy()  # noqa: E731
+        rows = q if jacobians else 1
+        r = torch.empty(q, 2, dtype=torch.float64)
+        J = [torch.empty(rows, 2, d, dtype=torch.float64) for d in self.argument_dims]
+        (frame, intr, X), (fi, ii, pi) = (np_(t) for t in tables), (np_(i) for i in indices)
+        rig_reprojection_kernel(frame, fi, intr, ii, X, pi, np_(data), _gen_to_model(self.model), self.sign,
+                                jacobians, r.numpy(), J[0].numpy(), J[1].numpy(), self.num_intrinsics, J[2].numpy())
+        return r, (J if jacobians else None)
+
+    def evaluate_indexed(self, tables, indices, data, jacobians: bool = False):
+        """Like :meth:`evaluate`, from whole parameter tables and one index array per argument;
+        ``None`` where the compiled kernel cannot serve these tensors."""
+        if not (kernels.use_kernels(*tables, data) and all(t.dtype == torch.float64 for t in (*tables, data))):
+            return None
+        return self._evaluate_compiled(tables, indices, data, jacobians)

@@ -136,10 +136,13 @@ def run_solve(scene, args, *, input_path: str | None, progress=None, meter=None)
                 for record in resume.records:
                     (progress.print if progress is not None else print)(format_iteration(record))
         checkpointer = Checkpointer(checkpoint_dir, fingerprint, every=args.checkpoint_every)
-    from sbax.warmup import warm_up_solve
+    from sbax.cameras import RigReprojectionError
+    from sbax.warmup import warm_up_rig_kernel, warm_up_solve
 
     with phase("kernels"):
         warm_up_solve(options, problem_options)  # this solve's kernels compiled or loaded, before its clock
+        if any(isinstance(rg.function, RigReprojectionError) for rg in problem.residual_groups):
+            warm_up_rig_kernel()
     try:
         with phase("solve"):
             values, summary = solve(problem, options, callbacks=callbacks,

@@ -90,6 +90,27 @@ def warm_up_solve(options, ba_options=None) -> None:
         torch.random.set_rng_state(rng_state)
 
 
+def warm_up_rig_kernel() -> None:
+    """Loads (or compiles) the rig reprojection kernel (COLMAP frames of several images,
+    :class:`sbax.cameras.RigReprojectionError`), with and without Jacobians: two observations."""
+    from sbax.cameras import RigReprojectionError
+    from sbax.io.scene import CameraModel
+    from sbax.kernels import HAVE_NUMBA
+
+    if not HAVE_NUMBA:
+        return
+    f = RigReprojectionError(CameraModel.SIMPLE_RADIAL)
+    tables = [torch.tensor([[0.1, 0.0, 0.0, 0.0, 0.0, 0.0]], dtype=torch.float64),
+              torch.tensor([[500.0, 320.0, 240.0, 0.0]], dtype=torch.float64),
+              torch.tensor([[0.0, 0.0, 5.0]], dtype=torch.float64)]
+    eye = torch.eye(3, dtype=torch.float64).reshape(1, 9)
+    zeros = torch.zeros(2, 3, dtype=torch.float64)
+    data = torch.cat([zeros[:, :2], eye.expand(2, 9), zeros], 1)
+    indices = [torch.zeros(2, dtype=torch.int64)] * 3
+    for jacobians in (False, True):
+        f.evaluate_indexed(tables, indices, data, jacobians)
+
+
 def warm_up_all(report=print) -> float:
     """Compiles every kernel (float64 and float32, every plan); returns the seconds it took."""
     from sbax.ba import BundleAdjustmentOptions
@@ -115,4 +136,7 @@ def warm_up_all(report=print) -> float:
         for clustering in CLUSTERINGS:
             warm_up_solve(SolverOptions(method="stba", clustering=ClusteringOptions(clustering_type=clustering)),
                           BundleAdjustmentOptions(dtype=dtype))
+    t0 = time.perf_counter()
+    warm_up_rig_kernel()
+    report(f"  float64  rig poses  (COLMAP frames of several images)  {time.perf_counter() - t0:6.1f} s")
     return time.perf_counter() - started

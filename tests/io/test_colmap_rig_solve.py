@@ -237,25 +237,54 @@ def test_rig_jacobians_against_autodiff_and_central_differences(tmp_path, pertur
         assert row.analytic_vs_finite_differences <= 1e-5, row
 
 
-def test_rig_residual_jacobians_with_distortion_and_large_rotations():
-    """OPENCV with every distortion term, sensor_from_rig rotations up to ~1 rad: the analytic
-    blocks against central differences of the residual itself (step 1e-6, relative to the block)."""
-    torch.manual_seed(0)
-    q = 64
-    f = RigReprojectionError(CameraModel.OPENCV)
-    frame = torch.cat([0.5 * torch.randn(q, 3), 0.3 * torch.randn(q, 3)], 1).double()
-    intr = torch.tensor([500.0, 510.0, 320.0, 240.0, -0.05, 0.01, 1e-3, -2e-3], dtype=torch.float64).repeat(q, 1)
-    X = (torch.randn(q, 3) + torch.tensor([0.0, 0.0, 8.0])).double()
+def _rig_rows(model: CameraModel, q: int = 64, seed: int = 0):
+    """Arguments and data of ``q`` rig observations: frames of every size of rotation (one exactly
+    0, one in the small-angle branch), sensor_from_rig turned up to ~1 rad (the first 8 rows the
+    reference sensor: identity, 0), points in front of each sensor."""
     from sbax.rotation import rotation_matrix
 
+    torch.manual_seed(seed)
+    frame = torch.cat([0.5 * torch.randn(q, 3), 0.3 * torch.randn(q, 3)], 1).double()
+    frame[8, :3] = 0.0
+    frame[9, :3] = torch.tensor([1e-9, -2e-9, 1e-9], dtype=torch.float64)
+    base = {CameraModel.SIMPLE_PINHOLE: [500.0, 320.0, 240.0], CameraModel.PINHOLE: [500.0, 510.0, 320.0, 240.0],
+            CameraModel.SIMPLE_RADIAL: [500.0, 320.0, 240.0, -0.05],
+            CameraModel.RADIAL: [500.0, 320.0, 240.0, -0.05, 0.01],
+            CameraModel.OPENCV: [500.0, 510.0, 320.0, 240.0, -0.05, 0.01, 1e-3, -2e-3]}[model]
+    intr = torch.tensor(base, dtype=torch.float64).repeat(q, 1)
     Rs = rotation_matrix(0.6 * torch.randn(q, 3).double())
-    Rs[:8] = torch.eye(3, dtype=torch.float64)  # reference-sensor rows
-    # Sensors turned far from the rig still look at the points: put them in front along the turned axis.
+    Rs[:8] = torch.eye(3, dtype=torch.float64)
     ts = 0.2 * torch.randn(q, 3).double()
     ts[:8] = 0.0
-    X = torch.einsum("qji,qj->qi", Rs, X)  # R_sᵀ X: the points in front of each turned sensor (rig at ~identity)
+    # In front of each sensor (the frames are near the identity): R_sᵀ (0, 0, 8) plus some spread.
+    X = torch.einsum("qji,qj->qi", Rs, torch.randn(q, 3).double() + torch.tensor([0.0, 0.0, 8.0]))
     data = torch.cat([300.0 + 10.0 * torch.randn(q, 2).double(), Rs.reshape(q, 9), ts], 1)
-    args = [frame, intr, X]
+    return [frame, intr, X], data
+
+
+@pytest.mark.parametrize("model", [CameraModel.SIMPLE_PINHOLE, CameraModel.PINHOLE, CameraModel.SIMPLE_RADIAL,
+                                   CameraModel.RADIAL, CameraModel.OPENCV])
+def test_the_compiled_rig_kernel_equals_the_torch_reference(model, monkeypatch):
+    import sbax.kernels as kernels
+
+    f = RigReprojectionError(model)
+    args, data = _rig_rows(model)
+    r_fast, J_fast = f.evaluate(args, data, True)
+    assert f.evaluate_indexed(args, [torch.arange(64)] * 3, data, True) is not None
+    monkeypatch.setattr(kernels, "HAVE_NUMBA", False)
+    assert f.evaluate_indexed(args, [torch.arange(64)] * 3, data, True) is None
+    r_ref, J_ref = f.evaluate(args, data, True)
+    assert torch.allclose(r_fast, r_ref, rtol=1e-13, atol=1e-10)
+    for a, b in zip(J_fast, J_ref):
+        assert float((a - b).abs().max()) <= 1e-12 * float(b.abs().max())
+
+
+def test_rig_residual_jacobians_with_distortion_and_large_rotations():
+    """OPENCV with every distortion term, sensor_from_rig rotations up to ~1 rad: the analytic
+    blocks (the compiled kernel) against central differences of the residual itself (step 1e-6,
+    relative to the block) and against the autodiff reference."""
+    f = RigReprojectionError(CameraModel.OPENCV)
+    args, data = _rig_rows(CameraModel.OPENCV)
     _, J = f.evaluate(args, data, jacobians=True)
     _, J_auto = autodiff_of(f).evaluate(args, data, jacobians=True)
     h = 1e-6
@@ -271,7 +300,8 @@ def test_rig_residual_jacobians_with_distortion_and_large_rotations():
         error = float((fd - Jk).abs().max()) / float(Jk.abs().max())
         assert error < 1e-6, (k, error)
     # The reference-sensor rows are the ordinary reprojection residual.
-    plain, _ = ReprojectionError(CameraModel.OPENCV, merged_camera=False).evaluate([a[:8] for a in args], data[:8, :2])
+    plain, _ = ReprojectionError(CameraModel.OPENCV, merged_camera=False).evaluate([a[:8] for a in args],
+                                                                                   data[:8, :2])
     torch.testing.assert_close(f.evaluate([a[:8] for a in args], data[:8])[0], plain, rtol=1e-13, atol=1e-9)
 
 
@@ -376,3 +406,41 @@ def test_bal_and_bundler_say_that_the_rigs_are_not_kept(tmp_path, truth):
         _, notes = convert_for_format(scene, fmt)
         assert "COLMAP rigs and frames are not kept (each image keeps its own pose; the images of 10 frames of " \
                "several cameras are refined apart from now on, their rigs no longer rigid)" in notes, notes
+
+
+CLOCK_CHECK = """
+import sys
+import sbax.solver as solver_module
+from sbax.cameras import RigReprojectionError
+from sbax.cli import main
+from tests.test_fresh_machine import _sbax_dispatchers
+
+compiled, calls, real_solve = {}, [], solver_module.solve
+
+def counting_solve(problem, *args, **kwargs):
+    if not isinstance(problem.residual_groups[0].function, RigReprojectionError):
+        return real_solve(problem, *args, **kwargs)  # the warm-up's own tiny solve
+    calls.append(problem)
+    before = {k: len(d.overloads) for k, d in _sbax_dispatchers().items()}
+    result = real_solve(problem, *args, **kwargs)
+    after = {k: len(d.overloads) for k, d in _sbax_dispatchers().items()}
+    compiled.update({k: n - before.get(k, 0) for k, n in after.items() if n > before.get(k, 0)})
+    return result
+
+solver_module.solve = counting_solve
+assert main(["solve", sys.argv[1], "--max-iterations", "3", "--verbose", "0"]) == 0
+print(len(calls), sorted(compiled))
+"""
+
+
+def test_the_rig_solve_clock_holds_no_compilation(tmp_path, perturbed):
+    """The command line loads the rig kernel before the solve's clock (a fresh process, so that
+    nothing before it has loaded the kernel)."""
+    folder = write(perturbed, tmp_path / "model", binary=False)
+    out = subprocess.run([sys.executable, "-c", CLOCK_CHECK, str(folder)], capture_output=True, text=True)
+    assert out.returncode == 0, out.stderr
+    calls, compiled = out.stdout.strip().split(" ", 1)
+    assert calls == "1"
+    # (The Schur elimination's signature for a camera side of two groups, poses or frames and
+    # intrinsics, is not in the warm-up's tiny BAL solve: every COLMAP solve loads it in its clock.)
+    assert "rig" not in compiled, f"compiled inside the solve's clock: {compiled}"

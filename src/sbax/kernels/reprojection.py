@@ -159,3 +159,128 @@ def reprojection_kernel(pose, pose_idx, pose_off, intr, intr_idx, intr_off, X, p
             if c >= 0:
                 jintr_out[i, 0, jintr_off + c] += gx[k]
                 jintr_out[i, 1, jintr_off + c] += gy[k]
+
+
+@njit(fastmath=False, parallel=True)
+def rig_reprojection_kernel(frame, frame_idx, intr, intr_idx, X, point_idx, data, gen_to_model, sign, want_jac,
+                            r_out, jframe_out, jintr_out, num_intr, jpt_out):
+    """:class:`sbax.cameras.RigReprojectionError`: as :func:`reprojection_kernel` with the frame's
+    pose ``frame [F, 6]`` followed by each observation's fixed sensor_from_rig, ``data [q, 14]`` =
+    (x, y, R_s row-major, t_s): P = R_s (R(ω) X + t) + t_s. The Jacobians chain through R_s:
+    with A = ∂pred/∂P, B = A R_s gives the frame block (B ∂(R(ω)X)/∂ω, B) and the point's, B R(ω).
+
+    Writes r_out [q, 2] and, with want_jac, jframe_out [q, 2, 6], jintr_out [q, 2, p], jpt_out [q, 2, 3].
+    """
+    q = data.shape[0]
+    for i in nb.prange(q):
+        a = frame_idx[i]
+        b = intr_idx[i]
+        c_ = point_idx[i]
+        fx = _gen(intr, b, 0, gen_to_model[0])
+        fy = _gen(intr, b, 0, gen_to_model[1])
+        cx = _gen(intr, b, 0, gen_to_model[2])
+        cy = _gen(intr, b, 0, gen_to_model[3])
+        k1 = _gen(intr, b, 0, gen_to_model[4])
+        k2 = _gen(intr, b, 0, gen_to_model[5])
+        k3 = _gen(intr, b, 0, gen_to_model[6])
+        p1 = _gen(intr, b, 0, gen_to_model[7])
+        p2 = _gen(intr, b, 0, gen_to_model[8])
+        w0, w1, w2 = frame[a, 0], frame[a, 1], frame[a, 2]
+        x0, x1, x2 = X[c_, 0], X[c_, 1], X[c_, 2]
+        theta2 = w0 * w0 + w1 * w1 + w2 * w2
+        if theta2 > EPS:
+            theta = math.sqrt(theta2)
+            ct, st = math.cos(theta), math.sin(theta)
+            a0, a1, a2 = w0 / theta, w1 / theta, w2 / theta
+            cr0 = a1 * x2 - a2 * x1
+            cr1 = a2 * x0 - a0 * x2
+            cr2 = a0 * x1 - a1 * x0
+            tmp = (a0 * x0 + a1 * x1 + a2 * x2) * (1.0 - ct)
+            Q0 = x0 * ct + cr0 * st + a0 * tmp
+            Q1 = x1 * ct + cr1 * st + a1 * tmp
+            Q2 = x2 * ct + cr2 * st + a2 * tmp
+        else:
+            Q0 = x0 + (w1 * x2 - w2 * x1)
+            Q1 = x1 + (w2 * x0 - w0 * x2)
+            Q2 = x2 + (w0 * x1 - w1 * x0)
+        Q0 += frame[a, 3]
+        Q1 += frame[a, 4]
+        Q2 += frame[a, 5]
+        S = (data[i, 2], data[i, 3], data[i, 4], data[i, 5], data[i, 6], data[i, 7], data[i, 8], data[i, 9],
+             data[i, 10])
+        P0 = S[0] * Q0 + S[1] * Q1 + S[2] * Q2 + data[i, 11]
+        P1 = S[3] * Q0 + S[4] * Q1 + S[5] * Q2 + data[i, 12]
+        P2 = S[6] * Q0 + S[7] * Q1 + S[8] * Q2 + data[i, 13]
+        inv_z = 1.0 / P2
+        u = sign * P0 * inv_z
+        v = sign * P1 * inv_z
+        uu, vv, uv = u * u, v * v, u * v
+        r2 = uu + vv
+        radial = 1.0 + r2 * (k1 + r2 * (k2 + r2 * k3))
+        xd = u * radial + 2.0 * p1 * uv + p2 * (r2 + 2.0 * uu)
+        yd = v * radial + 2.0 * p2 * uv + p1 * (r2 + 2.0 * vv)
+        r_out[i, 0] = fx * xd + cx - data[i, 0]
+        r_out[i, 1] = fy * yd + cy - data[i, 1]
+        if not want_jac:
+            continue
+        dradial = k1 + r2 * (2.0 * k2 + 3.0 * k3 * r2)
+        dxd_du = radial + 2.0 * uu * dradial + 2.0 * p1 * v + 6.0 * p2 * u
+        dxd_dv = 2.0 * uv * dradial + 2.0 * p1 * u + 2.0 * p2 * v
+        dyd_du = 2.0 * uv * dradial + 2.0 * p2 * v + 2.0 * p1 * u
+        dyd_dv = radial + 2.0 * vv * dradial + 2.0 * p2 * u + 6.0 * p1 * v
+        s_z = sign * inv_z
+        A00 = fx * dxd_du * s_z
+        A01 = fx * dxd_dv * s_z
+        A02 = fx * (dxd_du * (-u * inv_z) + dxd_dv * (-v * inv_z))
+        A10 = fy * dyd_du * s_z
+        A11 = fy * dyd_dv * s_z
+        A12 = fy * (dyd_du * (-u * inv_z) + dyd_dv * (-v * inv_z))
+        # B = A R_s: the derivative with respect to the point in the rig's frame.
+        B00 = A00 * S[0] + A01 * S[3] + A02 * S[6]
+        B01 = A00 * S[1] + A01 * S[4] + A02 * S[7]
+        B02 = A00 * S[2] + A01 * S[5] + A02 * S[8]
+        B10 = A10 * S[0] + A11 * S[3] + A12 * S[6]
+        B11 = A10 * S[1] + A11 * S[4] + A12 * S[7]
+        B12 = A10 * S[2] + A11 * S[5] + A12 * S[8]
+        if theta2 > EPS:
+            theta = math.sqrt(theta2)
+            ct, st = math.cos(theta), math.sin(theta)
+            Kf = (0.0, -w2, w1, w2, 0.0, -w0, -w1, w0, 0.0)
+            K2 = _mul(Kf, Kf)
+            sa = st / theta
+            ca = (1.0 - ct) / theta2
+            if theta2 < 1e-8:
+                ja = 0.5 - theta2 / 24.0
+                jb = 1.0 / 6.0 - theta2 / 120.0
+            else:
+                ja = ca
+                jb = (theta - st) / (theta2 * theta)
+            R = _lin(1.0, sa, Kf, ca, K2)
+            Jr = _lin(1.0, -ja, Kf, jb, K2)
+            Xs = (0.0, x2, -x1, -x2, 0.0, x0, x1, -x0, 0.0)  # -[X]x
+            D = _mul(_mul(R, Xs), Jr)
+        else:
+            R = (1.0, -w2, w1, w2, 1.0, -w0, -w1, w0, 1.0)
+            D = (0.0, x2, -x1, -x2, 0.0, x0, x1, -x0, 0.0)
+        for c in range(3):
+            jframe_out[i, 0, c] = B00 * D[c] + B01 * D[3 + c] + B02 * D[6 + c]
+            jframe_out[i, 1, c] = B10 * D[c] + B11 * D[3 + c] + B12 * D[6 + c]
+            jpt_out[i, 0, c] = B00 * R[c] + B01 * R[3 + c] + B02 * R[6 + c]
+            jpt_out[i, 1, c] = B10 * R[c] + B11 * R[3 + c] + B12 * R[6 + c]
+        jframe_out[i, 0, 3] = B00
+        jframe_out[i, 0, 4] = B01
+        jframe_out[i, 0, 5] = B02
+        jframe_out[i, 1, 3] = B10
+        jframe_out[i, 1, 4] = B11
+        jframe_out[i, 1, 5] = B12
+        r4 = r2 * r2
+        gx = (xd, 0.0, 1.0, 0.0, fx * u * r2, fx * u * r4, fx * u * r4 * r2, fx * 2.0 * uv, fx * (r2 + 2.0 * uu))
+        gy = (0.0, yd, 0.0, 1.0, fy * v * r2, fy * v * r4, fy * v * r4 * r2, fy * (r2 + 2.0 * vv), fy * 2.0 * uv)
+        for c in range(num_intr):
+            jintr_out[i, 0, c] = 0.0
+            jintr_out[i, 1, c] = 0.0
+        for k in range(9):
+            c = gen_to_model[k]
+            if c >= 0:
+                jintr_out[i, 0, c] += gx[k]
+                jintr_out[i, 1, c] += gy[k]
