@@ -8,8 +8,9 @@ the API, and the checks are: the write succeeds (it used to be refused, the imag
 having been refined apart); each written image's pose is ``sensor_from_rig ∘ rig_from_world`` of
 its frame; the final cost is pycolmap's cost of the written model; the solve gets down to the
 noise (the cost of the unperturbed model); and refining every image on its own, with more
-freedom, ends at or below the rig solve's cost. The Jacobians of the rig residual are checked
-against central differences and against the autodiff reference.
+freedom, ends at or below the rig solve's cost. The Jacobians of the rig residual (its compiled
+kernel) are checked against central differences and the autodiff reference, and the kernel
+against its torch reference.
 """
 
 from __future__ import annotations
