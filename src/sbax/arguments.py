@@ -190,6 +190,9 @@ def add_solve_options(p: argparse.ArgumentParser) -> None:
     p.add_argument("--device", default="cpu", help="cpu | cuda | cuda:N")
     p.add_argument("--dtype", default="float64", choices=["float64", "float32"],
                    help="floating-point type of the solve")
+    p.add_argument("--jacobian-dtype", default=None, choices=["float64", "float32"],
+                   help="storage of the Jacobian blocks (None: --dtype); float32 with --dtype float64 halves "
+                        "their memory, every product still accumulating in float64 (docs/memory.md)")
     p.add_argument("--threads", type=THREADS, default=2, help="threads of the compiled kernels, torch and CHOLMOD")
     p.add_argument("--output",
                    help="write the refined problem here (in the input's format unless the suffix or an existing "
@@ -260,7 +263,13 @@ def options_from_args(args):
     execution = ExecutionOptions(num_threads=args.threads, executor=args.executor, num_workers=args.workers,
                                  address=args.address, start_timeout_s=args.start_timeout,
                                  task_timeout_s=args.task_timeout or None)
+    import torch
+
+    from sbax.evaluator import EvaluatorOptions
+
+    evaluator = EvaluatorOptions(jacobian_dtype=None if args.jacobian_dtype is None else getattr(torch, args.jacobian_dtype))
     return SolverOptions(method=args.method, seed=args.seed, trust_region=tr, linear_solver=ls, execution=execution,
+                         evaluator=evaluator,
                          clustering=clustering, stba=stba, decomposition=decomposition,
                          first_order=FirstOrderOptions(learning_rate=args.learning_rate))
 

@@ -6,6 +6,13 @@ residuals ``[q, r]`` and one Jacobian block ``[q, r, d_j]`` per argument, in tan
 the gradient g = Jᵀ r per parameter group. The minimiser never sees how the Jacobian is
 stored; the linear solvers use the products on :class:`Linearization`. Evaluation is
 chunked over residuals so that memory stays bounded.
+
+Mixed precision (``EvaluatorOptions.jacobian_dtype = torch.float32`` with float64 parameters):
+the stored Jacobian blocks, the largest arrays of an iteration, are rounded to float32 as they
+are stored; everything else (parameters, residuals, cost, gradient, the products' results, the
+reduced camera system and its factorisation) stays float64. Every product that reads a stored
+block widens it to float64 before it multiplies, so the products are the float64 products of
+the rounded blocks (see ``docs/memory.md`` for what it saves and what it costs in accuracy).
 """
 
 from __future__ import annotations
@@ -19,14 +26,22 @@ from sbax.kernels import use_kernels
 from sbax.losses import triggs_correction
 from sbax.problem import Problem, ResidualGroup
 
+#: The dtypes the Jacobian blocks may be stored in.
+JACOBIAN_DTYPES = (torch.float32, torch.float64)
+
 
 @dataclass(frozen=True, kw_only=True)
 class EvaluatorOptions:
     chunk_size: int = 1 << 22  # residuals per evaluation chunk
+    # dtype the linearization stores its Jacobian blocks in; None: the parameters' dtype. float32
+    # with float64 parameters is mixed precision (module docstring): half the memory of the blocks.
+    jacobian_dtype: torch.dtype | None = None
 
     def validate(self) -> None:
         if self.chunk_size <= 0:
             raise ValueError(f"chunk_size must be > 0, got {self.chunk_size}")
+        if self.jacobian_dtype is not None and self.jacobian_dtype not in JACOBIAN_DTYPES:
+            raise ValueError(f"jacobian_dtype must be torch.float32, torch.float64 or None, got {self.jacobian_dtype}")
 
 
 @dataclass
@@ -94,7 +109,7 @@ class Linearization:
                 # one chunk, torch: the sum of the arguments' products (0 + a is a: no zeros to add to)
                 y = None
                 for arg, idx, J in self._moving(gl):
-                    part = torch.einsum("qrd,qd->qr", J, x[arg][idx])
+                    part = torch.einsum("qrd,qd->qr", widened(J, x[arg]), x[arg][idx])
                     y = part if y is None else y + part
                 outs.append(torch.zeros_like(gl.residuals) if y is None else y)
                 continue
@@ -106,7 +121,7 @@ class Linearization:
                     gather_j(_host(J), _host(x[arg]), _host(idx), y.numpy())
                     continue
                 for a, b in self._ranges(idx.shape[0]):
-                    y[a:b] += torch.einsum("qrd,qd->qr", J[a:b], x[arg][idx[a:b]])
+                    y[a:b] += torch.einsum("qrd,qd->qr", widened(J[a:b], y), x[arg][idx[a:b]])
             outs.append(y)
         return outs
 
@@ -133,7 +148,8 @@ class Linearization:
         for gl in self.groups:
             for arg, idx, J in self._moving(gl):
                 for a, b in self._ranges(idx.shape[0]):
-                    out[arg].index_add_(0, idx[a:b], J[a:b].transpose(1, 2) @ J[a:b])
+                    Jc = widened(J[a:b], out[arg])
+                    out[arg].index_add_(0, idx[a:b], Jc.transpose(1, 2) @ Jc)
         return out
 
 
@@ -159,8 +175,26 @@ def scatter_jt_into(out, idx, J, y, squared: bool, *, compiled: bool = True, chu
         return
     for a in range(0, idx.shape[0], chunk):
         b = min(idx.shape[0], a + chunk)
-        prod = torch.einsum("qrd,qrd->qd", J[a:b], J[a:b]) if squared else torch.einsum("qrd,qr->qd", J[a:b], y[a:b])
+        Jc = widened(J[a:b], out)
+        prod = torch.einsum("qrd,qrd->qd", Jc, Jc) if squared else torch.einsum("qrd,qr->qd", Jc, y[a:b])
         out.index_add_(0, idx[a:b], prod)
+
+
+def widened(J: torch.Tensor, like: torch.Tensor) -> torch.Tensor:
+    """A stored Jacobian block (or a chunk of one) in ``like``'s dtype: ``J`` itself where it has it,
+    else a widened copy (float32 storage read by a float64 product: the copy is exact)."""
+    return J if J.dtype == like.dtype else J.to(like.dtype)
+
+
+def einsum_widened(spec: str, *operands: torch.Tensor, dtype: torch.dtype, chunk: int = 1 << 18) -> torch.Tensor:
+    """``torch.einsum(spec, *operands)`` in ``dtype`` for operands whose first axis is the residual
+    (stored Jacobian blocks and per-residual rows): one call where every operand has ``dtype``, else
+    ``chunk`` rows at a time, each chunk widened, so no widened copy of a whole block is made."""
+    if all(t.dtype == dtype for t in operands):
+        return torch.einsum(spec, *operands)
+    q = operands[0].shape[0]
+    parts = [torch.einsum(spec, *(t[a:a + chunk].to(dtype) for t in operands)) for a in range(0, q, chunk)]
+    return _cat(parts) if parts else torch.einsum(spec, *(t.to(dtype) for t in operands))
 
 
 def _host(t: torch.Tensor):
@@ -180,9 +214,21 @@ class Evaluator:
         self.options = options or EvaluatorOptions()
         self.num_threads = num_threads  # the solve's threads, for the chunks of the products (sbax.chunking)
         self.options.validate()
+        # The dtype the Jacobian blocks are narrowed to as they are stored (None: kept as evaluated).
+        self.storage_dtype = None
+        stored = self.options.jacobian_dtype
+        if stored is not None and problem.parameter_groups and stored != self._dtype():
+            if torch.finfo(stored).bits > torch.finfo(self._dtype()).bits:
+                raise ValueError(f"jacobian_dtype {stored} is wider than the parameters' {self._dtype()}: "
+                                 "the blocks are evaluated in the parameters' dtype")
+            self.storage_dtype = stored
 
-    def _chunks(self, q: int):
-        size = self.options.chunk_size
+    # Rows per evaluation chunk where the blocks are narrowed as they are stored: the chunk's blocks in
+    # the parameters' dtype are the one wide copy alive (2^17 BA rows: 25 MB in float64).
+    NARROW_CHUNK = 1 << 17
+
+    def _chunks(self, q: int, narrow: bool = False):
+        size = min(self.options.chunk_size, self.NARROW_CHUNK) if narrow else self.options.chunk_size
         for start in range(0, q, size):
             yield start, min(q, start + size)
 
@@ -257,11 +303,13 @@ class Evaluator:
         return out
 
     def linearize(self, values: dict[str, torch.Tensor]) -> Linearization:
+        narrow = self.storage_dtype
         groups = []
         total = None  # as in cost(): the first part starts the sum
         for rg in self.problem.residual_groups:
             res_parts, jac_parts = [], [[] for _ in rg.arguments]
-            for a, b in self._chunks(rg.num_residuals):
+            stored = [None] * len(rg.arguments)  # narrowed storage: each argument's whole block, chunk by chunk
+            for a, b in self._chunks(rg.num_residuals, narrow is not None):
                 r, Js = self._evaluate_chunk(rg, values, a, b, True)
                 s = (r * r).sum(1)
                 if rg.loss.is_trivial:
@@ -274,9 +322,16 @@ class Evaluator:
                     r = scaling[:, None] * r
                 total = part if total is None else total + part
                 for k, (arg, idx, J) in enumerate(zip(rg.arguments, rg.indices, Js)):
-                    jac_parts[k].append(self._tangent(arg, values, idx[a:b], J))
+                    J = self._tangent(arg, values, idx[a:b], J)
+                    if narrow is None:
+                        jac_parts[k].append(J)
+                        continue
+                    if stored[k] is None:
+                        stored[k] = torch.empty((rg.num_residuals, *J.shape[1:]), dtype=narrow, device=J.device)
+                    stored[k][a:b] = J  # rounded to the storage dtype
                 res_parts.append(r)
-            groups.append(GroupLinearization(rg, _cat(res_parts), [_cat(p) for p in jac_parts]))
+            jacobians = [_cat(p) for p in jac_parts] if narrow is None else stored
+            groups.append(GroupLinearization(rg, _cat(res_parts), jacobians))
         if total is None:
             total = torch.zeros((), dtype=self._dtype(), device=next(iter(values.values())).device)
         return Linearization(self.problem, groups, total, num_threads=self.num_threads)

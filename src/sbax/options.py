@@ -89,6 +89,9 @@ class SolverOptions:
             "gradient_tolerance": f"{tr.gradient_tolerance:g}",
             "parameter_tolerance": f"{tr.parameter_tolerance:g}",
             "num_threads": self.execution.num_threads,
+            # only where set, so the summaries and checkpoint fingerprints of other solves are unchanged
+            **({"jacobian_dtype": str(self.evaluator.jacobian_dtype).removeprefix("torch.")}
+               if self.evaluator.jacobian_dtype is not None else {}),
             **({"clustering": str(self.clustering.clustering_type),
                 "max_cluster_size": str(self.clustering.max_cluster_size or "inf"),
                 "correction": str(self.stba.correction),

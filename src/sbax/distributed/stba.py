@@ -53,7 +53,7 @@ import numpy as np
 import torch
 
 from sbax.clustering import ModularityType, StochasticClusteringOptions, camera_graph, stochastic_graph_clustering
-from sbax.evaluator import EvaluatorOptions
+from sbax.evaluator import EvaluatorOptions, widened
 from sbax.linear_solvers.base import LinearSolver, LinearSolverOptions, LinearSolverSummary, LinearSolverTermination
 from sbax.linear_solvers.cluster_schur import ClusterSchurSolver, ClusterSolveType, StepModel
 from sbax.minimizers.stba import StbaDriver
@@ -258,10 +258,12 @@ class ShardWorker:
         self._linearize(key, box)
         lin = self.lin
         V = lin.groups[0].jacobians[self.e_pos]
-        C = torch.zeros(self.problem.parameter_groups[self.e_name].num_blocks, 3, 3, dtype=V.dtype)
+        dt = lin.groups[0].residuals.dtype  # the blocks may be stored narrower (float32): widened chunk by chunk
+        C = torch.zeros(self.problem.parameter_groups[self.e_name].num_blocks, 3, 3, dtype=dt)
         step = lin.CHUNK
         for a in range(0, V.shape[0], step):  # chunks of residuals, as the linearisation's own products
-            C.index_add_(0, self.point_index[a:a + step], V[a:a + step].transpose(1, 2) @ V[a:a + step])
+            Vc = widened(V[a:a + step], C)
+            C.index_add_(0, self.point_index[a:a + step], Vc.transpose(1, 2) @ Vc)
         g, cn = lin.gradient, lin.jacobian_column_norms_squared()
         return {"cost": float(lin.cost), "g_c": g[self.c_name].numpy(), "g_p": g[self.e_name].numpy(),
                 "cn_c": cn[self.c_name].numpy(), "cn_p": cn[self.e_name].numpy(), "C_p": C.numpy()}

@@ -5,6 +5,10 @@ parameter block ``idx[i]``). The torch code in the evaluator (``index_add_`` of 
 products) is the reference and the CUDA path; these are the same sums without the
 [q, D] temporaries, in parallel over chunks of residuals. A scatter-add chunk writes its own
 copy of the output, and the copies are summed, so no two threads write the same memory.
+
+J may be stored narrower than y, x and the output (float32 blocks in a float64 solve): each
+entry of J is widened to the output's dtype before it multiplies (``dtype.type(J[...])``, a
+no-op where the dtypes agree), so the sums are float64 sums of the rounded blocks.
 """
 
 from __future__ import annotations
@@ -27,17 +31,17 @@ def scatter_jt_add(J, y, idx, out):
         for rr in range(R):
             yr = y[i, rr]
             for d in range(D):
-                out[k, d] += J[i, rr, d] * yr
+                out[k, d] += out.dtype.type(J[i, rr, d]) * yr
 
 
 @njit(parallel=True, fastmath={"contract", "reassoc"})
 def scatter_jt(J, y, idx, num_blocks, squared, num_chunks):
     """out[k] = Σ_{i: idx[i] = k} J_iᵀ y_i, or with ``squared`` Σ_i Σ_r J_i[r, :]² (diag(JᵀJ));
-    returns out [num_blocks, D]."""
+    returns out [num_blocks, D] in y's dtype."""
     q = J.shape[0]
     R = J.shape[1]
     D = J.shape[2]
-    parts = np.zeros((num_chunks, num_blocks, D), dtype=J.dtype)
+    parts = np.zeros((num_chunks, num_blocks, D), dtype=y.dtype)
     for c in nb.prange(num_chunks):
         out = parts[c]
         for i in range((q * c) // num_chunks, (q * (c + 1)) // num_chunks):
@@ -45,7 +49,7 @@ def scatter_jt(J, y, idx, num_blocks, squared, num_chunks):
             for rr in range(R):
                 yr = y[i, rr]
                 for d in range(D):
-                    v = J[i, rr, d]
+                    v = parts.dtype.type(J[i, rr, d])
                     out[k, d] += v * v if squared else v * yr
     for c in range(1, num_chunks):
         parts[0] += parts[c]
@@ -63,5 +67,5 @@ def gather_j(J, x, idx, y):
         for rr in range(R):
             s = 0.0
             for d in range(D):
-                s += J[i, rr, d] * x[k, d]
+                s += x.dtype.type(J[i, rr, d]) * x[k, d]
             y[i, rr] += s

@@ -11,6 +11,11 @@ S is stored as upper-triangular blocks in one flat array; ``pair_slot[k, a, b]``
 offset of the block that pair k's argument combination (a, b) adds to (−1: skip, covered by
 its transpose). Points are split into ``num_chunks`` ranges, each accumulating into its own
 copy of S, so that threads never write the same memory; the copies are summed at the end.
+
+The Jacobian blocks W and V may be float32 (mixed-precision storage, ``EvaluatorOptions.jacobian_dtype``):
+every read of them is widened to float64 (``np.float64(W[...])``, exact, a no-op for float64
+blocks) before it multiplies, and every accumulator and output here is float64. A kernel given
+float32 blocks therefore returns, bit for bit, what it returns given those blocks widened.
 """
 
 from __future__ import annotations
@@ -72,18 +77,18 @@ def schur_eliminate(
                 for a in range(e):
                     acc = 0.0
                     for rr in range(R):
-                        acc += V[i, rr, a] * r[i, rr]
+                        acc += np.float64(V[i, rr, a]) * r[i, rr]
                     ge[a] += acc
                     for b in range(e):
                         acc = 0.0
                         for rr in range(R):
-                            acc += V[i, rr, a] * V[i, rr, b]
+                            acc += np.float64(V[i, rr, a]) * np.float64(V[i, rr, b])
                         C[a, b] += acc
                 for c in range(D):
                     for b in range(e):
                         acc = 0.0
                         for rr in range(R):
-                            acc += W[i, rr, c] * V[i, rr, b]
+                            acc += np.float64(W[i, rr, c]) * np.float64(V[i, rr, b])
                         E[k, c, b] = acc
             # C^-1 by Cholesky (C is SPD when the point is constrained or damped).
             if not _spd_inverse(C, L, Ci):
@@ -135,9 +140,9 @@ def schur_eliminate(
                             if k1 == k2:
                                 for rr in range(R):
                                     for x in range(da):
-                                        wx = W[i, rr, oa + x]
+                                        wx = np.float64(W[i, rr, oa + x])
                                         for y in range(db):
-                                            X[x, y] += wx * W[j, rr, ob + y]
+                                            X[x, y] += wx * np.float64(W[j, rr, ob + y])
                             if row < col:
                                 for x in range(da):
                                     for y in range(db):
@@ -232,9 +237,9 @@ def _accumulate_point(W, V, r, order, s0, t, Et, C, g):
     for k in range(t):
         i = order[s0 + k]
         for rr in range(R):
-            v0 = V[i, rr, 0]
-            v1 = V[i, rr, 1]
-            v2 = V[i, rr, 2]
+            v0 = np.float64(V[i, rr, 0])
+            v1 = np.float64(V[i, rr, 1])
+            v2 = np.float64(V[i, rr, 2])
             rv = r[i, rr]
             g0 += v0 * rv
             g1 += v1 * rv
@@ -250,9 +255,9 @@ def _accumulate_point(W, V, r, order, s0, t, Et, C, g):
                 Et[k, b, c] = 0.0
         for rr in range(R):
             for b in range(3):
-                vb = V[i, rr, b]
+                vb = np.float64(V[i, rr, b])
                 for c in range(D):
-                    Et[k, b, c] += W[i, rr, c] * vb
+                    Et[k, b, c] += np.float64(W[i, rr, c]) * vb
     C[0, 0] = c00
     C[0, 1] = c01
     C[0, 2] = c02
@@ -312,9 +317,9 @@ def _block_update(S, blk, ld, f0v, f1v, f2v, e0v, e1v, e2v, W, i, add_wtw):
         if add_wtw:
             for rr in range(R):
                 wr = W[i, rr]
-                wx = wr[x]
+                wx = np.float64(wr[x])
                 for y in range(D):
-                    row[y] += wx * wr[y]
+                    row[y] += wx * np.float64(wr[y])
 
 @njit(parallel=True, fastmath={"contract", "reassoc"})
 def schur_eliminate_ba(W, V, r, ptr, order, row_ptr, col_idx, blk, damp_e, f_scalar, num_f_scalars, flat_size,
@@ -445,11 +450,11 @@ def implicit_schur_apply(W, V, Cinv, ptr, order, cam, damp_f, x, num_chunks, max
                 for rr in range(R):
                     acc = 0.0
                     for col in range(D):
-                        acc += W[i, rr, col] * x[c, col]
+                        acc += np.float64(W[i, rr, col]) * x[c, col]
                     u[k, rr] = acc
-                    z0 += V[i, rr, 0] * acc
-                    z1 += V[i, rr, 1] * acc
-                    z2 += V[i, rr, 2] * acc
+                    z0 += np.float64(V[i, rr, 0]) * acc
+                    z1 += np.float64(V[i, rr, 1]) * acc
+                    z2 += np.float64(V[i, rr, 2]) * acc
             v0 = Cinv[p, 0, 0] * z0 + Cinv[p, 0, 1] * z1 + Cinv[p, 0, 2] * z2
             v1 = Cinv[p, 1, 0] * z0 + Cinv[p, 1, 1] * z1 + Cinv[p, 1, 2] * z2
             v2 = Cinv[p, 2, 0] * z0 + Cinv[p, 2, 1] * z1 + Cinv[p, 2, 2] * z2
@@ -457,9 +462,10 @@ def implicit_schur_apply(W, V, Cinv, ptr, order, cam, damp_f, x, num_chunks, max
                 i = order[s0 + k]
                 c = cam[i]
                 for rr in range(R):
-                    w = u[k, rr] - (V[i, rr, 0] * v0 + V[i, rr, 1] * v1 + V[i, rr, 2] * v2)
+                    w = u[k, rr] - (np.float64(V[i, rr, 0]) * v0 + np.float64(V[i, rr, 1]) * v1
+                                    + np.float64(V[i, rr, 2]) * v2)
                     for col in range(D):
-                        y[c, col] += W[i, rr, col] * w
+                        y[c, col] += np.float64(W[i, rr, col]) * w
     out = parts[0]
     for chunk in range(1, num_chunks):
         out += parts[chunk]
@@ -492,17 +498,17 @@ def camera_diagonal_blocks(W, V, Cinv, cam, pt, num_cameras, with_schur, num_chu
             for rr in range(R):
                 wi = W[i, rr]
                 for x in range(D):
-                    wx = wi[x]
+                    wx = np.float64(wi[x])
                     row = blk[x]
                     for y in range(D):
-                        row[y] += wx * wi[y]
+                        row[y] += wx * np.float64(wi[y])
             if with_schur:
                 p = pt[i]
                 for x in range(D):
                     for b in range(3):
                         acc = 0.0
                         for rr in range(R):
-                            acc += W[i, rr, x] * V[i, rr, b]
+                            acc += np.float64(W[i, rr, x]) * np.float64(V[i, rr, b])
                         E[x, b] = acc
                 for x in range(D):
                     for b in range(3):

@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import torch
 
+from sbax.evaluator import widened
 from sbax.linear_solvers.base import LinearSolver, LinearSolverSummary, LinearSolverTermination, TangentLayout
 
 
@@ -27,8 +28,9 @@ def dense_normal_matrix(lin, layout: TangentLayout, positions=None) -> torch.Ten
     if positions is None:
         positions = normal_positions(lin.problem, layout)
     for gl, pos in zip(lin.groups, positions):
-        for a, Ja in enumerate(gl.jacobians):
-            for b, Jb in enumerate(gl.jacobians):
+        Js = [widened(J, H) for J in gl.jacobians]  # float32 storage: widened to the matrix's dtype
+        for a, Ja in enumerate(Js):
+            for b, Jb in enumerate(Js):
                 blocks = Ja.transpose(1, 2) @ Jb  # [q, da, db]
                 flat.index_add_(0, pos[a][b], blocks.reshape(-1))
     return H

@@ -23,6 +23,7 @@ import numpy as np
 import torch
 
 from sbax.chunking import MIN_PARALLEL_PCG_POINTS, num_chunks
+from sbax.evaluator import einsum_widened, widened
 from sbax.linear_solvers.base import (
     LinearSolver,
     LinearSolverOptions,
@@ -122,13 +123,16 @@ class ImplicitSchur:
         self.f_pos = [k for k, a in enumerate(rg.arguments) if a != e_name]
         self.f_names = [n for n in problem.parameter_groups if n != e_name]
         self.damping = damping
+        # The products' dtype: the parameters'. The blocks may be stored narrower (float32 storage in a
+        # float64 solve); every product below widens them chunk by chunk (sbax.evaluator.einsum_widened).
+        self.dtype = dt = damping[e_name].dtype
         V = self.gl.jacobians[self.e_pos]
         self.V = V
         e_idx = rg.indices[self.e_pos]
         self.e_idx = e_idx
         ge = problem.parameter_groups[e_name]
-        C = torch.zeros(ge.num_blocks, ge.block_size, ge.block_size, dtype=V.dtype, device=V.device)
-        C.index_add_(0, e_idx, V.transpose(1, 2) @ V)
+        C = torch.zeros(ge.num_blocks, ge.block_size, ge.block_size, dtype=dt, device=V.device)
+        C.index_add_(0, e_idx, V.transpose(1, 2) @ V if V.dtype == dt else einsum_widened("qre,qrf->qef", V, V, dtype=dt))
         C = C + torch.diag_embed(damping[e_name])
         L, info = torch.linalg.cholesky_ex(C)
         self.ok = bool((info == 0).all())
@@ -138,27 +142,35 @@ class ImplicitSchur:
     def _jf(self, x):
         y = torch.zeros_like(self.gl.residuals)
         for k in self.f_pos:
-            y += torch.einsum("qrd,qd->qr", self.gl.jacobians[k], x[self.rg.arguments[k]][self.rg.indices[k]])
+            y += einsum_widened("qrd,qd->qr", self.gl.jacobians[k], x[self.rg.arguments[k]][self.rg.indices[k]],
+                                dtype=self.dtype)
         return y
 
     def _jft(self, y):
         out = {n: torch.zeros_like(self.damping[n]) for n in self.f_names}
         for k in self.f_pos:
             arg = self.rg.arguments[k]
-            out[arg].index_add_(0, self.rg.indices[k], torch.einsum("qrd,qr->qd", self.gl.jacobians[k], y))
+            out[arg].index_add_(0, self.rg.indices[k], einsum_widened("qrd,qr->qd", self.gl.jacobians[k], y,
+                                                                       dtype=self.dtype))
         return out
 
     def _c_inv_vt(self, y):
         z = torch.zeros(self.Cinv.shape[0], self.Cinv.shape[1], dtype=y.dtype, device=y.device)
-        z.index_add_(0, self.e_idx, torch.einsum("qre,qr->qe", self.V, y))
+        z.index_add_(0, self.e_idx, einsum_widened("qre,qr->qe", self.V, y, dtype=self.dtype))
         return torch.einsum("nab,nb->na", self.Cinv, z)
 
-    def compiled(self, order_ptr):
-        """Switches ``apply`` to the numba kernel (CPU, float64, one camera-side argument, 3-d points)."""
+    def _kernel_applies(self) -> bool:
+        """The numba kernels serve: CPU, float64 products (blocks stored in float64 or float32, which
+        they widen), one camera-side argument, 3-d points."""
         from sbax import kernels
 
-        if not (len(self.f_pos) == 1 and self.V.shape[2] == 3 and kernels.use_kernels(self.V)
-                and self.V.dtype == torch.float64):
+        return (len(self.f_pos) == 1 and self.V.shape[2] == 3 and kernels.use_kernels(self.V)
+                and self.dtype == torch.float64 and self.V.dtype in (torch.float32, torch.float64)
+                and self.gl.jacobians[self.f_pos[0]].dtype in (torch.float32, torch.float64))
+
+    def compiled(self, order_ptr):
+        """Switches ``apply`` to the numba kernel where it serves (:meth:`_kernel_applies`)."""
+        if not self._kernel_applies():
             return self
         from sbax.kernels.schur import implicit_schur_apply
 
@@ -181,7 +193,7 @@ class ImplicitSchur:
     def apply(self, x):
         y = self._jf(x)
         u = self._c_inv_vt(y)
-        v = torch.einsum("qre,qe->qr", self.V, u[self.e_idx])
+        v = einsum_widened("qre,qe->qr", self.V, u[self.e_idx], dtype=self.dtype)
         out = self._jft(y - v)
         return {n: out[n] + self.damping[n] * x[n] for n in out}
 
@@ -190,24 +202,21 @@ class ImplicitSchur:
         g = self.lin.gradient
         ge = g[self.e_name]
         u = torch.einsum("nab,nb->na", self.Cinv, ge)
-        v = torch.einsum("qre,qe->qr", self.V, u[self.e_idx])
+        v = einsum_widened("qre,qe->qr", self.V, u[self.e_idx], dtype=self.dtype)
         Ecg = self._jft(v)
         return {n: -g[n] + Ecg[n] for n in self.f_names}
 
     def back_substitute(self, df):
         y = self._jf(df)
         z = torch.zeros_like(self.lin.gradient[self.e_name])
-        z.index_add_(0, self.e_idx, torch.einsum("qre,qr->qe", self.V, y))
+        z.index_add_(0, self.e_idx, einsum_widened("qre,qr->qe", self.V, y, dtype=self.dtype))
         return torch.einsum("nab,nb->na", self.Cinv, -self.lin.gradient[self.e_name] - z)
 
     CHUNK = 1 << 17  # residuals per chunk of the [q, d, d] products below (bounded temporaries)
 
     def _compiled_blocks(self, with_schur: bool):
         """The camera diagonal blocks from the numba kernel, or None when it does not apply."""
-        from sbax import kernels
-
-        if not (len(self.f_pos) == 1 and self.V.shape[2] == 3 and kernels.use_kernels(self.V)
-                and self.V.dtype == torch.float64):
+        if not self._kernel_applies():
             return None
         from sbax.kernels.schur import camera_diagonal_blocks
 
@@ -233,7 +242,7 @@ class ImplicitSchur:
             J = self.gl.jacobians[k]
             idx = self.rg.indices[k]
             for a in range(0, J.shape[0], self.CHUNK):
-                Jc = J[a : a + self.CHUNK]
+                Jc = widened(J[a : a + self.CHUNK], out[self.rg.arguments[k]])
                 out[self.rg.arguments[k]].index_add_(0, idx[a : a + self.CHUNK], Jc.transpose(1, 2) @ Jc)
         return out
 
@@ -249,7 +258,7 @@ class ImplicitSchur:
             idx = self.rg.indices[k]
             for a in range(0, J.shape[0], self.CHUNK):
                 b = a + self.CHUNK
-                E = J[a:b].transpose(1, 2) @ self.V[a:b]  # [chunk, d, e]
+                E = widened(J[a:b], self.Cinv).transpose(1, 2) @ widened(self.V[a:b], self.Cinv)  # [chunk, d, e]
                 out[self.rg.arguments[k]].index_add_(0, idx[a:b], -(E @ self.Cinv[self.e_idx[a:b]] @ E.transpose(1, 2)))
         return out
 
@@ -362,8 +371,8 @@ class IterativeSchurSolver(LinearSolver):
                                    for a in (label, slot, oi[keep], oj[keep])) + (int(counts.max()),)
         label, slot, oi, oj, size = self._clusters
         num_clusters = int(label.max()) + 1
-        J = S_op.gl.jacobians[fk]
-        E = J.transpose(1, 2) @ S_op.V  # [q, d, e]
+        J = widened(S_op.gl.jacobians[fk], S_op.Cinv)  # float32 storage: a float64 copy, as large as E below
+        E = J.transpose(1, 2) @ widened(S_op.V, S_op.Cinv)  # [q, d, e]
         F = E @ S_op.Cinv[S_op.e_idx]
         blocks = -(F[oi] @ E[oj].transpose(1, 2))  # [P', d, d]
         ci = torch.as_tensor(cams_np, device=dev)[oi]

@@ -26,6 +26,7 @@ import scipy.sparse as sp
 import torch
 
 from sbax.chunking import MIN_PARALLEL_POINTS, num_chunks
+from sbax.evaluator import einsum_widened
 from sbax.linear_solvers.base import (
     LinearSolver,
     LinearSolverOptions,
@@ -334,16 +335,21 @@ class SchurStructure:
         return sp.csc_matrix((flat[self.csc_perm], self.csc_indices, self.csc_indptr), shape=(self.num_f_scalars,) * 2)
 
 
+_KERNEL_BLOCK_DTYPES = (torch.float32, torch.float64)
+
+
 def eliminate(structure: SchurStructure, lin, damping, num_threads: int = 2):
     """Runs the elimination kernel. Returns (S_flat, rhs, Cinv [n, e, e], g_e [n, e], ok) in NumPy."""
     from sbax.kernels.schur import schur_eliminate, schur_eliminate_ba
 
     gl = lin.groups[0]
-    # CHOLMOD runs on the CPU in float64: tensors on another device or in float32 are copied.
+    # CHOLMOD runs on the CPU in float64: tensors on another device or in float32 are copied. The
+    # Jacobian blocks go to the kernel as stored (float64 or float32: it widens every entry it reads).
     host = lambda t: t.detach().to("cpu", torch.float64).contiguous().numpy()  # noqa: E731
-    W = host(gl.jacobians[structure.f_pos[0]] if len(structure.f_pos) == 1
-             else torch.cat([gl.jacobians[k] for k in structure.f_pos], -1))
-    V = host(gl.jacobians[structure.e_pos])
+    blocks = lambda t: t.detach().to("cpu").contiguous().numpy() if t.dtype in _KERNEL_BLOCK_DTYPES else host(t)  # noqa: E731
+    W = blocks(gl.jacobians[structure.f_pos[0]] if len(structure.f_pos) == 1
+               else torch.cat([gl.jacobians[k] for k in structure.f_pos], -1))
+    V = blocks(gl.jacobians[structure.e_pos])
     r = host(gl.residuals)
     damp_e = host(damping[structure.e_name])
     chunks = num_chunks(structure.num_points, num_threads, parallel_from=MIN_PARALLEL_POINTS)
@@ -370,11 +376,13 @@ def back_substitute(structure: SchurStructure, lin, df: dict[str, torch.Tensor],
     """Δe = C⁻¹ (−g_e − Eᵀ Δf), vectorised."""
     gl = lin.groups[0]
     rg = structure.residual_group
+    dt = gl.residuals.dtype  # the products' dtype (the blocks may be stored narrower: widened chunk by chunk)
     y = torch.zeros_like(gl.residuals)
     for k in structure.f_pos:
-        y += torch.einsum("qrd,qd->qr", gl.jacobians[k], df[rg.arguments[k]][rg.indices[k]])
+        y += einsum_widened("qrd,qd->qr", gl.jacobians[k], df[rg.arguments[k]][rg.indices[k]], dtype=dt)
     z = torch.zeros_like(g_e)
-    z.index_add_(0, rg.indices[structure.e_pos], torch.einsum("qre,qr->qe", gl.jacobians[structure.e_pos], y))
+    z.index_add_(0, rg.indices[structure.e_pos], einsum_widened("qre,qr->qe", gl.jacobians[structure.e_pos], y,
+                                                                dtype=dt))
     return torch.einsum("nab,nb->na", Cinv, -g_e - z)
 
 

@@ -17,6 +17,7 @@ import numpy as np
 import scipy.sparse as sp
 import torch
 
+from sbax.evaluator import widened
 from sbax.linear_solvers.base import (
     LinearSolver,
     LinearSolverOptions,
@@ -64,7 +65,8 @@ class NormalStructure:
         parts = []
         for g, a, b, lower in self.pairs:
             gl = lin.groups[g]
-            blocks = gl.jacobians[a].transpose(1, 2) @ gl.jacobians[b]  # [q, d_a, d_b]
+            Ja, Jb = (widened(J, gl.residuals) for J in (gl.jacobians[a], gl.jacobians[b]))  # float32 storage: widened
+            blocks = Ja.transpose(1, 2) @ Jb  # [q, d_a, d_b]
             parts.append(blocks.reshape(-1)[lower.to(blocks.device)])
         entries = torch.cat(parts).detach().cpu().to(torch.float64).numpy() if parts else np.zeros(0)
         values = np.bincount(self.inverse, weights=entries, minlength=self.nnz)
