@@ -67,6 +67,8 @@ def test_solve_colmap_writes_colmap(tmp_path):
     (["--linear-solver", "qr"], "invalid choice"),
     (["--loss", "l9:1"], "unknown loss"),
     (["--device", "cuda:7"], "CUDA"),
+    (["--jacobian-dtype", "float16"], "invalid choice"),
+    (["--dtype", "float32", "--jacobian-dtype", "float64"], "wider than the parameters"),
 ])
 def test_bad_options_exit_2(ladybug_subset, args, words):
     if args[0] == "--device":
@@ -117,6 +119,18 @@ def _choices(parser, path=()):
     return found
 
 
+def test_jacobian_dtype_float32_solves_and_a_bad_value_is_argparses_one_line_error(ladybug_subset, tmp_path):
+    out = sbax("solve", ladybug_subset, "--jacobian-dtype", "float32", "--max-iterations", "3",
+               "--report-json", tmp_path / "r.json", "--verbose", "0")
+    assert out.returncode == 0, out.stderr
+    report = json.loads((tmp_path / "r.json").read_text())
+    assert report["options_given"]["jacobian_dtype"] == "float32"
+    assert report["final_cost"] < report["initial_cost"]
+    out = sbax("solve", ladybug_subset, "--jacobian-dtype", "f32")
+    assert out.returncode == 2 and out.stderr.splitlines() == [
+        "sbax: error: solve: argument --jacobian-dtype: invalid choice: 'f32' (choose from 'float64', 'float32')"]
+
+
 def test_every_enum_backed_option_offers_exactly_its_enums_values():
     from sbax.cli import build_parser
     from sbax.clustering import ClusteringType
@@ -151,7 +165,8 @@ def test_every_enum_backed_option_offers_exactly_its_enums_values():
         ("check-jacobians", "--rotation-update"): RotationUpdate, ("synth", "--kind"): SceneKind,
         ("view", "--color"): Colouring, ("plot-scene", "--color"): Colouring,
     }
-    no_enum = {("solve", "--sparse-library"), ("solve", "--dtype"), ("solve", "--verbose"), ("warm-up", "--verbose"),
+    no_enum = {("solve", "--sparse-library"), ("solve", "--dtype"), ("solve", "--jacobian-dtype"), ("solve", "--verbose"),
+               ("warm-up", "--verbose"),
                ("convert", "--format")}
     choices = _choices(build_parser())
     assert set(choices) == set(enum_backed) | no_enum, "an option with choices is neither enum-backed nor listed as not"
