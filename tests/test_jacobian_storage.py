@@ -13,7 +13,7 @@ import pytest
 import torch
 
 from sbax.ba import BundleAdjustmentOptions, problem_from_scene
-from sbax.evaluator import Evaluator, EvaluatorOptions, einsum_widened
+from sbax.evaluator import Evaluator, EvaluatorOptions, j_rows, jt_rows_into
 from sbax.io.bal import read_bal
 from sbax.linear_solvers import LinearSolverOptions
 from sbax.linear_solvers.iterative import ImplicitSchur, IterativeSchurSolver
@@ -107,13 +107,21 @@ def test_implicit_schur_products_from_float32_storage(linearizations, compiled):
     _close(got.block_diagonal_b()["cameras"], want.block_diagonal_b()["cameras"])
 
 
-def test_einsum_widened_chunks_equal_one_call():
+@pytest.mark.parametrize("q", [1001, 5003], ids=["torch", "numba"])
+def test_row_products_of_float32_blocks_equal_those_of_the_widened_blocks(q):
+    """j_rows and jt_rows_into on float32 blocks (torch in chunks below COMPILED_MIN_ROWS rows, the
+    compiled kernels above) against torch's float64 products of the widened blocks."""
     gen = torch.Generator().manual_seed(2)
-    J = torch.randn(1001, 2, 9, generator=gen).to(torch.float32)
-    x = torch.randn(1001, 9, dtype=torch.float64, generator=gen)
-    got = einsum_widened("qrd,qd->qr", J, x, dtype=torch.float64, chunk=100)
+    J = torch.randn(q, 2, 9, generator=gen).to(torch.float32)
+    x = torch.randn(50, 9, dtype=torch.float64, generator=gen)
+    y = torch.randn(q, 2, dtype=torch.float64, generator=gen)
+    idx = torch.randint(0, 50, (q,), generator=gen)
+    got = j_rows(J, x, idx, chunk=100)
     assert got.dtype == torch.float64
-    _close(got, torch.einsum("qrd,qd->qr", J.to(torch.float64), x))
+    _close(got, torch.einsum("qrd,qd->qr", J.to(torch.float64), x[idx]))
+    out = torch.zeros(50, 9, dtype=torch.float64)
+    jt_rows_into(out, idx, J, y, num_threads=2)
+    _close(out, torch.zeros(50, 9, dtype=torch.float64).index_add_(0, idx, torch.einsum("qrd,qr->qd", J.double(), y)))
 
 
 @pytest.mark.parametrize("linear_solver", ["iterative-schur", "sparse-schur"])

@@ -186,15 +186,34 @@ def widened(J: torch.Tensor, like: torch.Tensor) -> torch.Tensor:
     return J if J.dtype == like.dtype else J.to(like.dtype)
 
 
-def einsum_widened(spec: str, *operands: torch.Tensor, dtype: torch.dtype, chunk: int = 1 << 18) -> torch.Tensor:
-    """``torch.einsum(spec, *operands)`` in ``dtype`` for operands whose first axis is the residual
-    (stored Jacobian blocks and per-residual rows): one call where every operand has ``dtype``, else
-    ``chunk`` rows at a time, each chunk widened, so no widened copy of a whole block is made."""
-    if all(t.dtype == dtype for t in operands):
-        return torch.einsum(spec, *operands)
-    q = operands[0].shape[0]
-    parts = [torch.einsum(spec, *(t[a:a + chunk].to(dtype) for t in operands)) for a in range(0, q, chunk)]
-    return _cat(parts) if parts else torch.einsum(spec, *(t.to(dtype) for t in operands))
+def j_rows(J: torch.Tensor, x: torch.Tensor, idx: torch.Tensor, *, chunk: int = 1 << 18) -> torch.Tensor:
+    """J_i x[idx[i]] for every residual i, ``[q, R]`` in x's dtype. Blocks in x's dtype: torch's
+    ``einsum`` on the gathered rows, as the solvers always did. Blocks stored narrower (float32): the
+    compiled kernel for CPU tensors of at least ``COMPILED_MIN_ROWS`` rows (no ``[q, d]`` gather),
+    else torch ``chunk`` rows at a time, each chunk widened: no wide copy of a whole block."""
+    if J.dtype == x.dtype:
+        return torch.einsum("qrd,qd->qr", J, x[idx])
+    y = torch.zeros(J.shape[0], J.shape[1], dtype=x.dtype, device=x.device)
+    if idx.shape[0] >= COMPILED_MIN_ROWS and use_kernels(J, x) and x.dtype in (torch.float32, torch.float64):
+        from sbax.kernels.products import gather_j
+
+        gather_j(_host(J), _host(x), _host(idx), y.numpy())
+        return y
+    for a in range(0, idx.shape[0], chunk):
+        b = min(idx.shape[0], a + chunk)
+        y[a:b] = torch.einsum("qrd,qd->qr", J[a:b].to(x.dtype), x[idx[a:b]])
+    return y
+
+
+def jt_rows_into(out: torch.Tensor, idx: torch.Tensor, J: torch.Tensor, y: torch.Tensor, *,
+                 num_threads: int = 1) -> None:
+    """out[idx[i]] += J_iᵀ y_i. Blocks in out's dtype: ``index_add_`` of torch's ``einsum``, as the
+    solvers always did; blocks stored narrower: :func:`scatter_jt_into` (compiled, or torch chunk by
+    chunk, each chunk widened)."""
+    if J.dtype == out.dtype:
+        out.index_add_(0, idx, torch.einsum("qrd,qr->qd", J, y))
+    else:
+        scatter_jt_into(out, idx, J, y, False, num_threads=num_threads)
 
 
 def _host(t: torch.Tensor):

@@ -23,7 +23,7 @@ import numpy as np
 import torch
 
 from sbax.chunking import MIN_PARALLEL_PCG_POINTS, num_chunks
-from sbax.evaluator import einsum_widened, widened
+from sbax.evaluator import j_rows, jt_rows_into, widened
 from sbax.linear_solvers.base import (
     LinearSolver,
     LinearSolverOptions,
@@ -124,7 +124,7 @@ class ImplicitSchur:
         self.f_names = [n for n in problem.parameter_groups if n != e_name]
         self.damping = damping
         # The products' dtype: the parameters'. The blocks may be stored narrower (float32 storage in a
-        # float64 solve); every product below widens them chunk by chunk (sbax.evaluator.einsum_widened).
+        # float64 solve): every product below widens them as it reads them (sbax.evaluator.j_rows, jt_rows_into).
         self.dtype = dt = damping[e_name].dtype
         V = self.gl.jacobians[self.e_pos]
         self.V = V
@@ -132,7 +132,12 @@ class ImplicitSchur:
         self.e_idx = e_idx
         ge = problem.parameter_groups[e_name]
         C = torch.zeros(ge.num_blocks, ge.block_size, ge.block_size, dtype=dt, device=V.device)
-        C.index_add_(0, e_idx, V.transpose(1, 2) @ V if V.dtype == dt else einsum_widened("qre,qrf->qef", V, V, dtype=dt))
+        if V.dtype == dt:
+            C.index_add_(0, e_idx, V.transpose(1, 2) @ V)
+        else:  # chunk by chunk, widened: no [q, e, e] temporary
+            for a in range(0, V.shape[0], self.CHUNK):
+                Vc = V[a:a + self.CHUNK].to(dt)
+                C.index_add_(0, e_idx[a:a + self.CHUNK], Vc.transpose(1, 2) @ Vc)
         C = C + torch.diag_embed(damping[e_name])
         L, info = torch.linalg.cholesky_ex(C)
         self.ok = bool((info == 0).all())
@@ -142,21 +147,19 @@ class ImplicitSchur:
     def _jf(self, x):
         y = torch.zeros_like(self.gl.residuals)
         for k in self.f_pos:
-            y += einsum_widened("qrd,qd->qr", self.gl.jacobians[k], x[self.rg.arguments[k]][self.rg.indices[k]],
-                                dtype=self.dtype)
+            y += j_rows(self.gl.jacobians[k], x[self.rg.arguments[k]], self.rg.indices[k])
         return y
 
     def _jft(self, y):
         out = {n: torch.zeros_like(self.damping[n]) for n in self.f_names}
         for k in self.f_pos:
             arg = self.rg.arguments[k]
-            out[arg].index_add_(0, self.rg.indices[k], einsum_widened("qrd,qr->qd", self.gl.jacobians[k], y,
-                                                                       dtype=self.dtype))
+            jt_rows_into(out[arg], self.rg.indices[k], self.gl.jacobians[k], y, num_threads=self.num_threads)
         return out
 
     def _c_inv_vt(self, y):
         z = torch.zeros(self.Cinv.shape[0], self.Cinv.shape[1], dtype=y.dtype, device=y.device)
-        z.index_add_(0, self.e_idx, einsum_widened("qre,qr->qe", self.V, y, dtype=self.dtype))
+        jt_rows_into(z, self.e_idx, self.V, y, num_threads=self.num_threads)
         return torch.einsum("nab,nb->na", self.Cinv, z)
 
     def _kernel_applies(self) -> bool:
@@ -193,7 +196,7 @@ class ImplicitSchur:
     def apply(self, x):
         y = self._jf(x)
         u = self._c_inv_vt(y)
-        v = einsum_widened("qre,qe->qr", self.V, u[self.e_idx], dtype=self.dtype)
+        v = j_rows(self.V, u, self.e_idx)
         out = self._jft(y - v)
         return {n: out[n] + self.damping[n] * x[n] for n in out}
 
@@ -202,14 +205,14 @@ class ImplicitSchur:
         g = self.lin.gradient
         ge = g[self.e_name]
         u = torch.einsum("nab,nb->na", self.Cinv, ge)
-        v = einsum_widened("qre,qe->qr", self.V, u[self.e_idx], dtype=self.dtype)
+        v = j_rows(self.V, u, self.e_idx)
         Ecg = self._jft(v)
         return {n: -g[n] + Ecg[n] for n in self.f_names}
 
     def back_substitute(self, df):
         y = self._jf(df)
         z = torch.zeros_like(self.lin.gradient[self.e_name])
-        z.index_add_(0, self.e_idx, einsum_widened("qre,qr->qe", self.V, y, dtype=self.dtype))
+        jt_rows_into(z, self.e_idx, self.V, y, num_threads=self.num_threads)
         return torch.einsum("nab,nb->na", self.Cinv, -self.lin.gradient[self.e_name] - z)
 
     CHUNK = 1 << 17  # residuals per chunk of the [q, d, d] products below (bounded temporaries)

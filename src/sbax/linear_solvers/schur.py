@@ -26,7 +26,7 @@ import scipy.sparse as sp
 import torch
 
 from sbax.chunking import MIN_PARALLEL_POINTS, num_chunks
-from sbax.evaluator import einsum_widened
+from sbax.evaluator import j_rows, jt_rows_into
 from sbax.linear_solvers.base import (
     LinearSolver,
     LinearSolverOptions,
@@ -376,13 +376,11 @@ def back_substitute(structure: SchurStructure, lin, df: dict[str, torch.Tensor],
     """Δe = C⁻¹ (−g_e − Eᵀ Δf), vectorised."""
     gl = lin.groups[0]
     rg = structure.residual_group
-    dt = gl.residuals.dtype  # the products' dtype (the blocks may be stored narrower: widened chunk by chunk)
-    y = torch.zeros_like(gl.residuals)
+    y = torch.zeros_like(gl.residuals)  # the blocks may be stored narrower: j_rows and jt_rows_into widen them
     for k in structure.f_pos:
-        y += einsum_widened("qrd,qd->qr", gl.jacobians[k], df[rg.arguments[k]][rg.indices[k]], dtype=dt)
+        y += j_rows(gl.jacobians[k], df[rg.arguments[k]], rg.indices[k])
     z = torch.zeros_like(g_e)
-    z.index_add_(0, rg.indices[structure.e_pos], einsum_widened("qre,qr->qe", gl.jacobians[structure.e_pos], y,
-                                                                dtype=dt))
+    jt_rows_into(z, rg.indices[structure.e_pos], gl.jacobians[structure.e_pos], y, num_threads=lin.num_threads)
     return torch.einsum("nab,nb->na", Cinv, -g_e - z)
 
 
