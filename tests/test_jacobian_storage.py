@@ -58,6 +58,27 @@ def test_stored_blocks_are_float32_and_the_rest_float64(linearizations):
     assert all(v.dtype == torch.float64 for v in narrow.gradient.values())
 
 
+@pytest.mark.parametrize("ba", [dict(loss="huber:1"), dict(fixed_cameras=(0, 3)),
+                                dict(rotation_update="manifold")], ids=["huber", "fixed-cameras", "manifold"])
+def test_blocks_narrowed_after_their_corrections(ba):
+    """Where something is applied to the blocks after evaluation (a robust loss's correction, constant
+    entries, a plus-Jacobian) they are evaluated wide chunk by chunk and narrowed as stored: the
+    float64 blocks rounded, and the same residuals and cost."""
+    from sbax.losses import parse_loss
+
+    scene = read_bal(require(LADYBUG_SUBSET))
+    options = BundleAdjustmentOptions(**{**ba, **({"loss": parse_loss(ba["loss"])} if "loss" in ba else {})})
+    problem = problem_from_scene(scene, options)
+    values = {n: g.values for n, g in problem.parameter_groups.items()}
+    evaluator = Evaluator(problem, F32)
+    evaluator.NARROW_CHUNK = 4000  # several chunks
+    narrow, wide = evaluator.linearize(values), Evaluator(problem).linearize(values)
+    assert float(narrow.cost) == pytest.approx(float(wide.cost), rel=1e-14)
+    _close(narrow.groups[0].residuals, wide.groups[0].residuals, rtol=1e-15)
+    for J, Jw in zip(narrow.groups[0].jacobians, wide.groups[0].jacobians):
+        assert J.dtype == torch.float32 and torch.equal(J, Jw.to(torch.float32))
+
+
 @pytest.mark.parametrize("compiled", [True, False], ids=["numba", "torch"])
 def test_linearization_products_accumulate_in_float64(linearizations, compiled):
     _, values, narrow, rounded = linearizations

@@ -159,8 +159,9 @@ class ReprojectionError:
             return residual, [torch.cat([J_omega, J_t, J_intr], -1), J_point]
         return residual, [torch.cat([J_omega, J_t], -1), J_intr, J_point]
 
-    def _evaluate_compiled(self, tables, indices, data, jacobians):
-        """The numba kernel on parameter tables and index arrays (no per-residual gather)."""
+    def _evaluate_compiled(self, tables, indices, data, jacobians, jacobian_dtype=torch.float64):
+        """The numba kernel on parameter tables and index arrays (no per-residual gather); it computes in
+        float64 and stores the Jacobian blocks in ``jacobian_dtype`` (float32: each entry rounded once)."""
         from sbax.kernels.reprojection import reprojection_kernel
 
         q = data.shape[0]
@@ -168,28 +169,33 @@ class ReprojectionError:
         np_ = lambda a: a.detach().contiguous().numpy()  # noqa: E731
         r = torch.empty(q, 2, dtype=torch.float64)
         rows = q if jacobians else 1
-        jpt = torch.empty(rows, 2, 3, dtype=torch.float64)
+        jpt = torch.empty(rows, 2, 3, dtype=jacobian_dtype)
         if self.merged_camera:
             cam, pt = (np_(t) for t in tables)
             ci, pi = (np_(i) for i in indices)
-            jcam = torch.empty(rows, 2, 6 + p, dtype=torch.float64)
+            jcam = torch.empty(rows, 2, 6 + p, dtype=jacobian_dtype)
             jc = jcam.numpy()
             reprojection_kernel(cam, ci, 0, cam, ci, 6, pt, pi, np_(data), _gen_to_model(self.model), self.sign,
                                 jacobians, r.numpy(), jc, 0, jc, 6, p, jpt.numpy())
             return r, ([jcam, jpt] if jacobians else None)
         pose, intr, pt = (np_(t) for t in tables)
         ci, ii, pi = (np_(i) for i in indices)
-        jpose = torch.empty(rows, 2, 6, dtype=torch.float64)
-        jintr = torch.empty(rows, 2, p, dtype=torch.float64)
+        jpose = torch.empty(rows, 2, 6, dtype=jacobian_dtype)
+        jintr = torch.empty(rows, 2, p, dtype=jacobian_dtype)
         reprojection_kernel(pose, ci, 0, intr, ii, 0, pt, pi, np_(data), _gen_to_model(self.model), self.sign,
                             jacobians, r.numpy(), jpose.numpy(), 0, jintr.numpy(), 0, p, jpt.numpy())
         return r, ([jpose, jintr, jpt] if jacobians else None)
 
-    def evaluate_indexed(self, tables, indices, data, jacobians: bool = False):
-        """Like :meth:`evaluate`, from whole parameter tables and one index array per argument.
+    #: :meth:`evaluate_indexed` takes ``jacobian_dtype``: the blocks written narrower (float32) directly.
+    writes_narrow_jacobians = True
+
+    def evaluate_indexed(self, tables, indices, data, jacobians: bool = False, jacobian_dtype=None):
+        """Like :meth:`evaluate`, from whole parameter tables and one index array per argument; with
+        ``jacobian_dtype`` (float32) the float64 Jacobian blocks are stored rounded to it as they are
+        computed (no float64 copy of them).
 
         Returns ``None`` when the compiled kernel cannot serve these tensors (the caller then gathers
         and calls :meth:`evaluate`)."""
         if not (kernels.use_kernels(*tables) and all(t.dtype == torch.float64 for t in tables)):
             return None
-        return self._evaluate_compiled(tables, indices, data, jacobians)
+        return self._evaluate_compiled(tables, indices, data, jacobians, jacobian_dtype or torch.float64)

@@ -24,6 +24,7 @@ import torch
 from sbax.chunking import num_chunks
 from sbax.kernels import use_kernels
 from sbax.losses import triggs_correction
+from sbax.manifolds import Manifold
 from sbax.problem import Problem, ResidualGroup
 
 #: The dtypes the Jacobian blocks may be stored in.
@@ -262,18 +263,49 @@ class Evaluator:
         return out
 
     @staticmethod
-    def _evaluate_chunk(rg, values, a, b, jacobians):
-        """Residuals (and Jacobians) of rows a:b: from the tables in place when the function can."""
+    def _evaluate_chunk(rg, values, a, b, jacobians, narrow=None):
+        """Residuals (and Jacobians) of rows a:b: from the tables in place when the function can; with
+        ``narrow`` (see :meth:`_linearize_narrow_direct`) the function stores the blocks in that dtype itself,
+        or returns None."""
         whole = a == 0 and b == rg.num_residuals  # one chunk: the arrays themselves, no slices
         data = None if rg.data is None else rg.data if whole else rg.data[a:b]
         indices = rg.indices if whole else [idx[a:b] for idx in rg.indices]
         fast = getattr(rg.function, "evaluate_indexed", None)
+        if narrow is not None:
+            return fast([values[arg] for arg in rg.arguments], indices, data, jacobians, jacobian_dtype=narrow)
         if fast is not None:
             out = fast([values[arg] for arg in rg.arguments], indices, data, jacobians)
             if out is not None:
                 return out
         args = [values[arg][idx] for arg, idx in zip(rg.arguments, indices)]
         return rg.function.evaluate(args, data, jacobians)
+
+    def _linearize_narrow_direct(self, rg, values):
+        """(GroupLinearization, its cost) with the blocks stored narrowed by the residual function itself,
+        so no wide copy of them exists; None where that does not apply: the function cannot
+        (``writes_narrow_jacobians``, its compiled kernel serving these tensors), or something is applied
+        to the blocks after evaluation (a robust loss's correction, a plus-Jacobian, constant entries).
+        The same chunks and sums as :meth:`linearize`'s trivial-loss path: the same residuals and cost."""
+        groups = [self.problem.parameter_groups[a] for a in rg.arguments]
+        if not (getattr(rg.function, "writes_narrow_jacobians", False) and rg.loss.is_trivial
+                and all(g.constant_mask is None and type(g.manifold).plus_jacobian is Manifold.plus_jacobian
+                        for g in groups)):
+            return None
+        res_parts, jac_parts, total = [], [[] for _ in rg.arguments], None
+        for a, b in self._chunks(rg.num_residuals):
+            out = self._evaluate_chunk(rg, values, a, b, True, self.storage_dtype)
+            if out is None:  # the kernel does not serve these tensors (it serves all chunks or none)
+                return None
+            r, Js = out
+            s = (r * r).sum(1)
+            part = 0.5 * s.sum()
+            total = part if total is None else total + part
+            for parts, J in zip(jac_parts, Js):
+                parts.append(J)
+            res_parts.append(r)
+        if total is None:
+            return None
+        return GroupLinearization(rg, _cat(res_parts), [_cat(p) for p in jac_parts]), total
 
     def _dtype(self):
         return next(iter(self.problem.parameter_groups.values())).values.dtype
@@ -327,6 +359,12 @@ class Evaluator:
         total = None  # as in cost(): the first part starts the sum
         for rg in self.problem.residual_groups:
             res_parts, jac_parts = [], [[] for _ in rg.arguments]
+            direct = self._linearize_narrow_direct(rg, values) if narrow is not None else None
+            if direct is not None:
+                gl, part = direct
+                groups.append(gl)
+                total = part if total is None else total + part
+                continue
             stored = [None] * len(rg.arguments)  # narrowed storage: each argument's whole block, chunk by chunk
             for a, b in self._chunks(rg.num_residuals, narrow is not None):
                 r, Js = self._evaluate_chunk(rg, values, a, b, True)
