@@ -158,6 +158,21 @@ def test_float32_storage_solve_reaches_the_float64_cost(ladybug_subset, linear_s
     assert narrow.final_cost < 0.05 * narrow.initial_cost
 
 
+@pytest.mark.parametrize("method", ["stba", "ddlm"])
+def test_float32_storage_runs_stba_and_ddlm(ladybug_subset, method):
+    """STBA (its kernels get float64 copies of the blocks) and ddlm (its sub-problems take the same
+    evaluator options): 3 iterations / epochs end at the float64 storage's cost to 1e-6."""
+    scene = read_bal(ladybug_subset)
+    from sbax.decomposition import DecompositionOptions
+
+    base = SolverOptions(method=method, trust_region=TrustRegionOptions(max_num_iterations=3),
+                         decomposition=DecompositionOptions(max_num_epochs=2))
+    _, wide = solve(problem_from_scene(scene), base)
+    _, narrow = solve(problem_from_scene(scene), SolverOptions(**{**base.__dict__, "evaluator": F32}))
+    assert narrow.final_cost == pytest.approx(wide.final_cost, rel=1e-6)
+    assert narrow.final_cost < narrow.initial_cost
+
+
 def test_storage_wider_than_the_parameters_is_refused(ladybug_subset):
     problem = problem_from_scene(read_bal(ladybug_subset), BundleAdjustmentOptions(dtype=torch.float32))
     with pytest.raises(ValueError, match="jacobian_dtype"):
