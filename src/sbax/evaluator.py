@@ -6,6 +6,13 @@ residuals ``[q, r]`` and one Jacobian block ``[q, r, d_j]`` per argument, in tan
 the gradient g = Jᵀ r per parameter group. The minimiser never sees how the Jacobian is
 stored; the linear solvers use the products on :class:`Linearization`. Evaluation is
 chunked over residuals so that memory stays bounded.
+
+Mixed precision (``EvaluatorOptions.jacobian_dtype = torch.float32`` with float64 parameters):
+the stored Jacobian blocks, the largest arrays of an iteration, are rounded to float32 as they
+are stored; everything else (parameters, residuals, cost, gradient, the products' results, the
+reduced camera system and its factorisation) stays float64. Every product that reads a stored
+block widens it to float64 before it multiplies, so the products are the float64 products of
+the rounded blocks (see ``docs/memory.md`` for what it saves and what it costs in accuracy).
 """
 
 from __future__ import annotations
@@ -18,16 +25,25 @@ import torch
 from sbax.chunking import num_chunks
 from sbax.kernels import use_kernels
 from sbax.losses import triggs_correction
+from sbax.manifolds import Manifold
 from sbax.problem import Problem, ResidualGroup
+
+#: The dtypes the Jacobian blocks may be stored in.
+JACOBIAN_DTYPES = (torch.float32, torch.float64)
 
 
 @dataclass(frozen=True, kw_only=True)
 class EvaluatorOptions:
     chunk_size: int = 1 << 22  # residuals per evaluation chunk
+    # dtype the linearization stores its Jacobian blocks in; None: the parameters' dtype. float32
+    # with float64 parameters is mixed precision (module docstring): half the memory of the blocks.
+    jacobian_dtype: torch.dtype | None = None
 
     def validate(self) -> None:
         if self.chunk_size <= 0:
             raise ValueError(f"chunk_size must be > 0, got {self.chunk_size}")
+        if self.jacobian_dtype is not None and self.jacobian_dtype not in JACOBIAN_DTYPES:
+            raise ValueError(f"jacobian_dtype must be torch.float32, torch.float64 or None, got {self.jacobian_dtype}")
 
 
 @dataclass
@@ -95,7 +111,7 @@ class Linearization:
                 # one chunk, torch: the sum of the arguments' products (0 + a is a: no zeros to add to)
                 y = None
                 for arg, idx, J in self._moving(gl):
-                    part = torch.einsum("qrd,qd->qr", J, x[arg][idx])
+                    part = torch.einsum("qrd,qd->qr", widened(J, x[arg]), x[arg][idx])
                     y = part if y is None else y + part
                 outs.append(torch.zeros_like(gl.residuals) if y is None else y)
                 continue
@@ -107,7 +123,7 @@ class Linearization:
                     gather_j(_host(J), _host(x[arg]), _host(idx), y.numpy())
                     continue
                 for a, b in self._ranges(idx.shape[0]):
-                    y[a:b] += torch.einsum("qrd,qd->qr", J[a:b], x[arg][idx[a:b]])
+                    y[a:b] += torch.einsum("qrd,qd->qr", widened(J[a:b], y), x[arg][idx[a:b]])
             outs.append(y)
         return outs
 
@@ -134,7 +150,8 @@ class Linearization:
         for gl in self.groups:
             for arg, idx, J in self._moving(gl):
                 for a, b in self._ranges(idx.shape[0]):
-                    out[arg].index_add_(0, idx[a:b], J[a:b].transpose(1, 2) @ J[a:b])
+                    Jc = widened(J[a:b], out[arg])
+                    out[arg].index_add_(0, idx[a:b], Jc.transpose(1, 2) @ Jc)
         return out
 
 
@@ -237,7 +254,8 @@ def scatter_jt_into(out, idx, J, y, squared: bool, *, compiled: bool = True, chu
         return
     for a in range(0, idx.shape[0], chunk):
         b = min(idx.shape[0], a + chunk)
-        prod = torch.einsum("qrd,qrd->qd", J[a:b], J[a:b]) if squared else torch.einsum("qrd,qr->qd", J[a:b], y[a:b])
+        Jc = widened(J[a:b], out)
+        prod = torch.einsum("qrd,qrd->qd", Jc, Jc) if squared else torch.einsum("qrd,qr->qd", Jc, y[a:b])
         out.index_add_(0, idx[a:b], prod)
 
 
@@ -252,6 +270,42 @@ def _in_order(rg: ResidualGroup, values) -> tuple[bool, ...]:
                       for arg, idx in zip(rg.arguments, rg.indices))
         rg._in_order = found  # type: ignore[attr-defined]
     return found
+
+
+def widened(J: torch.Tensor, like: torch.Tensor) -> torch.Tensor:
+    """A stored Jacobian block (or a chunk of one) in ``like``'s dtype: ``J`` itself where it has it,
+    else a widened copy (float32 storage read by a float64 product: the copy is exact)."""
+    return J if J.dtype == like.dtype else J.to(like.dtype)
+
+
+def j_rows(J: torch.Tensor, x: torch.Tensor, idx: torch.Tensor, *, chunk: int = 1 << 18) -> torch.Tensor:
+    """J_i x[idx[i]] for every residual i, ``[q, R]`` in x's dtype. Blocks in x's dtype: torch's
+    ``einsum`` on the gathered rows, as the solvers always did. Blocks stored narrower (float32): the
+    compiled kernel for CPU tensors of at least ``COMPILED_MIN_ROWS`` rows (no ``[q, d]`` gather),
+    else torch ``chunk`` rows at a time, each chunk widened: no wide copy of a whole block."""
+    if J.dtype == x.dtype:
+        return torch.einsum("qrd,qd->qr", J, x[idx])
+    y = torch.zeros(J.shape[0], J.shape[1], dtype=x.dtype, device=x.device)
+    if idx.shape[0] >= COMPILED_MIN_ROWS and use_kernels(J, x) and x.dtype in (torch.float32, torch.float64):
+        from sbax.kernels.products import gather_j
+
+        gather_j(_host(J), _host(x), _host(idx), y.numpy())
+        return y
+    for a in range(0, idx.shape[0], chunk):
+        b = min(idx.shape[0], a + chunk)
+        y[a:b] = torch.einsum("qrd,qd->qr", J[a:b].to(x.dtype), x[idx[a:b]])
+    return y
+
+
+def jt_rows_into(out: torch.Tensor, idx: torch.Tensor, J: torch.Tensor, y: torch.Tensor, *,
+                 num_threads: int = 1) -> None:
+    """out[idx[i]] += J_iᵀ y_i. Blocks in out's dtype: ``index_add_`` of torch's ``einsum``, as the
+    solvers always did; blocks stored narrower: :func:`scatter_jt_into` (compiled, or torch chunk by
+    chunk, each chunk widened)."""
+    if J.dtype == out.dtype:
+        out.index_add_(0, idx, torch.einsum("qrd,qr->qd", J, y))
+    else:
+        scatter_jt_into(out, idx, J, y, False, num_threads=num_threads)
 
 
 def _host(t: torch.Tensor):
@@ -275,9 +329,21 @@ class Evaluator:
         self.num_threads = num_threads  # the solve's threads, for the chunks of the products (sbax.chunking)
         self.options.validate()
         self.columns = DenseColumns(problem) if dense and DenseColumns.fits(problem) else None
+        # The dtype the Jacobian blocks are narrowed to as they are stored (None: kept as evaluated).
+        self.storage_dtype = None
+        stored = self.options.jacobian_dtype
+        if stored is not None and problem.parameter_groups and stored != self._dtype():
+            if torch.finfo(stored).bits > torch.finfo(self._dtype()).bits:
+                raise ValueError(f"jacobian_dtype {stored} is wider than the parameters' {self._dtype()}: "
+                                 "the blocks are evaluated in the parameters' dtype")
+            self.storage_dtype = stored
 
-    def _chunks(self, q: int):
-        size = self.options.chunk_size
+    # Rows per evaluation chunk where the blocks are narrowed as they are stored: the chunk's blocks in
+    # the parameters' dtype are the one wide copy alive (2^17 BA rows: 25 MB in float64).
+    NARROW_CHUNK = 1 << 17
+
+    def _chunks(self, q: int, narrow: bool = False):
+        size = min(self.options.chunk_size, self.NARROW_CHUNK) if narrow else self.options.chunk_size
         for start in range(0, q, size):
             yield start, min(q, start + size)
 
@@ -292,12 +358,16 @@ class Evaluator:
         return out
 
     @staticmethod
-    def _evaluate_chunk(rg, values, a, b, jacobians):
-        """Residuals (and Jacobians) of rows a:b: from the tables in place when the function can."""
+    def _evaluate_chunk(rg, values, a, b, jacobians, narrow=None):
+        """Residuals (and Jacobians) of rows a:b: from the tables in place when the function can; with
+        ``narrow`` (see :meth:`_linearize_narrow_direct`) the function stores the blocks in that dtype itself,
+        or returns None."""
         whole = a == 0 and b == rg.num_residuals  # one chunk: the arrays themselves, no slices
         data = None if rg.data is None else rg.data if whole else rg.data[a:b]
         indices = rg.indices if whole else [idx[a:b] for idx in rg.indices]
         fast = getattr(rg.function, "evaluate_indexed", None)
+        if narrow is not None:
+            return fast([values[arg] for arg in rg.arguments], indices, data, jacobians, jacobian_dtype=narrow)
         if fast is not None:
             out = fast([values[arg] for arg in rg.arguments], indices, data, jacobians)
             if out is not None:
@@ -308,6 +378,33 @@ class Evaluator:
         else:
             args = [values[arg][idx] for arg, idx in zip(rg.arguments, indices)]
         return rg.function.evaluate(args, data, jacobians)
+
+    def _linearize_narrow_direct(self, rg, values):
+        """(GroupLinearization, its cost) with the blocks stored narrowed by the residual function itself,
+        so no wide copy of them exists; None where that does not apply: the function cannot
+        (``writes_narrow_jacobians``, its compiled kernel serving these tensors), or something is applied
+        to the blocks after evaluation (a robust loss's correction, a plus-Jacobian, constant entries).
+        The same chunks and sums as :meth:`linearize`'s trivial-loss path: the same residuals and cost."""
+        groups = [self.problem.parameter_groups[a] for a in rg.arguments]
+        if not (getattr(rg.function, "writes_narrow_jacobians", False) and rg.loss.is_trivial
+                and all(g.constant_mask is None and type(g.manifold).plus_jacobian is Manifold.plus_jacobian
+                        for g in groups)):
+            return None
+        res_parts, jac_parts, total = [], [[] for _ in rg.arguments], None
+        for a, b in self._chunks(rg.num_residuals):
+            out = self._evaluate_chunk(rg, values, a, b, True, self.storage_dtype)
+            if out is None:  # the kernel does not serve these tensors (it serves all chunks or none)
+                return None
+            r, Js = out
+            s = (r * r).sum(1)
+            part = 0.5 * s.sum()
+            total = part if total is None else total + part
+            for parts, J in zip(jac_parts, Js):
+                parts.append(J)
+            res_parts.append(r)
+        if total is None:
+            return None
+        return GroupLinearization(rg, _cat(res_parts), [_cat(p) for p in jac_parts]), total
 
     def _dtype(self):
         return next(iter(self.problem.parameter_groups.values())).values.dtype
@@ -356,11 +453,19 @@ class Evaluator:
         return out
 
     def linearize(self, values: dict[str, torch.Tensor]) -> Linearization:
+        narrow = self.storage_dtype
         groups = []
         total = None  # as in cost(): the first part starts the sum
         for rg in self.problem.residual_groups:
             res_parts, jac_parts = [], [[] for _ in rg.arguments]
-            for a, b in self._chunks(rg.num_residuals):
+            direct = self._linearize_narrow_direct(rg, values) if narrow is not None else None
+            if direct is not None:
+                gl, part = direct
+                groups.append(gl)
+                total = part if total is None else total + part
+                continue
+            stored = [None] * len(rg.arguments)  # narrowed storage: each argument's whole block, chunk by chunk
+            for a, b in self._chunks(rg.num_residuals, narrow is not None):
                 r, Js = self._evaluate_chunk(rg, values, a, b, True)
                 s = (r * r).sum(1)
                 if rg.loss.is_trivial:
@@ -373,9 +478,16 @@ class Evaluator:
                     r = scaling[:, None] * r
                 total = part if total is None else total + part
                 for k, (arg, idx, J) in enumerate(zip(rg.arguments, rg.indices, Js)):
-                    jac_parts[k].append(self._tangent(arg, values, idx[a:b], J))
+                    J = self._tangent(arg, values, idx[a:b], J)
+                    if narrow is None:
+                        jac_parts[k].append(J)
+                        continue
+                    if stored[k] is None:
+                        stored[k] = torch.empty((rg.num_residuals, *J.shape[1:]), dtype=narrow, device=J.device)
+                    stored[k][a:b] = J  # rounded to the storage dtype
                 res_parts.append(r)
-            groups.append(GroupLinearization(rg, _cat(res_parts), [_cat(p) for p in jac_parts]))
+            jacobians = [_cat(p) for p in jac_parts] if narrow is None else stored
+            groups.append(GroupLinearization(rg, _cat(res_parts), jacobians))
         if total is None:
             total = torch.zeros((), dtype=self._dtype(), device=next(iter(values.values())).device)
         if self.columns is not None:
