@@ -350,7 +350,7 @@ def render_report(
         for p in problems:
             for a, b in ratio_pairs:
                 ra, rb = idx.get((p, a)), idx.get((p, b))
-                if ra is None and rb is None:
+                if ra is None or rb is None:  # a pair the suite does not run (a failed run still has its record)
                     continue
                 ma, mb = metrics.get((p, a)), metrics.get((p, b))
 

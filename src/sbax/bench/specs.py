@@ -157,6 +157,13 @@ for _s in (
     SolverSpec("sbax-lm-iterative-schur", "sbax", "sbax LM, iterative Schur (PCG, Schur-Jacobi)",
                ("--method", "lm", "--linear-solver", "iterative-schur", "--preconditioner", "schur-jacobi"),
                family="iterative-schur"),
+    # float32 storage of the Jacobian blocks in a float64 solve (--jacobian-dtype float32, issue 18)
+    SolverSpec("sbax-lm-sparse-schur-f32j", "sbax", "sbax LM, sparse Schur (CHOLMOD), float32 Jacobian blocks",
+               ("--method", "lm", "--linear-solver", "sparse-schur", "--jacobian-dtype", "float32"),
+               family="sparse-schur"),
+    SolverSpec("sbax-lm-iterative-schur-f32j", "sbax", "sbax LM, iterative Schur (PCG, Schur-Jacobi), float32 Jacobian blocks",
+               ("--method", "lm", "--linear-solver", "iterative-schur", "--preconditioner", "schur-jacobi",
+                "--jacobian-dtype", "float32"), family="iterative-schur"),
     SolverSpec("sbax-dogleg", "sbax", "sbax Dog-leg (traditional), sparse Schur",
                ("--method", "dogleg", "--dogleg", "traditional", "--linear-solver", "sparse-schur"), family="dogleg"),
     SolverSpec("ceres-sparse-schur", "ceres", "Ceres LM, SPARSE_SCHUR (SuiteSparse)",
@@ -198,6 +205,8 @@ for _s in (
 RATIO_PAIRS: tuple[tuple[str, str], ...] = (
     ("sbax-lm-sparse-schur", "ceres-sparse-schur"),
     ("sbax-lm-iterative-schur", "ceres-iterative-schur"),
+    ("sbax-lm-sparse-schur-f32j", "ceres-sparse-schur"),
+    ("sbax-lm-iterative-schur-f32j", "ceres-iterative-schur"),
 )
 
 _BASE_SOLVERS = ("sbax-lm-sparse-schur", "sbax-lm-iterative-schur", "sbax-dogleg", "ceres-sparse-schur", "ceres-iterative-schur")
