@@ -45,3 +45,23 @@ def test_an_unused_argument_has_zero_blocks():
     _, (ja, jb) = f.evaluate([torch.ones(3, 1, dtype=torch.float64), torch.ones(3, 1, dtype=torch.float64)], None, jacobians=True)
     torch.testing.assert_close(ja[:, :, 0], torch.tensor([[1.0, 2.0]] * 3, dtype=torch.float64))
     assert torch.equal(jb, torch.zeros(3, 2, 1, dtype=torch.float64))
+
+
+def test_a_small_autodiff_solve_does_not_import_sympy():
+    """Seeding the replicated backward pass with ``grad_outputs`` makes torch import torch.fx's
+    symbolic shapes (and sympy): ~0.8 s on a solve's first call. The scalar pass does not."""
+    import subprocess
+    import sys
+
+    code = (
+        "import sys, torch, sbax\n"
+        "p = sbax.Problem()\n"
+        "p.add_variable('x', torch.tensor([[-1.2, 1.0]], dtype=torch.float64))\n"
+        "p.add_residuals(lambda x: torch.stack([10 * (x[:, 1] - x[:, 0] ** 2), 1 - x[:, 0]], 1), [('x', [0])])\n"
+        "_, s = sbax.solve(p)\n"
+        "assert s.final_cost < 1e-12, s.final_cost\n"
+        "print('sympy' in sys.modules)\n"
+    )
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=300)
+    assert out.returncode == 0, out.stderr
+    assert out.stdout.strip() == "False"

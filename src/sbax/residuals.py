@@ -98,15 +98,13 @@ class AutodiffResidual:
     # None: not tried yet; False: the function does not take replicated rows (it holds per-row
     # tensors of its own), so every call makes one backward pass per residual dimension.
     _replicate: bool | None = None
-    _seed: tuple | None = None  # ((rows, dtype, device), the one-hot seed of the last replicated pass)
 
     def _evaluate_replicated(self, args, data):
         """Small inputs: the rows stacked r times (copy k for residual dimension k), one forward
-        and one backward pass of Σ_k Σ_i r[k q + i, k] (a one-hot seed, no graph nodes of its
-        own). Row i of copy k only reaches r[k q + i], so the gradient of copy k is ∂r_i[k]/∂y_i,
-        the same numbers as the pass for dimension k — for ~1 µs of arithmetic, one pass of the
-        autograd engine (~150 µs) instead of r. (Bit
-        for bit with arithmetic; torch's vectorised sin, cos, atan2 may round the last rows of an
+        and one backward pass of Σ_k Σ_i r[k q + i, k]. Row i of copy k only reaches r[k q + i],
+        so the gradient of copy k is ∂r_i[k]/∂y_i, the same numbers as the pass for dimension k —
+        for ~1 µs of arithmetic, one pass of the autograd engine (~150 µs) instead of r. (Bit for
+        bit with arithmetic; torch's vectorised sin, cos, atan2 may round the last rows of an
         array by their scalar tail, so those can differ from the other path in the last bit.)
         None when the function does not accept the stacked rows (then never again)."""
         R, q = self.residual_dim, args[0].shape[0]
@@ -117,12 +115,11 @@ class AutodiffResidual:
                 r = self._call(ys, stacked)
                 if r.shape != (R * q, R):
                     raise ValueError(r.shape)
-                # the seed picks copy k's dimension k: rows k q … (k + 1) q − 1 of column k
-                key = (q, r.dtype, r.device)
-                if self._seed is None or self._seed[0] != key:
-                    self._seed = (key, torch.eye(R, dtype=r.dtype, device=r.device).repeat_interleave(q, 0))
-                seed = self._seed[1]
-                grads = torch.autograd.grad(r, ys, grad_outputs=seed, allow_unused=True)
+                # Copy k's dimension k, summed: a scalar output. (Seeding the backward pass with a
+                # one-hot grad_outputs instead saves two graph nodes, but torch then checks the seed's
+                # shape with torch.fx's symbolic shapes, whose first import costs ~0.8 s and sympy.)
+                picked = r.view(R, q, R).diagonal(dim1=0, dim2=2)  # [q, R]
+                grads = torch.autograd.grad(picked.sum(), ys, allow_unused=True)
         except (RuntimeError, ValueError, IndexError):
             self._replicate = False
             return None
