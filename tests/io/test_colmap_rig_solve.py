@@ -35,6 +35,7 @@ from sbax.decomposition.minimizer import DecompositionOptions
 from sbax.io.colmap import read_colmap, write_colmap
 from sbax.io.scene import CameraModel
 from sbax.residuals import autodiff_of
+from tests.io.test_pycolmap import perturb  # moves every frame's rig_from_world and every point
 
 MODELS = (("SIMPLE_RADIAL", [500.0, 320.0, 240.0, 0.01]), ("SIMPLE_RADIAL", [520.0, 320.0, 240.0, -0.01]),
           ("SIMPLE_RADIAL", [480.0, 320.0, 240.0, 0.005]))
@@ -92,18 +93,6 @@ def build_rig_reconstruction(*, num_frames: int = 10, num_points: int = 300, see
         if tracks[j].length() >= 2:
             rec.add_point3D(X[j], tracks[j], np.array([200, 100, 50], dtype=np.uint8))
     return rec
-
-
-def perturb(rec: pycolmap.Reconstruction, *, seed: int = 1) -> None:
-    """Moves every frame's rig_from_world and every point, through pycolmap's objects."""
-    rng = np.random.default_rng(seed)
-    for frame_id in sorted(rec.frames):
-        frame = rec.frames[frame_id]
-        pose = frame.rig_from_world
-        rotation = pycolmap.Rotation3d(rng.normal(0.0, 0.01, 3)) * pose.rotation
-        frame.rig_from_world = pycolmap.Rigid3d(rotation, pose.translation + rng.normal(0.0, 0.05, 3))
-    for point_id in sorted(rec.points3D):
-        rec.points3D[point_id].xyz = rec.points3D[point_id].xyz + rng.normal(0.0, 0.05, 3)
 
 
 def pycolmap_cost(rec: pycolmap.Reconstruction) -> float:

@@ -43,6 +43,35 @@ def _lin(e, s, a, t, b):
     )
 
 
+@nb.njit(inline="always")
+def _distorted(P0, P1, P2, sign, k1, k2, k3, p1, p2):
+    """A camera-frame point's normalised coordinates (u, v) and their Brown distortion (xd, yd),
+    with what the derivatives reuse: (1/z, u, v, u², v², uv, r², the radial factor, xd, yd)."""
+    inv_z = 1.0 / P2
+    u = sign * P0 * inv_z
+    v = sign * P1 * inv_z
+    uu, vv, uv = u * u, v * v, u * v
+    r2 = uu + vv
+    radial = 1.0 + r2 * (k1 + r2 * (k2 + r2 * k3))
+    xd = u * radial + 2.0 * p1 * uv + p2 * (r2 + 2.0 * uu)
+    yd = v * radial + 2.0 * p2 * uv + p1 * (r2 + 2.0 * vv)
+    return inv_z, u, v, uu, vv, uv, r2, radial, xd, yd
+
+
+@nb.njit(inline="always")
+def _projection_derivative(inv_z, u, v, uu, vv, uv, r2, radial, sign, fx, fy, k1, k2, k3, p1, p2):
+    """The predicted pixel's derivative with respect to the camera-frame point, [2, 3] row-major,
+    from :func:`_distorted`'s values."""
+    dradial = k1 + r2 * (2.0 * k2 + 3.0 * k3 * r2)
+    dxd_du = radial + 2.0 * uu * dradial + 2.0 * p1 * v + 6.0 * p2 * u
+    dxd_dv = 2.0 * uv * dradial + 2.0 * p1 * u + 2.0 * p2 * v
+    dyd_du = 2.0 * uv * dradial + 2.0 * p2 * v + 2.0 * p1 * u
+    dyd_dv = radial + 2.0 * vv * dradial + 2.0 * p2 * u + 6.0 * p1 * v
+    s_z = sign * inv_z
+    return (fx * dxd_du * s_z, fx * dxd_dv * s_z, fx * (dxd_du * (-u * inv_z) + dxd_dv * (-v * inv_z)),
+            fy * dyd_du * s_z, fy * dyd_dv * s_z, fy * (dyd_du * (-u * inv_z) + dyd_dv * (-v * inv_z)))
+
+
 @njit(fastmath=False, parallel=True)
 def reprojection_kernel(pose, pose_idx, pose_off, intr, intr_idx, intr_off, X, point_idx, obs, gen_to_model, sign,
                         want_jac, r_out, jpose_out, jpose_off, jintr_out, jintr_off, num_intr, jpt_out):
@@ -91,31 +120,13 @@ def reprojection_kernel(pose, pose_idx, pose_off, intr, intr_idx, intr_off, X, p
         P0 += pose[a, pose_off + 3]
         P1 += pose[a, pose_off + 4]
         P2 += pose[a, pose_off + 5]
-        inv_z = 1.0 / P2
-        u = sign * P0 * inv_z
-        v = sign * P1 * inv_z
-        uu, vv, uv = u * u, v * v, u * v
-        r2 = uu + vv
-        radial = 1.0 + r2 * (k1 + r2 * (k2 + r2 * k3))
-        xd = u * radial + 2.0 * p1 * uv + p2 * (r2 + 2.0 * uu)
-        yd = v * radial + 2.0 * p2 * uv + p1 * (r2 + 2.0 * vv)
+        inv_z, u, v, uu, vv, uv, r2, radial, xd, yd = _distorted(P0, P1, P2, sign, k1, k2, k3, p1, p2)
         r_out[i, 0] = fx * xd + cx - obs[i, 0]
         r_out[i, 1] = fy * yd + cy - obs[i, 1]
         if not want_jac:
             continue
-        dradial = k1 + r2 * (2.0 * k2 + 3.0 * k3 * r2)
-        dxd_du = radial + 2.0 * uu * dradial + 2.0 * p1 * v + 6.0 * p2 * u
-        dxd_dv = 2.0 * uv * dradial + 2.0 * p1 * u + 2.0 * p2 * v
-        dyd_du = 2.0 * uv * dradial + 2.0 * p2 * v + 2.0 * p1 * u
-        dyd_dv = radial + 2.0 * vv * dradial + 2.0 * p2 * u + 6.0 * p1 * v
-        s_z = sign * inv_z
-        # dpred/dP [2, 3]
-        A00 = fx * dxd_du * s_z
-        A01 = fx * dxd_dv * s_z
-        A02 = fx * (dxd_du * (-u * inv_z) + dxd_dv * (-v * inv_z))
-        A10 = fy * dyd_du * s_z
-        A11 = fy * dyd_dv * s_z
-        A12 = fy * (dyd_du * (-u * inv_z) + dyd_dv * (-v * inv_z))
+        A00, A01, A02, A10, A11, A12 = _projection_derivative(inv_z, u, v, uu, vv, uv, r2, radial, sign, fx, fy,
+                                                              k1, k2, k3, p1, p2)  # dpred/dP [2, 3]
         # R and dP/domega = -R [X]x J_r (or -[X]x in the small-angle branch), as 9-tuples.
         if theta2 > EPS:
             theta = math.sqrt(theta2)
@@ -211,30 +222,13 @@ def rig_reprojection_kernel(frame, frame_idx, intr, intr_idx, X, point_idx, data
         P0 = S[0] * Q0 + S[1] * Q1 + S[2] * Q2 + data[i, 11]
         P1 = S[3] * Q0 + S[4] * Q1 + S[5] * Q2 + data[i, 12]
         P2 = S[6] * Q0 + S[7] * Q1 + S[8] * Q2 + data[i, 13]
-        inv_z = 1.0 / P2
-        u = sign * P0 * inv_z
-        v = sign * P1 * inv_z
-        uu, vv, uv = u * u, v * v, u * v
-        r2 = uu + vv
-        radial = 1.0 + r2 * (k1 + r2 * (k2 + r2 * k3))
-        xd = u * radial + 2.0 * p1 * uv + p2 * (r2 + 2.0 * uu)
-        yd = v * radial + 2.0 * p2 * uv + p1 * (r2 + 2.0 * vv)
+        inv_z, u, v, uu, vv, uv, r2, radial, xd, yd = _distorted(P0, P1, P2, sign, k1, k2, k3, p1, p2)
         r_out[i, 0] = fx * xd + cx - data[i, 0]
         r_out[i, 1] = fy * yd + cy - data[i, 1]
         if not want_jac:
             continue
-        dradial = k1 + r2 * (2.0 * k2 + 3.0 * k3 * r2)
-        dxd_du = radial + 2.0 * uu * dradial + 2.0 * p1 * v + 6.0 * p2 * u
-        dxd_dv = 2.0 * uv * dradial + 2.0 * p1 * u + 2.0 * p2 * v
-        dyd_du = 2.0 * uv * dradial + 2.0 * p2 * v + 2.0 * p1 * u
-        dyd_dv = radial + 2.0 * vv * dradial + 2.0 * p2 * u + 6.0 * p1 * v
-        s_z = sign * inv_z
-        A00 = fx * dxd_du * s_z
-        A01 = fx * dxd_dv * s_z
-        A02 = fx * (dxd_du * (-u * inv_z) + dxd_dv * (-v * inv_z))
-        A10 = fy * dyd_du * s_z
-        A11 = fy * dyd_dv * s_z
-        A12 = fy * (dyd_du * (-u * inv_z) + dyd_dv * (-v * inv_z))
+        A00, A01, A02, A10, A11, A12 = _projection_derivative(inv_z, u, v, uu, vv, uv, r2, radial, sign, fx, fy,
+                                                              k1, k2, k3, p1, p2)
         # B = A R_s: the derivative with respect to the point in the rig's frame.
         B00 = A00 * S[0] + A01 * S[3] + A02 * S[6]
         B01 = A00 * S[1] + A01 * S[4] + A02 * S[7]
