@@ -129,6 +129,11 @@ def test_jacobian_dtype_float32_solves_and_a_bad_value_is_argparses_one_line_err
     out = sbax("solve", ladybug_subset, "--jacobian-dtype", "f32")
     assert out.returncode == 2 and out.stderr.splitlines() == [
         "sbax: error: solve: argument --jacobian-dtype: invalid choice: 'f32' (choose from 'float64', 'float32')"]
+    # the parameters' own dtype named explicitly is the default: not in the options given (nor a checkpoint's fingerprint)
+    out = sbax("solve", ladybug_subset, "--jacobian-dtype", "float64", "--max-iterations", "1",
+               "--report-json", tmp_path / "r64.json", "--verbose", "0")
+    assert out.returncode == 0, out.stderr
+    assert "jacobian_dtype" not in json.loads((tmp_path / "r64.json").read_text())["options_given"]
 
 
 def test_every_enum_backed_option_offers_exactly_its_enums_values():
