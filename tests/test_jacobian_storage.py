@@ -51,7 +51,9 @@ def test_stored_blocks_are_float32_and_the_rest_float64(linearizations):
     assert [J.dtype for J in gl.jacobians] == [torch.float32, torch.float32]
     assert [J.shape for J in gl.jacobians] == [J.shape for J in wide.groups[0].jacobians]
     assert gl.residuals.dtype == narrow.cost.dtype == torch.float64
-    assert float(narrow.cost) == float(wide.cost)  # the cost never reads the stored blocks
+    # the cost never reads the stored blocks (reading float32 ones would move it by ~1e-8); 1e-14, not
+    # bit for bit, as the chunked case below: another CPU or thread count may sum in another order
+    assert float(narrow.cost) == pytest.approx(float(wide.cost), rel=1e-14)
     assert torch.equal(gl.residuals, wide.groups[0].residuals)
     for J, Jw in zip(gl.jacobians, wide.groups[0].jacobians):
         assert torch.equal(J, Jw.to(torch.float32))
@@ -153,7 +155,7 @@ def test_float32_storage_solve_reaches_the_float64_cost(ladybug_subset, linear_s
                          linear_solver=LinearSolverOptions(type=linear_solver))
     _, wide = solve(problem_from_scene(scene), base)
     _, narrow = solve(problem_from_scene(scene), SolverOptions(**{**base.__dict__, "evaluator": F32}))
-    assert narrow.initial_cost == wide.initial_cost
+    assert narrow.initial_cost == pytest.approx(wide.initial_cost, rel=1e-14)
     assert narrow.final_cost == pytest.approx(wide.final_cost, rel=1e-6)
     assert narrow.final_cost < 0.05 * narrow.initial_cost
 

@@ -15,7 +15,6 @@ against its torch reference.
 
 from __future__ import annotations
 
-import json
 import logging
 import subprocess
 import sys
@@ -35,7 +34,7 @@ from sbax.decomposition.minimizer import DecompositionOptions
 from sbax.io.colmap import read_colmap, write_colmap
 from sbax.io.scene import CameraModel
 from sbax.residuals import autodiff_of
-from tests.io.test_pycolmap import perturb  # moves every frame's rig_from_world and every point
+from tests.io.test_pycolmap import perturb, solve_in_place  # pycolmap's perturbation, an in-place CLI solve
 
 MODELS = (("SIMPLE_RADIAL", [500.0, 320.0, 240.0, 0.01]), ("SIMPLE_RADIAL", [520.0, 320.0, 240.0, -0.01]),
           ("SIMPLE_RADIAL", [480.0, 320.0, 240.0, 0.005]))
@@ -305,12 +304,7 @@ def test_a_rig_model_solved_in_place_is_written_as_frames(tmp_path, perturbed, n
     folder = write(perturbed, tmp_path / "model", binary)
     before = pycolmap.Reconstruction(str(folder))
     initial_cost = pycolmap_cost(before)
-    report_path = tmp_path / "report.json"
-    out = subprocess.run([sys.executable, "-m", "sbax.cli", "solve", str(folder), "--output", str(folder),
-                          "--overwrite", "--verbose", "0", "--report-json", str(report_path)],
-                         capture_output=True, text=True)
-    assert out.returncode == 0, out.stderr  # the write used to be refused: the frames' images came apart
-    report = json.loads(report_path.read_text())
+    report = solve_in_place(folder, tmp_path / "report.json")  # the write used to be refused: the images came apart
     assert report["initial_cost"] == pytest.approx(initial_cost, rel=1e-9)
 
     ext = ".bin" if binary else ".txt"

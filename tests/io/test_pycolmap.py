@@ -69,6 +69,15 @@ def perturb(rec: pycolmap.Reconstruction, *, seed: int = 1) -> None:
         rec.points3D[point_id].xyz = rec.points3D[point_id].xyz + rng.normal(0.0, 0.05, 3)
 
 
+def solve_in_place(folder, report_path) -> dict:
+    """``sbax solve FOLDER --output FOLDER --overwrite`` in a child process; its JSON report."""
+    out = subprocess.run([sys.executable, "-m", "sbax.cli", "solve", str(folder), "--output", str(folder),
+                          "--overwrite", "--verbose", "0", "--report-json", str(report_path)],
+                         capture_output=True, text=True)
+    assert out.returncode == 0, out.stderr
+    return json.loads(report_path.read_text())
+
+
 def pycolmap_residuals(rec: pycolmap.Reconstruction) -> dict[int, np.ndarray]:
     """Each point's residuals ``[track length, 2]`` (prediction − keypoint), from pycolmap alone."""
     out = {}
@@ -104,12 +113,7 @@ def test_a_pycolmap_model_solved_in_place_reads_back_in_pycolmap(tmp_path, binar
     assert {p.name for p in folder.iterdir()} == {n + ext for n in ("cameras", "images", "points3D", "rigs", "frames")}
     before = pycolmap.Reconstruction(str(folder))
     initial_cost = pycolmap_cost(before)
-    report_path = tmp_path / "report.json"
-    out = subprocess.run([sys.executable, "-m", "sbax.cli", "solve", str(folder), "--output", str(folder),
-                          "--overwrite", "--verbose", "0", "--report-json", str(report_path)],
-                         capture_output=True, text=True)
-    assert out.returncode == 0, out.stderr
-    report = json.loads(report_path.read_text())
+    report = solve_in_place(folder, tmp_path / "report.json")
     assert report["initial_cost"] == pytest.approx(initial_cost, rel=1e-9)  # sbax read what pycolmap wrote
 
     after = pycolmap.Reconstruction(str(folder))

@@ -44,6 +44,33 @@ def _lin(e, s, a, t, b):
 
 
 @nb.njit(inline="always")
+def _rotation_derivative(w0, w1, w2, theta2, x0, x1, x2):
+    """R(ω) and dP/dω = −R [X]× J_r (or −[X]× in the small-angle branch) as 9-tuples, for the
+    point X = (x0, x1, x2) rotated by ω (θ² = ‖ω‖²)."""
+    if theta2 > EPS:
+        theta = math.sqrt(theta2)
+        ct, st = math.cos(theta), math.sin(theta)
+        Kf = (0.0, -w2, w1, w2, 0.0, -w0, -w1, w0, 0.0)
+        K2 = _mul(Kf, Kf)
+        sa = st / theta
+        ca = (1.0 - ct) / theta2
+        if theta2 < 1e-8:
+            ja = 0.5 - theta2 / 24.0
+            jb = 1.0 / 6.0 - theta2 / 120.0
+        else:
+            ja = ca
+            jb = (theta - st) / (theta2 * theta)
+        R = _lin(1.0, sa, Kf, ca, K2)
+        Jr = _lin(1.0, -ja, Kf, jb, K2)
+        Xs = (0.0, x2, -x1, -x2, 0.0, x0, x1, -x0, 0.0)  # -[X]x
+        D = _mul(_mul(R, Xs), Jr)
+    else:
+        R = (1.0, -w2, w1, w2, 1.0, -w0, -w1, w0, 1.0)
+        D = (0.0, x2, -x1, -x2, 0.0, x0, x1, -x0, 0.0)
+    return R, D
+
+
+@nb.njit(inline="always")
 def _distorted(P0, P1, P2, sign, k1, k2, k3, p1, p2):
     """A camera-frame point's normalised coordinates (u, v) and their Brown distortion (xd, yd),
     with what the derivatives reuse: (1/z, u, v, u², v², uv, r², the radial factor, xd, yd)."""
@@ -127,27 +154,7 @@ def reprojection_kernel(pose, pose_idx, pose_off, intr, intr_idx, intr_off, X, p
             continue
         A00, A01, A02, A10, A11, A12 = _projection_derivative(inv_z, u, v, uu, vv, uv, r2, radial, sign, fx, fy,
                                                               k1, k2, k3, p1, p2)  # dpred/dP [2, 3]
-        # R and dP/domega = -R [X]x J_r (or -[X]x in the small-angle branch), as 9-tuples.
-        if theta2 > EPS:
-            theta = math.sqrt(theta2)
-            ct, st = math.cos(theta), math.sin(theta)
-            Kf = (0.0, -w2, w1, w2, 0.0, -w0, -w1, w0, 0.0)
-            K2 = _mul(Kf, Kf)
-            sa = st / theta
-            ca = (1.0 - ct) / theta2
-            if theta2 < 1e-8:
-                ja = 0.5 - theta2 / 24.0
-                jb = 1.0 / 6.0 - theta2 / 120.0
-            else:
-                ja = ca
-                jb = (theta - st) / (theta2 * theta)
-            R = _lin(1.0, sa, Kf, ca, K2)
-            Jr = _lin(1.0, -ja, Kf, jb, K2)
-            Xs = (0.0, x2, -x1, -x2, 0.0, x0, x1, -x0, 0.0)  # -[X]x
-            D = _mul(_mul(R, Xs), Jr)
-        else:
-            R = (1.0, -w2, w1, w2, 1.0, -w0, -w1, w0, 1.0)
-            D = (0.0, x2, -x1, -x2, 0.0, x0, x1, -x0, 0.0)
+        R, D = _rotation_derivative(w0, w1, w2, theta2, x0, x1, x2)
         for c in range(3):
             jpose_out[i, 0, jpose_off + c] = A00 * D[c] + A01 * D[3 + c] + A02 * D[6 + c]
             jpose_out[i, 1, jpose_off + c] = A10 * D[c] + A11 * D[3 + c] + A12 * D[6 + c]
@@ -236,26 +243,7 @@ def rig_reprojection_kernel(frame, frame_idx, intr, intr_idx, X, point_idx, data
         B10 = A10 * S[0] + A11 * S[3] + A12 * S[6]
         B11 = A10 * S[1] + A11 * S[4] + A12 * S[7]
         B12 = A10 * S[2] + A11 * S[5] + A12 * S[8]
-        if theta2 > EPS:
-            theta = math.sqrt(theta2)
-            ct, st = math.cos(theta), math.sin(theta)
-            Kf = (0.0, -w2, w1, w2, 0.0, -w0, -w1, w0, 0.0)
-            K2 = _mul(Kf, Kf)
-            sa = st / theta
-            ca = (1.0 - ct) / theta2
-            if theta2 < 1e-8:
-                ja = 0.5 - theta2 / 24.0
-                jb = 1.0 / 6.0 - theta2 / 120.0
-            else:
-                ja = ca
-                jb = (theta - st) / (theta2 * theta)
-            R = _lin(1.0, sa, Kf, ca, K2)
-            Jr = _lin(1.0, -ja, Kf, jb, K2)
-            Xs = (0.0, x2, -x1, -x2, 0.0, x0, x1, -x0, 0.0)  # -[X]x
-            D = _mul(_mul(R, Xs), Jr)
-        else:
-            R = (1.0, -w2, w1, w2, 1.0, -w0, -w1, w0, 1.0)
-            D = (0.0, x2, -x1, -x2, 0.0, x0, x1, -x0, 0.0)
+        R, D = _rotation_derivative(w0, w1, w2, theta2, x0, x1, x2)
         for c in range(3):
             jframe_out[i, 0, c] = B00 * D[c] + B01 * D[3 + c] + B02 * D[6 + c]
             jframe_out[i, 1, c] = B10 * D[c] + B11 * D[3 + c] + B12 * D[6 + c]
