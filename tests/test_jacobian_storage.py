@@ -117,9 +117,8 @@ def test_implicit_schur_products_from_float32_storage(linearizations, compiled):
     problem, values, narrow, rounded = linearizations
     damping = {n: torch.full_like(v, 1e-2) for n, v in values.items()}
     solver = IterativeSchurSolver(problem)
-    ops = [ImplicitSchur(problem, lin, damping, num_threads=2) for lin in (narrow, rounded)]
-    if compiled:
-        ops = [op.compiled(solver._point_order(op)) for op in ops]
+    ops = [ImplicitSchur(problem, lin, damping, num_threads=2, order_ptr=solver._point_order(lin) if compiled else None)
+           for lin in (narrow, rounded)]
     x = {"cameras": torch.randn(values["cameras"].shape, dtype=torch.float64, generator=torch.Generator().manual_seed(1))}
     got, want = ops
     _close(got.Cinv, want.Cinv)

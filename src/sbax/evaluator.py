@@ -308,6 +308,26 @@ def jt_rows_into(out: torch.Tensor, idx: torch.Tensor, J: torch.Tensor, y: torch
         scatter_jt_into(out, idx, J, y, False, num_threads=num_threads)
 
 
+ROWS_CHUNK = 1 << 16
+
+
+def rows_dot(a: torch.Tensor, b: torch.Tensor) -> torch.Tensor:
+    """Σ_i a_i·b_i of two ``[q, R]`` arrays (a 0-d tensor), ``ROWS_CHUNK`` rows at a time: the products of
+    one chunk exist at once, not a third [q, R] array (17 MB at 1.1M observations, at the peak of an LM
+    iteration). Elementwise and summed in a fixed order (no BLAS, whose sum depends on the memory's
+    alignment): the same rows give the same sum, run after run."""
+    total = None
+    for s in range(0, a.shape[0], ROWS_CHUNK):
+        part = (a[s:s + ROWS_CHUNK] * b[s:s + ROWS_CHUNK]).sum(1).sum()
+        total = part if total is None else total + part
+    return total if total is not None else a.new_zeros(())
+
+
+def half_sum_of_squares(r: torch.Tensor) -> torch.Tensor:
+    """½ Σ_i ‖r_i‖² of ``r [q, R]``, as :func:`rows_dot` sums it."""
+    return 0.5 * rows_dot(r, r)
+
+
 def _host(t: torch.Tensor):
     """A CPU tensor as a contiguous NumPy array (no copy when it already is one)."""
     return t.detach().contiguous().numpy()
@@ -396,8 +416,7 @@ class Evaluator:
             if out is None:  # the kernel does not serve these tensors (it serves all chunks or none)
                 return None
             r, Js = out
-            s = (r * r).sum(1)
-            part = 0.5 * s.sum()
+            part = half_sum_of_squares(r)
             total = part if total is None else total + part
             for parts, J in zip(jac_parts, Js):
                 parts.append(J)
@@ -410,13 +429,14 @@ class Evaluator:
         return next(iter(self.problem.parameter_groups.values())).values.dtype
 
     def cost(self, values: dict[str, torch.Tensor]) -> torch.Tensor:
-        """½ Σ ρ(‖r‖²) as a 0-d tensor (NaN or Inf if any residual is not finite)."""
-        total = None  # 0 + x is x: the first group's sum starts it (one addition less per call)
-        for rg, r in zip(self.problem.residual_groups, self.residuals(values)):
-            s = (r * r).sum(1)
-            rho = s if rg.loss.is_trivial else rg.loss.evaluate(s)[0]
-            part = 0.5 * rho.sum()
-            total = part if total is None else total + part
+        """½ Σ ρ(‖r‖²) as a 0-d tensor (NaN or Inf if any residual is not finite), chunk by chunk as
+        :meth:`linearize` sums it (the same value), without the whole residual vector."""
+        total = None  # 0 + x is x: the first part starts the sum (one addition less per call)
+        for rg in self.problem.residual_groups:
+            for a, b in self._chunks(rg.num_residuals):
+                r = self._evaluate_chunk(rg, values, a, b, False)[0]
+                part = half_sum_of_squares(r) if rg.loss.is_trivial else 0.5 * rg.loss.evaluate((r * r).sum(1))[0].sum()
+                total = part if total is None else total + part
         if total is None:
             return torch.zeros((), dtype=self._dtype(), device=next(iter(values.values())).device)
         return total
@@ -467,10 +487,10 @@ class Evaluator:
             stored = [None] * len(rg.arguments)  # narrowed storage: each argument's whole block, chunk by chunk
             for a, b in self._chunks(rg.num_residuals, narrow is not None):
                 r, Js = self._evaluate_chunk(rg, values, a, b, True)
-                s = (r * r).sum(1)
                 if rg.loss.is_trivial:
-                    part = 0.5 * s.sum()
+                    part = half_sum_of_squares(r)
                 else:
+                    s = (r * r).sum(1)
                     rho, rho1, rho2 = rg.loss.evaluate(s)
                     part = 0.5 * rho.sum()
                     sqrt_rho1, scaling, alpha_sq = triggs_correction(s, rho1, rho2)

@@ -99,3 +99,15 @@ def test_huge_header_fails_fast(tmp_path):
 def test_missing_file(tmp_path):
     out = sbax("info", tmp_path / "nope.txt")
     assert out.returncode == 2 and "no such file" in out.stderr
+
+
+def test_scene_arrays_hold_no_view_of_the_parsed_file(ladybug_subset):
+    """Every array of a read scene owns its memory or views one of no more than its own size: a view of
+    the parsed numbers would keep the whole file's values alive through the solve."""
+    scene = read_bal(ladybug_subset)
+    for name, value in vars(scene).items():
+        if isinstance(value, np.ndarray):
+            base = value
+            while isinstance(base.base, np.ndarray):
+                base = base.base
+            assert base.nbytes <= value.nbytes, name

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import numpy as np
 import pytest
 import torch
 
@@ -166,3 +167,62 @@ def test_upper_scalar_csr_against_a_dense_assembly():
     assert np.array_equal(values[diag_pos], np.diag(dense))
     with pytest.raises(ValueError, match="diagonal block"):
         upper_scalar_csr(row_ptr, np.roll(col, 1), d, nb)
+
+
+@pytest.mark.parametrize("lam", [1e-4, 1.0])
+def test_compiled_implicit_schur_equals_torch(ladybug_subset, lam):
+    """The iterative Schur operator with the observations ordered by point (numba: point blocks, product,
+    right-hand side, back substitution, no [q, ·] temporaries) against torch's on the same linearization."""
+    from sbax.linear_solvers.iterative import ImplicitSchur, IterativeSchurSolver
+
+    problem = problem_from_scene(read_bal(ladybug_subset))
+    lin = Evaluator(problem).linearize(problem.values())
+    damping = _damping(lin, lam)
+    order = IterativeSchurSolver(problem)._point_order(lin)
+    fast = ImplicitSchur(problem, lin, damping, num_threads=2, order_ptr=order)
+    ref = ImplicitSchur(problem, lin, damping, num_threads=2)
+    assert fast.ok and ref.ok and fast.apply != ref.apply
+
+    def close(a, b):
+        assert float((a - b).norm() / b.norm()) <= 1e-12
+
+    close(fast.Cinv, ref.Cinv)
+    x = {"cameras": torch.randn(problem.parameter_groups["cameras"].values.shape, dtype=torch.float64,
+                                generator=torch.Generator().manual_seed(3))}
+    close(fast.apply(x)["cameras"], ref.apply(x)["cameras"])
+    close(fast.rhs()["cameras"], ref.rhs()["cameras"])
+    close(fast.back_substitute(x), ref.back_substitute(x))
+
+
+def test_compiled_point_blocks_report_a_singular_point():
+    """A point seen once, undamped, has a rank-2 block: the compiled path reports it as torch's does."""
+    from sbax.kernels.schur import point_block_inverses
+
+    V = torch.randn(3, 2, 3, dtype=torch.float64, generator=torch.Generator().manual_seed(4)).numpy()
+    order, ptr = np.array([0, 1, 2]), np.array([0, 2, 3])  # point 0: two observations, point 1: one
+    damp = np.zeros((2, 3))
+    Cinv, ok = point_block_inverses(V, damp, ptr, order, 2)
+    assert not ok
+    Cinv, ok = point_block_inverses(V, damp + 1e-3, ptr, order, 2)
+    C0 = V[0].T @ V[0] + V[1].T @ V[1] + 1e-3 * np.eye(3)
+    assert ok and np.allclose(Cinv[0] @ C0, np.eye(3), atol=1e-9)
+
+
+def test_iterative_schur_keeps_no_linearization_alive(ladybug_subset):
+    """The compiled operator's closures hold no cycle: once a step is solved, dropping the linearization
+    frees it at once (without the cycle collector), so an LM iteration never holds two Jacobians."""
+    import gc
+    import weakref
+
+    problem = problem_from_scene(read_bal(ladybug_subset))
+    solver = make_linear_solver(problem, LinearSolverOptions(type="iterative-schur", preconditioner="schur-jacobi"))
+    lin = Evaluator(problem).linearize(problem.values())
+    step, summary = solver.solve(lin, _damping(lin, 1e-2))
+    assert step is not None, summary
+    gone = weakref.ref(lin)
+    gc.disable()
+    try:
+        del lin
+        assert gone() is None
+    finally:
+        gc.enable()

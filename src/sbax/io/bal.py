@@ -95,7 +95,7 @@ def read_bal(path: str | os.PathLike) -> Scene:
         translations=np.ascontiguousarray(cams[:, 3:6]),
         intrinsics=np.ascontiguousarray(cams[:, 6:9]),
         camera_intrinsics_index=np.arange(m, dtype=np.int64),
-        points=np.ascontiguousarray(pts),
+        points=pts.copy(),  # its own array: a view keeps all the file's numbers alive (36 MB at 1.1M observations)
         observations=np.ascontiguousarray(obs[:, 2:4]),
         camera_index=cam_idx,
         point_index=pt_idx,

@@ -108,7 +108,10 @@ class ImplicitSchur:
     """Products with S = B + D_f − E C⁻¹ Eᵀ through the Jacobian blocks (one residual group);
     the compiled product splits the points as :mod:`sbax.chunking` says for ``num_threads``."""
 
-    def __init__(self, problem, lin, damping, *, num_threads: int):
+    def __init__(self, problem, lin, damping, *, num_threads: int, order_ptr=None):
+        """``order_ptr`` (:func:`point_order`): the observations ordered by point; with it, where the
+        numba kernels serve (:meth:`_kernel_applies`), the point blocks, the products, the right-hand side
+        and the back substitution run compiled, point by point, with no [q, ·] temporary."""
         self.num_threads = num_threads
         e_name = problem.eliminate
         if e_name is None:
@@ -130,6 +133,16 @@ class ImplicitSchur:
         self.V = V
         e_idx = rg.indices[self.e_pos]
         self.e_idx = e_idx
+        self.lin = lin
+        if order_ptr is not None and self._kernel_applies():
+            from sbax.kernels.schur import point_block_inverses
+
+            order, ptr, _ = order_ptr
+            Cinv, self.ok = point_block_inverses(V.contiguous().numpy(), damping[e_name].contiguous().numpy(), ptr,
+                                                 order, self._chunks(ptr.shape[0] - 1))
+            self.Cinv = torch.from_numpy(Cinv)
+            self.compiled(order_ptr)
+            return
         ge = problem.parameter_groups[e_name]
         C = torch.zeros(ge.num_blocks, ge.block_size, ge.block_size, dtype=dt, device=V.device)
         if V.dtype == dt:
@@ -142,7 +155,9 @@ class ImplicitSchur:
         L, info = torch.linalg.cholesky_ex(C)
         self.ok = bool((info == 0).all())
         self.Cinv = torch.cholesky_inverse(L)
-        self.lin = lin
+
+    def _chunks(self, num_points: int) -> int:
+        return num_chunks(num_points, self.num_threads, parallel_from=MIN_PARALLEL_PCG_POINTS)
 
     def _jf(self, x):
         y = torch.zeros_like(self.gl.residuals)
@@ -172,10 +187,11 @@ class ImplicitSchur:
                 and self.gl.jacobians[self.f_pos[0]].dtype in (torch.float32, torch.float64))
 
     def compiled(self, order_ptr):
-        """Switches ``apply`` to the numba kernel where it serves (:meth:`_kernel_applies`)."""
+        """Switches ``apply``, ``rhs`` and ``back_substitute`` to the numba kernels where they serve
+        (:meth:`_kernel_applies`); ``order_ptr`` from :func:`point_order`."""
         if not self._kernel_applies():
             return self
-        from sbax.kernels.schur import implicit_schur_apply
+        from sbax.kernels.schur import implicit_schur_apply, implicit_schur_back_substitute, implicit_schur_rhs
 
         order, ptr, max_track = order_ptr
         name = self.rg.arguments[self.f_pos[0]]
@@ -184,13 +200,22 @@ class ImplicitSchur:
         Cinv = self.Cinv.contiguous().numpy()
         cam = self.rg.indices[self.f_pos[0]].numpy()
         damp = self.damping[name].contiguous().numpy()
-        chunks = num_chunks(Cinv.shape[0], self.num_threads, parallel_from=MIN_PARALLEL_PCG_POINTS)
+        chunks = self._chunks(Cinv.shape[0])
+        g, e_name = self.lin.gradient, self.e_name  # the closures below hold no reference to self (no cycle)
 
         def apply(x):
             y = implicit_schur_apply(W, V, Cinv, ptr, order, cam, damp, x[name].contiguous().numpy(), chunks, max_track)
             return {name: torch.from_numpy(y)}
 
-        self.apply = apply
+        def rhs():
+            return {name: torch.from_numpy(implicit_schur_rhs(
+                W, V, Cinv, ptr, order, cam, g[name].contiguous().numpy(), g[e_name].contiguous().numpy(), chunks))}
+
+        def back_substitute(df):
+            return torch.from_numpy(implicit_schur_back_substitute(
+                W, V, Cinv, ptr, order, cam, g[e_name].contiguous().numpy(), df[name].contiguous().numpy(), chunks))
+
+        self.apply, self.rhs, self.back_substitute = apply, rhs, back_substitute
         return self
 
     def apply(self, x):
@@ -294,6 +319,15 @@ def camera_clusters(rg, f_arg_pos: int, e_pos: int, num_blocks: int, cluster_siz
     return label
 
 
+def point_order(e_idx: np.ndarray, num_points: int) -> tuple[np.ndarray, np.ndarray, int]:
+    """(order, ptr, longest track): the observations of point p are order[ptr[p]:ptr[p+1]], in their
+    original order (a stable sort), as the compiled Schur kernels read them."""
+    order = np.argsort(e_idx, kind="stable").astype(np.int32 if e_idx.shape[0] < 2**31 else np.int64)
+    counts = np.bincount(e_idx, minlength=num_points)
+    ptr = np.concatenate([[0], np.cumsum(counts)]).astype(np.int64)
+    return order, ptr, int(counts.max()) if counts.size else 1
+
+
 class IterativeSchurSolver(LinearSolver):
     """PCG on the implicit reduced camera system."""
 
@@ -304,20 +338,20 @@ class IterativeSchurSolver(LinearSolver):
         self._clusters = None
         self._order = None
 
-    def _point_order(self, S_op):
+    def _point_order(self, lin):
+        """The observations ordered by point (:func:`point_order`), made at the first solve and kept."""
         if self._order is None:
-            e_idx = S_op.e_idx.cpu().numpy()
-            n = self.problem.parameter_groups[S_op.e_name].num_blocks
-            order = np.argsort(e_idx, kind="stable").astype(np.int64)
-            counts = np.bincount(e_idx, minlength=n)
-            ptr = np.concatenate([[0], np.cumsum(counts)]).astype(np.int64)
-            self._order = (order, ptr, int(counts.max()) if counts.size else 1)
+            e_name = self.problem.eliminate
+            if e_name is None or len(lin.groups) != 1 or e_name not in lin.groups[0].group.arguments:
+                return None  # ImplicitSchur refuses these with its own message
+            rg = lin.groups[0].group
+            e_idx = rg.indices[rg.arguments.index(e_name)].cpu().numpy()
+            self._order = point_order(e_idx, self.problem.parameter_groups[e_name].num_blocks)
         return self._order
 
     def solve(self, lin, damping, eta: float = 0.1):
-        S_op = ImplicitSchur(self.problem, lin, damping, num_threads=self.options.num_threads)
-        if S_op.ok:
-            S_op.compiled(self._point_order(S_op))
+        S_op = ImplicitSchur(self.problem, lin, damping, num_threads=self.options.num_threads,
+                             order_ptr=self._point_order(lin))
         if not S_op.ok:
             return None, LinearSolverSummary(LinearSolverTermination.FAILURE, 0,
                                              "a point block C_p is not positive definite")

@@ -37,6 +37,7 @@ from typing import Any, Callable
 import numpy as np
 import torch
 
+from sbax.evaluator import rows_dot
 from sbax.minimizers.options import StepAcceptance, TrustRegionOptions, TrustRegionStrategyType
 from sbax.minimizers.state import TrustRegionState
 from sbax.minimizers.strategies import DoglegStrategy, LevenbergMarquardtStrategy, TrustRegionStrategy
@@ -128,6 +129,16 @@ def _small_host(v: torch.Tensor):
     if v.numel() <= _SMALL and v.device.type == "cpu" and not v.requires_grad:
         return v.numpy().reshape(-1)
     return None
+
+
+def _model_cost_change(lin, step) -> float:
+    """The linear model's decrease −(r + ½ y)·y with y = J Δ, as Ceres computes it, summed as
+    −(r·y + ½ y·y) per group with no [q, R] temporary beside y, and y dropped on return (not kept
+    to the next iteration)."""
+    total = 0.0
+    for gl, y in zip(lin.groups, lin.j(step)):
+        total -= float(rows_dot(gl.residuals, y)) + 0.5 * float(rows_dot(y, y))
+    return total
 
 
 def _norm(d) -> float:
@@ -313,6 +324,7 @@ class TrustRegionMinimizer:
                     if radius is not None:
                         self.strategy.radius = radius
                 radius_before = self.strategy.radius
+                result = None  # the last step freed before the next one is computed
                 with self.times.phase("linear_solver", self._device()):
                     result = self.strategy.compute_step(lin, scaling)
                 step = result.step
@@ -326,9 +338,7 @@ class TrustRegionMinimizer:
                     if own_model is not None:  # the step minimises another model (STBA's split system)
                         model_change = float(own_model)
                     else:
-                        Js = lin.j(step)
-                        model_change = -float(sum(((gl.residuals + 0.5 * y) * y).sum()
-                                                  for gl, y in zip(lin.groups, Js)))
+                        model_change = _model_cost_change(lin, step)
                 by_cost = StepAcceptance(o.step_acceptance) == StepAcceptance.COST_DECREASE
                 valid = step is not None and math.isfinite(model_change) and (model_change > 0.0 or by_cost)
                 if not valid:
