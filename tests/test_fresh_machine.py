@@ -187,9 +187,11 @@ def _sbax_dispatchers():
                                    ["--method", "stba", "--max-cluster-size", "10"],
                                    ["--method", "ddlm", "--num-clusters", "3", "--max-epochs", "2"],
                                    ["--dtype", "float32"]])
-def test_the_solve_clock_holds_no_compilation(ladybug_subset, extra, monkeypatch):
+@pytest.mark.parametrize("colmap", [False, True], ids=["bal", "colmap"])
+def test_the_solve_clock_holds_no_compilation(ladybug_subset, extra, colmap, monkeypatch, tmp_path):
     """After the command line's warm-up the solve itself compiles nothing: the kernels it calls
-    hold every signature it needs before its clock starts."""
+    hold every signature it needs before its clock starts (also for a COLMAP model, whose warm-up
+    scene has the model's own layout)."""
     import sbax.solver as solver_module
     from sbax.warmup import warm_up_solve
 
@@ -215,5 +217,12 @@ def test_the_solve_clock_holds_no_compilation(ladybug_subset, extra, monkeypatch
 
     monkeypatch.setattr(solver_module, "solve", counting_solve)
     monkeypatch.setattr("sbax.warmup.warm_up_solve", flagged_warm_up)
-    assert main(["solve", str(ladybug_subset), "--max-iterations", "3", "--verbose", "0", *extra]) == 0
+    path = ladybug_subset
+    if colmap:  # the same scene as a COLMAP model: poses, intrinsics and points, not BAL's merged cameras
+        path = tmp_path / "colmap"
+        path.mkdir()
+        assert main(["convert", str(ladybug_subset), str(path)]) == 0
+    if colmap and "stba" in extra:
+        extra = [*extra, "--fix-intrinsics"]  # STBA solves shared intrinsics as one small group; here each image has its own
+    assert main(["solve", str(path), "--max-iterations", "3", "--verbose", "0", *extra]) == 0
     assert not compiled_in_solve, f"compiled inside the solve's clock: {compiled_in_solve}"

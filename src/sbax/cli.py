@@ -140,7 +140,7 @@ def run_solve(scene, args, *, input_path: str | None, progress=None, meter=None)
     from sbax.warmup import warm_up_rig_kernel, warm_up_solve
 
     with phase("kernels"):
-        warm_up_solve(options, problem_options)  # this solve's kernels compiled or loaded, before its clock
+        warm_up_solve(options, problem_options, scene)  # this solve's kernels compiled or loaded, before its clock
         if any(isinstance(rg.function, RigReprojectionError) for rg in problem.residual_groups):
             warm_up_rig_kernel()
     try:

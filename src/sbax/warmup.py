@@ -51,6 +51,43 @@ def _tiny_scene():
     return perturb_scene(truth, point_sigma=0.05, camera_sigma=0.05, rotation_sigma=0.002, seed=1)
 
 
+def _tiny_scene_like(scene):
+    """The tiny scene in ``scene``'s layout where that is not BAL's (one SNAVELY camera per image): the
+    same camera model and intrinsics width, images sharing intrinsics as they do in ``scene`` (two
+    shared cameras), the real scene's first intrinsics, and observations that this model projects
+    (plus the tiny scene's perturbation), so that the warm-up solve calls the kernels of the real
+    solve's parameter groups (poses, intrinsics, points), not those of BAL's merged cameras."""
+    import numpy as np
+
+    from sbax.io.convert import _flip_poses
+    from sbax.io.scene import CameraModel
+
+    tiny = _tiny_scene()
+    if scene is None or scene.num_cameras == 0 or (
+            scene.camera_model == CameraModel.SNAVELY and scene.intrinsics.shape[0] == scene.num_cameras
+            and np.array_equal(scene.camera_intrinsics_index, np.arange(scene.num_cameras))):
+        return tiny
+    from sbax.cameras import ReprojectionError
+
+    m = tiny.num_cameras
+    k = 1 if scene.intrinsics.shape[0] == 1 else 2
+    rows = np.asarray(scene.intrinsics, dtype=np.float64)[np.asarray(scene.camera_intrinsics_index)[:k]]
+    rotations, translations = _flip_poses(tiny)  # looking down +z, as COLMAP's and libmv's cameras do
+    like = replace(tiny, camera_model=scene.camera_model, rotations=rotations, translations=translations,
+                   intrinsics=np.ascontiguousarray(rows), camera_intrinsics_index=np.arange(m, dtype=np.int64) % k,
+                   extras={})
+    # Observations: where the model projects the points (the residual at zero observations), then the
+    # image-space size of the tiny scene's noise, so the solve has something to do.
+    f = ReprojectionError(scene.camera_model, merged_camera=False)
+    t = lambda a: torch.as_tensor(np.ascontiguousarray(a), dtype=torch.float64)  # noqa: E731
+    poses = t(np.concatenate([like.rotations, like.translations], 1))[like.camera_index]
+    intr = t(like.intrinsics)[like.camera_intrinsics_index[like.camera_index]]
+    pred = f.evaluate([poses, intr, t(like.points)[like.point_index]], torch.zeros(like.num_observations, 2,
+                      dtype=torch.float64), False)[0]
+    noise = np.random.default_rng(2).normal(scale=0.5, size=(like.num_observations, 2))
+    return replace(like, observations=pred.numpy() + noise)
+
+
 def _tiny_options(options):
     """The solve ``options`` describe, cut to two iterations on the tiny scene, in this process."""
     from sbax.execution import ExecutorType
@@ -62,9 +99,10 @@ def _tiny_options(options):
     return replace(options, trust_region=tr, clustering=clustering, decomposition=decomposition, execution=execution)
 
 
-def warm_up_solve(options, ba_options=None) -> None:
+def warm_up_solve(options, ba_options=None, scene=None) -> None:
     """Runs the solve that ``options`` (a :class:`sbax.solver.SolverOptions`) and ``ba_options``
-    describe on a tiny scene, so that its kernels are compiled or loaded before anything is timed."""
+    describe on a tiny scene, so that its kernels are compiled or loaded before anything is timed;
+    given the real ``scene``, on a tiny scene of its layout (:func:`_tiny_scene_like`)."""
     from sbax.ba import BundleAdjustmentOptions, problem_from_scene
     from sbax.kernels import HAVE_NUMBA
     from sbax.solver import solve
@@ -82,7 +120,7 @@ def warm_up_solve(options, ba_options=None) -> None:
     # the warm-up, so that a real solve does not load them inside its clock.
     min_rows, evaluator.COMPILED_MIN_ROWS = evaluator.COMPILED_MIN_ROWS, 1
     try:
-        problem = problem_from_scene(_tiny_scene(), ba_options)
+        problem = problem_from_scene(_tiny_scene_like(scene), ba_options)
         solve(problem, _tiny_options(options))
     finally:
         evaluator.COMPILED_MIN_ROWS = min_rows
@@ -133,6 +171,15 @@ def warm_up_all(report=print) -> float:
                                                 decomposition=DecompositionOptions(global_reinit=True)), ba)
                 report(f"  {str(dtype).removeprefix('torch.'):8s} {'intrinsics' if refine_intrinsics else 'poses':10s} "
                        f"{method:6s} {linear_solver:15s} {preconditioner:14s} {time.perf_counter() - t0:6.1f} s")
+        # COLMAP's layout (poses and shared intrinsics as their own groups): the generic Schur kernels.
+        from sbax.io.convert import convert_camera_model
+
+        colmap_like = convert_camera_model(_tiny_scene(), "RADIAL")[0]
+        for method, linear_solver, preconditioner in PLANS:
+            if method in ("stba", "lm") and linear_solver in ("sparse-schur", "iterative-schur"):
+                ls = LinearSolverOptions(type=linear_solver, preconditioner=preconditioner, cluster_size=3)
+                warm_up_solve(SolverOptions(method=method, linear_solver=ls), BundleAdjustmentOptions(dtype=dtype),
+                              colmap_like)
         for clustering in CLUSTERINGS:
             warm_up_solve(SolverOptions(method="stba", clustering=ClusteringOptions(clustering_type=clustering)),
                           BundleAdjustmentOptions(dtype=dtype))
