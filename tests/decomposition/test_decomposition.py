@@ -24,6 +24,7 @@ from sbax.decomposition import (
 )
 from sbax.decomposition.acceleration import chunked_cost, secant_extrapolation
 from sbax.decomposition.descriptors import DESCRIPTOR_GROUP, TransformedReprojection
+from sbax.decomposition.subproblem import solve_subproblem
 from sbax.evaluator import Evaluator
 from sbax.execution import LocalExecutor
 from sbax.io.formats import load_scene
@@ -131,6 +132,30 @@ def test_block_step_moves_only_block_variables(ladybug_problem):
     assert len(results) == part.num_blocks
 
 
+def test_a_subproblem_evaluates_its_first_cost_once(ladybug_problem, monkeypatch):
+    """The inner loop's first cost is its first linearization's: one residual evaluation less per
+    sub-problem, the same step to the bit."""
+    import sbax.decomposition.subproblem as subproblem
+
+    m = _minimizer(ladybug_problem, num_clusters=5)
+    part = m.partition(1)
+    values = ladybug_problem.values()
+    blocks = m.graph.residual_blocks(part)
+    free = {n: lab == 0 for n, lab in part.labels.items()}
+    task = m._task(ladybug_problem, values, free, [np.flatnonzero(rb == 0) for rb in blocks], 1e4)
+    calls = []
+    cost = Evaluator.cost
+    monkeypatch.setattr(Evaluator, "cost", lambda self, v: calls.append(1) or cost(self, v))
+    once = solve_subproblem(task)
+    assert len(calls) == once.num_iterations  # the trial points only
+    calls.clear()
+    monkeypatch.setattr(subproblem, "_LinearizeFirst", lambda evaluator: evaluator)
+    twice = solve_subproblem(task)
+    assert len(calls) == twice.num_iterations + 1
+    assert (once.initial_cost, once.final_cost, once.radius) == (twice.initial_cost, twice.final_cost, twice.radius)
+    assert all(torch.equal(once.values[n], twice.values[n]) for n in once.values)
+
+
 # -- inner steps -----------------------------------------------------------------------------
 def _sines(n: int = 6) -> Problem:
     """n independent residuals sin(x_i) from x_i = 1.2: the Gauss–Newton step overshoots to
@@ -205,6 +230,20 @@ def test_chunked_cost_is_the_evaluators_cost(ladybug_subset):
     rg = problem.residual_groups[0]
     robust.add_residual_group(rg.name, rg.function, rg.arguments, rg.indices, data=rg.data, loss=parse_loss("huber:2"))
     assert chunked_cost(robust, values) == pytest.approx(float(Evaluator(robust).cost(values)), rel=1e-12)
+
+
+def test_chunked_residuals_from_the_tables_are_the_gathered_ones(ladybug_subset, monkeypatch):
+    """The passes read the parameter tables in place (evaluate_indexed): the same residuals, to the
+    bit, as from the gathered rows."""
+    problem = problem_from_scene(load_scene(ladybug_subset))
+    x0 = problem.values()
+    x1 = {n: v * (1 + 1e-3) for n, v in x0.items()}
+    cost = chunked_cost(problem, x1)
+    moved, moved_cost, _ = secant_extrapolation(problem, x1, [x0])
+    monkeypatch.setattr(type(problem.residual_groups[0].function), "evaluate_indexed", lambda *a, **k: None)
+    assert chunked_cost(problem, x1) == cost
+    gathered, gathered_cost, _ = secant_extrapolation(problem, x1, [x0])
+    assert gathered_cost == moved_cost and all(torch.equal(gathered[n], moved[n]) for n in moved)
 
 
 def test_secant_extrapolation_lowers_the_cost_or_keeps_the_point(ladybug_subset):

@@ -55,9 +55,14 @@ def _chunk_residuals(problem: Problem, values_list: list[dict[str, torch.Tensor]
             b = min(rg.num_residuals, a + CHUNK)
             data = None if rg.data is None else rg.data[a:b]
             idx = [i[a:b] for i in rg.indices]
+            # the function reads the parameter tables in place where it can (the compiled
+            # reprojection kernels): the same residuals as from the gathered rows, without the gathers
+            indexed = getattr(rg.function, "evaluate_indexed", None)
             out = []
             for values in values_list:
-                r, _ = rg.function.evaluate([values[arg][i] for arg, i in zip(rg.arguments, idx)], data, False)
+                found = None if indexed is None else indexed([values[arg] for arg in rg.arguments], idx, data, False)
+                r = (found if found is not None else
+                     rg.function.evaluate([values[arg][i] for arg, i in zip(rg.arguments, idx)], data, False))[0]
                 out.append(_weighted(rg, r))
             yield out
 

@@ -172,6 +172,38 @@ def solve_subproblem(task: SubproblemTask) -> SubproblemResult:
         return _solve_subproblem(task)
 
 
+class _LinearizeFirst:
+    """An evaluator whose first cost is that of its first linearization: the trust-region loop
+    asks for the cost at the start and then linearizes there, and a sub-problem is solved from
+    scratch every epoch, so its first residual evaluation would be done twice. Here the first
+    :meth:`cost` linearizes and returns the linearization's cost, and :meth:`linearize` at the
+    same values returns that linearization. Both compute the same residuals, and their costs agree
+    to the bit where the linearization evaluates the rows in one chunk (float64 blocks of up to
+    ``EvaluatorOptions.chunk_size`` rows), to rounding otherwise (the chunks' sums in another order)."""
+
+    def __init__(self, evaluator):
+        self.evaluator = evaluator
+        self._first: tuple[dict, object] | None = None
+        self._started = False
+
+    def cost(self, values):
+        if self._started:
+            return self.evaluator.cost(values)
+        self._started = True
+        lin = self.evaluator.linearize(values)
+        self._first = (values, lin)
+        return lin.cost
+
+    def linearize(self, values):
+        first, self._first = self._first, None
+        if first is not None and first[0] is values:
+            return first[1]
+        return self.evaluator.linearize(values)
+
+    def __getattr__(self, name):
+        return getattr(self.evaluator, name)
+
+
 def _solve_subproblem(task: SubproblemTask) -> SubproblemResult:
     from dataclasses import replace
 
@@ -185,7 +217,7 @@ def _solve_subproblem(task: SubproblemTask) -> SubproblemResult:
                  max_num_successful_steps=task.accepted_steps)
     # DeepLM's sub-problem solver as the paper has it (PCG where nothing is eliminated), small or not
     solver = make_linear_solver(task.problem, options_for(task.problem, o.linear_solver, dense_when_small=False))
-    evaluator = Evaluator(task.problem, o.evaluator, num_threads=task.num_threads or o.execution.num_threads)
+    evaluator = _LinearizeFirst(Evaluator(task.problem, o.evaluator, num_threads=task.num_threads or o.execution.num_threads))
     minimizer = TrustRegionMinimizer(task.problem, evaluator, solver, tr)
     values, summary = minimizer.minimize(task.problem.values())
     out = {name: values[name][torch.as_tensor(ids, device=values[name].device)] for name, ids in task.free_ids.items()}
