@@ -220,7 +220,7 @@ def test_ddlm_clustering_is_the_shared_clustering_type():
 
 # -- the epoch's cost and the secant acceleration ----------------------------------------------
 def test_chunked_cost_is_the_evaluators_cost(ladybug_subset):
-    """Same cost along another summation order (chunks of 2^16 residuals): equal to rounding."""
+    """Same cost along another summation order (chunks of acceleration.CHUNK residuals): equal to rounding."""
     problem = problem_from_scene(load_scene(ladybug_subset))
     values = problem.values()
     assert chunked_cost(problem, values) == pytest.approx(float(Evaluator(problem).cost(values)), rel=1e-12)

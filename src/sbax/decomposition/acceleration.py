@@ -35,7 +35,9 @@ import torch
 
 from sbax.problem import Problem
 
-CHUNK = 1 << 16  # residuals evaluated at once
+# Residuals evaluated at once: 2^18 BA residuals are 4 MB per point evaluated, a few alive at once;
+# fewer chunks are fewer small calls (2^16 took 48 chunks × 3 points per epoch at 3M observations).
+CHUNK = 1 << 18
 
 
 def _weighted(rg, r: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:

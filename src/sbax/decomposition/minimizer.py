@@ -83,6 +83,8 @@ from sbax.timing import PhaseTimes
 
 log = logging.getLogger(__name__)
 
+GRADIENT_CHUNK = 1 << 17  # residuals per Jacobian chunk of the whole problem's gradient
+
 
 #: The clusterings ddlm draws, in the shared vocabulary (:class:`~sbax.clustering.ClusteringType`):
 #: ``stochastic``, a new clustering every epoch (Ours-B, Ours-BG); ``fixed``, one for all epochs
@@ -311,12 +313,11 @@ class DomainDecompositionMinimizer:
     def _gradient_norm(self, values) -> float:
         """The whole problem's gradient max norm (Ceres's), one chunk's Jacobian (2¹⁷ residuals:
         about 25 MB for BA) alive at a time."""
-        from sbax.decomposition.acceleration import CHUNK
         from sbax.evaluator import Evaluator, EvaluatorOptions
         from sbax.minimizers.trust_region import gradient_max_norm
 
         with self.times.phase("gradient_evaluation"), threads(self.pass_threads):
-            g = Evaluator(self.problem, EvaluatorOptions(chunk_size=2 * CHUNK)).gradient(values)
+            g = Evaluator(self.problem, EvaluatorOptions(chunk_size=GRADIENT_CHUNK)).gradient(values)
             return gradient_max_norm(self.problem, values, g)
 
     def _cost(self, values) -> float:
