@@ -35,7 +35,9 @@ import torch
 
 from sbax.problem import Problem
 
-CHUNK = 1 << 16  # residuals evaluated at once
+# Residuals evaluated at once: 2^18 BA residuals are 4 MB per point evaluated, a few alive at once;
+# fewer chunks are fewer small calls (2^16 took 48 chunks × 3 points per epoch at 3M observations).
+CHUNK = 1 << 18
 
 
 def _weighted(rg, r: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
@@ -55,9 +57,14 @@ def _chunk_residuals(problem: Problem, values_list: list[dict[str, torch.Tensor]
             b = min(rg.num_residuals, a + CHUNK)
             data = None if rg.data is None else rg.data[a:b]
             idx = [i[a:b] for i in rg.indices]
+            # the function reads the parameter tables in place where it can (the compiled
+            # reprojection kernels): the same residuals as from the gathered rows, without the gathers
+            indexed = getattr(rg.function, "evaluate_indexed", None)
             out = []
             for values in values_list:
-                r, _ = rg.function.evaluate([values[arg][i] for arg, i in zip(rg.arguments, idx)], data, False)
+                found = None if indexed is None else indexed([values[arg] for arg in rg.arguments], idx, data, False)
+                r = (found if found is not None else
+                     rg.function.evaluate([values[arg][i] for arg, i in zip(rg.arguments, idx)], data, False))[0]
                 out.append(_weighted(rg, r))
             yield out
 
