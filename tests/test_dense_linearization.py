@@ -100,3 +100,50 @@ def test_large_problems_keep_the_blocks():
         assert type(Evaluator(problem, dense=True).linearize(problem.values())) is Linearization
     finally:
         DenseColumns.MAX_ENTRIES = old
+
+
+def test_the_lapack_solve_reports_a_matrix_that_is_not_positive_definite():
+    problem = _problems()["rosenbrock-chain"]
+    lin = Evaluator(problem, dense=True).linearize(problem.values())
+    solver = DenseSolver(problem)
+    damping = {k: -10.0 * torch.ones_like(v) - v for k, v in lin.jacobian_column_norms_squared().items()}
+    step, summary = solver.solve(lin, damping)
+    assert step is None and summary.termination == "FAILURE" and "leading minor" in summary.message
+    # the same solver still solves a good system after it (the LAPACK routines are kept per dtype)
+    step, summary = solver.solve(lin, {k: torch.ones_like(v) for k, v in damping.items()})
+    assert step is not None and summary.termination == "SUCCESS"
+
+
+def test_float32_problems_take_the_single_precision_routines():
+    problem = _problems()["rosenbrock-chain"].to(dtype=torch.float32)
+    lin = Evaluator(problem, dense=True).linearize(problem.values())
+    damping = {k: torch.clamp(v, 1e-6, 1e32) * 1e-3 for k, v in lin.jacobian_column_norms_squared().items()}
+    step, summary = DenseSolver(problem).solve(lin, damping)
+    reference = DenseSolver(problem)
+    reference.use_numpy = False
+    ref, _ = reference.solve(Evaluator(problem).linearize(problem.values()), damping)
+    assert step["x"].dtype == torch.float32
+    torch.testing.assert_close(step["x"], ref["x"], rtol=1e-4, atol=1e-5)
+
+
+def test_unflatten_numpy_is_unflatten():
+    import numpy as np
+
+    from sbax.linear_solvers.base import TangentLayout
+
+    problem = pose_graph.build_problem(5)
+    layout = TangentLayout(problem)
+    vec = np.arange(layout.size, dtype=np.float64)
+    _close(layout.unflatten_numpy(vec), layout.unflatten(torch.from_numpy(vec)))
+
+
+def test_a_solve_from_values_that_require_grad_leaves_no_graph():
+    """The loop runs without autograd: values that require grad give the same solve, and the
+    values it returns carry no graph."""
+    problem = _problems()["rosenbrock-chain"]
+    _, plain = sbax.solve(problem)
+    problem.parameter_groups["x"].values = problem.parameter_groups["x"].values.clone().requires_grad_(True)
+    values, summary = sbax.solve(problem)
+    assert values["x"].grad_fn is None
+    assert summary.num_iterations == plain.num_iterations
+    assert summary.final_cost == pytest.approx(plain.final_cost, rel=1e-12, abs=1e-300)

@@ -65,3 +65,23 @@ def test_a_small_autodiff_solve_does_not_import_sympy():
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=300)
     assert out.returncode == 0, out.stderr
     assert out.stdout.strip() == "False"
+
+
+def test_the_engine_call_gives_autograd_grads():
+    """_grad_of_scalar (the autograd engine called as ``torch.autograd.grad`` calls it) gives
+    ``grad``'s numbers bit for bit, and None for an input the output does not reach."""
+    from sbax.residuals import _grad_of_scalar
+
+    gen = torch.Generator().manual_seed(3)
+    a = torch.randn(6, 2, generator=gen, dtype=torch.float64, requires_grad=True)
+    b = torch.randn(6, 3, generator=gen, dtype=torch.float64, requires_grad=True)
+    unused = torch.randn(4, dtype=torch.float64, requires_grad=True)
+
+    def out():
+        return (torch.sin(a) * b[:, :2]).sum() + (b ** 3).sum()
+
+    got = _grad_of_scalar(out(), [a, b, unused])
+    want = torch.autograd.grad(out(), [a, b, unused], allow_unused=True)
+    assert got[2] is None and want[2] is None
+    for g, w in zip(got[:2], want[:2]):
+        assert torch.equal(g, w)

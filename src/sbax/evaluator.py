@@ -167,7 +167,8 @@ class DenseLinearization(Linearization):
         super().__init__(problem, groups, cost, num_threads=num_threads)
         self.columns = columns
         self.J = columns.assemble(groups)
-        self.r = np.concatenate([gl.residuals.reshape(-1).numpy() for gl in groups]) if groups else np.zeros(0)
+        r = [gl.residuals.reshape(-1).numpy() for gl in groups]
+        self.r = r[0] if len(r) == 1 else np.concatenate(r) if r else np.zeros(0)
 
     def _split(self, y: np.ndarray) -> list[torch.Tensor]:
         out, start = [], 0
@@ -182,17 +183,17 @@ class DenseLinearization(Linearization):
 
     def jt(self, ys: list[torch.Tensor]) -> dict[str, torch.Tensor]:
         y = np.concatenate([t.reshape(-1).numpy() for t in ys]) if ys else np.zeros(0)
-        return self.columns.layout.unflatten(torch.from_numpy(self.J.T @ y))
+        return self.columns.layout.unflatten_numpy(self.J.T @ y)
 
     @property
     def gradient(self) -> dict[str, torch.Tensor]:
         if self._gradient is None:
-            self._gradient = self.columns.layout.unflatten(torch.from_numpy(self.J.T @ self.r))
+            self._gradient = self.columns.layout.unflatten_numpy(self.J.T @ self.r)
         return self._gradient
 
     def jacobian_column_norms_squared(self) -> dict[str, torch.Tensor]:
         if self._column_norms is None:
-            self._column_norms = self.columns.layout.unflatten(torch.from_numpy(np.einsum("ij,ij->j", self.J, self.J)))
+            self._column_norms = self.columns.layout.unflatten_numpy(np.einsum("ij,ij->j", self.J, self.J))
         return self._column_norms
 
 
@@ -208,11 +209,14 @@ class DenseColumns:
         from sbax.linear_solvers.base import TangentLayout
 
         self.layout = TangentLayout(problem)
+        # per group and argument: the positions in the flattened (row-major) J of its block's
+        # entries [q, r, d], in their order
         self.rows, self.places = 0, []
         for rg in problem.residual_groups:
             q, r = rg.num_residuals, rg.function.residual_dim
             rows = (self.rows + np.arange(q * r)).reshape(q, r)
-            self.places.append([(rows[:, :, None], self.layout.scalar_index(arg, idx).numpy()[:, None, :])
+            self.places.append([(rows[:, :, None] * self.layout.size
+                                 + self.layout.scalar_index(arg, idx).numpy()[:, None, :]).reshape(-1)
                                 for arg, idx in zip(rg.arguments, rg.indices)])
             self.rows += q * r
 
@@ -224,11 +228,12 @@ class DenseColumns:
                 and all(g.values.device.type == "cpu" for g in problem.parameter_groups.values()))
 
     def assemble(self, groups: list[GroupLinearization]) -> np.ndarray:
-        first = groups[0].residuals if groups else torch.zeros(())
-        J = np.zeros((self.rows, self.layout.size), dtype=torch.empty(0, dtype=first.dtype).numpy().dtype)
+        dtype = groups[0].residuals.numpy().dtype if groups else np.float64
+        J = np.zeros((self.rows, self.layout.size), dtype=dtype)
+        flat = J.reshape(-1)  # a view: J's entries in row-major order
         for gl, places in zip(groups, self.places):
-            for (rows, cols), block in zip(places, gl.jacobians):
-                J[rows, cols] += _host(block)  # one argument's (row, column) pairs are distinct
+            for where, block in zip(places, gl.jacobians):
+                flat[where] += _host(block).reshape(-1)  # one argument's positions are distinct
         return J
 
 
@@ -351,8 +356,12 @@ class Evaluator:
         """Raw (uncorrected) residuals per residual group."""
         out = []
         for rg in self.problem.residual_groups:
+            q = rg.num_residuals
+            if 0 < q <= self.options.chunk_size:  # one chunk
+                out.append(self._evaluate_chunk(rg, values, 0, q, False)[0])
+                continue
             parts = []
-            for a, b in self._chunks(rg.num_residuals):
+            for a, b in self._chunks(q):
                 parts.append(self._evaluate_chunk(rg, values, a, b, False)[0])
             out.append(_cat(parts) if parts else torch.zeros(0, rg.function.residual_dim, dtype=self._dtype()))
         return out

@@ -67,6 +67,8 @@ class AutodiffResidual:
 
     def evaluate(self, args, data, jacobians: bool = False):
         if not jacobians:
+            if not torch.is_grad_enabled():  # the trust-region loop runs without autograd
+                return self._call(args, data), None
             with torch.no_grad():
                 return self._call(args, data), None
         q = args[0].shape[0]
@@ -108,8 +110,9 @@ class AutodiffResidual:
         array by their scalar tail, so those can differ from the other path in the last bit.)
         None when the function does not accept the stacked rows (then never again)."""
         R, q = self.residual_dim, args[0].shape[0]
-        ys = [a.detach().repeat(R, *([1] * (a.ndim - 1))).requires_grad_(True) for a in args]
-        stacked = data.repeat(R, *([1] * (data.ndim - 1))) if data is not None else None
+        # the copies by ``torch.cat`` (a few µs; ``Tensor.repeat`` costs ~30 µs on a small tensor)
+        ys = [torch.cat([a.detach()] * R).requires_grad_(True) for a in args]
+        stacked = torch.cat([data] * R) if data is not None else None
         try:
             with torch.enable_grad():
                 r = self._call(ys, stacked)
@@ -119,7 +122,7 @@ class AutodiffResidual:
                 # one-hot grad_outputs instead saves two graph nodes, but torch then checks the seed's
                 # shape with torch.fx's symbolic shapes, whose first import costs ~0.8 s and sympy.)
                 picked = r.view(R, q, R).diagonal(dim1=0, dim2=2)  # [q, R]
-                grads = torch.autograd.grad(picked.sum(), ys, allow_unused=True)
+                grads = _grad_of_scalar(picked.sum(), ys)
         except (RuntimeError, ValueError, IndexError):
             self._replicate = False
             return None
@@ -127,6 +130,20 @@ class AutodiffResidual:
         blocks = [torch.zeros(q, R, y.shape[1], dtype=y.dtype, device=y.device) if g is None else g.view(R, q, -1).transpose(0, 1).contiguous()
                   for g, y in zip(grads, ys)]
         return r[:q].detach(), blocks
+
+
+def _grad_of_scalar(out: torch.Tensor, inputs: list[torch.Tensor]):
+    """``torch.autograd.grad(out, inputs, allow_unused=True)`` of a scalar ``out``: the autograd
+    engine's own call, as ``grad`` makes it after its checks of the arguments (~75 µs on a 2-core
+    EPYC, a fifth of a small residual's whole Jacobian pass); ``grad`` itself for tensor subclasses
+    (whose ``__torch_function__`` it honours) and where that call is not there (another torch)."""
+    engine = getattr(getattr(torch.autograd, "Variable", None), "_execution_engine", None)
+    if engine is not None and type(out) is torch.Tensor and all(type(t) is torch.Tensor for t in inputs):
+        try:
+            return engine.run_backward((out,), (torch.ones_like(out),), False, False, tuple(inputs), True, False)
+        except TypeError:  # another signature
+            pass
+    return torch.autograd.grad(out, inputs, allow_unused=True)
 
 
 def autodiff_of(function) -> AutodiffResidual:

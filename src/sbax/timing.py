@@ -17,10 +17,14 @@ class PhaseTimes:
     def __init__(self) -> None:
         self.times: dict[str, float] = {}
         self.calls: dict[str, int] = {}
+        self._cuda: dict[object, bool] = {}  # device -> is it a CUDA device (found once per device)
 
     def phase(self, name: str, device: torch.device | str | None = None) -> _Phase:
         """``with times.phase(name, device): ...`` adds the block's wall time and one call to ``name``."""
-        return _Phase(self, name, device)
+        cuda = self._cuda.get(device)
+        if cuda is None:
+            cuda = self._cuda[device] = device is not None and torch.device(device).type == "cuda"
+        return _Phase(self, name, device, cuda)
 
     def restore(self, saved: dict[str, dict[str, float]]) -> None:
         """Continues from ``to_dict()`` output (a resumed solve adds to the times before it)."""
@@ -37,9 +41,8 @@ class _Phase:
 
     __slots__ = ("times", "name", "cuda", "device", "start")
 
-    def __init__(self, times: PhaseTimes, name: str, device) -> None:
-        self.times, self.name, self.device = times, name, device
-        self.cuda = device is not None and (device.type if isinstance(device, torch.device) else torch.device(device).type) == "cuda"
+    def __init__(self, times: PhaseTimes, name: str, device, cuda: bool) -> None:
+        self.times, self.name, self.device, self.cuda = times, name, device, cuda
 
     def __enter__(self) -> _Phase:
         self.start = time.perf_counter()

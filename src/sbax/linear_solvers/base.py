@@ -108,6 +108,16 @@ class TangentLayout:
             out[n] = vec[o : o + k * d].reshape(k, d)
         return out
 
+    def unflatten_numpy(self, vec) -> dict[str, torch.Tensor]:
+        """:meth:`unflatten` of a NumPy vector: CPU tensors that share its memory (NumPy's slicing
+        and reshaping cost less than torch's on the small vectors this is for)."""
+        out = {}
+        for n in self.names:
+            k, d = self.shapes[n]
+            o = self.offsets[n]
+            out[n] = torch.from_numpy(vec[o : o + k * d].reshape(k, d))
+        return out
+
     def scalar_index(self, name: str, idx: torch.Tensor) -> torch.Tensor:
         """[q, d] scalar columns of blocks ``idx`` of group ``name``."""
         k, d = self.shapes[name]

@@ -3,10 +3,12 @@ tested against. Only for small problems (the matrix has (Σ k d)² entries)."""
 
 from __future__ import annotations
 
+import math
 import weakref
 
 import numpy as np
 import torch
+from scipy.linalg import get_lapack_funcs
 
 from sbax.evaluator import widened
 from sbax.linear_solvers.base import LinearSolver, LinearSolverSummary, LinearSolverTermination, TangentLayout
@@ -48,8 +50,18 @@ class DenseSolver(LinearSolver):
     used = "dense-cholesky"
 
     def __init__(self, problem, options=None):
+        self.problem = problem
         self.layout = TangentLayout(problem)
-        self.positions = normal_positions(problem, self.layout)
+
+    # where JᵀJ's blocks land (normal_positions), found on the first use: a linearization that
+    # has a dense J (DenseLinearization, on the CPU) never needs it
+    _positions: list | None = None
+
+    @property
+    def positions(self) -> list:
+        if self._positions is None:
+            self._positions = normal_positions(self.problem, self.layout)
+        return self._positions
 
     # False: torch's factorisation on the CPU too (the CUDA path, which the tests hold NumPy's to)
     use_numpy = True
@@ -74,9 +86,12 @@ class DenseSolver(LinearSolver):
 
     def solve(self, lin, damping, eta: float = 0.1):
         H, g = self._normal_equations(lin)
-        d = self.layout.flatten(damping)
         if isinstance(H, np.ndarray):
-            return self._solve_numpy(H, g, d.numpy())
+            names = self.layout.names
+            d = (damping[names[0]].numpy().reshape(-1) if len(names) == 1
+                 else np.concatenate([damping[n].numpy().reshape(-1) for n in names]))
+            return self._solve_numpy(H, g, d)
+        d = self.layout.flatten(damping)
         A = H.clone()
         A.diagonal().add_(d)
         L, info = torch.linalg.cholesky_ex(A)
@@ -87,20 +102,29 @@ class DenseSolver(LinearSolver):
             return None, _not_finite()
         return self.layout.unflatten(x), LinearSolverSummary(LinearSolverTermination.SUCCESS, 1, "dense Cholesky")
 
+    # LAPACK's potrf / potrs for one dtype, found once (the two calls are a few microseconds on
+    # these small systems; NumPy's cholesky and solve wrappers cost ~10x that each)
+    _lapack: tuple | None = None
+
     def _solve_numpy(self, H, g, d):
-        A = H + np.diag(d)
-        try:
-            np.linalg.cholesky(A)  # the test that A is positive definite
-        except np.linalg.LinAlgError:
-            return None, _not_positive(None)
-        # then LAPACK's general solve: on these small systems one call costs less than the two
-        # triangular solves' call overheads
-        x = np.linalg.solve(A, -g)
-        if not np.isfinite(x).all():
+        A = H.copy()
+        A.flat[:: A.shape[0] + 1] += d  # H + diag(d)
+        if self._lapack is None or self._lapack[0] is not A.dtype:
+            self._lapack = (A.dtype, *get_lapack_funcs(("potrf", "potrs"), (A,)))
+        _, potrf, potrs = self._lapack
+        # A is symmetric, so its C-ordered array read in Fortran order is A itself: no copy
+        L, info = potrf(A.T, lower=1, overwrite_a=1, clean=0)
+        if info != 0:
+            return None, _not_positive(info if info > 0 else None)
+        x, info = potrs(L, -g, lower=1) if g.size else (-g, 0)
+        if info != 0:
             return None, _not_finite()
-        # the model decrease −(gᵀΔ + ½ ΔᵀJᵀJΔ), here where JᵀJ is at hand (the loop's J Δ is a pass over J)
+        # the model decrease −(gᵀΔ + ½ ΔᵀJᵀJΔ), here where JᵀJ is at hand (the loop's J Δ is a pass over J);
+        # an entry of Δ that is not finite makes it not finite, so only then is Δ itself checked
         model = -float(g @ x + 0.5 * (x @ (H @ x)))
-        return (self.layout.unflatten(torch.from_numpy(x)),
+        if not math.isfinite(model) and not np.isfinite(x).all():
+            return None, _not_finite()
+        return (self.layout.unflatten_numpy(x),
                 LinearSolverSummary(LinearSolverTermination.SUCCESS, 1, "dense Cholesky", model_cost_change=model))
 
 

@@ -23,6 +23,7 @@ import math
 import weakref
 from dataclasses import dataclass, replace
 
+import numpy as np
 import torch
 
 from sbax.linear_solvers.base import LinearSolverSummary, LinearSolverTermination, dot
@@ -66,6 +67,25 @@ class TrustRegionStrategy:
         return {n: torch.clamp(cn[n] * squared[n], o.min_lm_diagonal, o.max_lm_diagonal) for n in cn}
 
 
+# Up to this many entries a CPU tensor's elementwise arithmetic here is NumPy's (the same IEEE
+# operations, so the same numbers): a torch call costs more than such a small array's arithmetic.
+_SMALL = 4096
+
+
+def _small(t: torch.Tensor) -> bool:
+    return t.numel() <= _SMALL and t.is_cpu
+
+
+def _unit_damping(cn: torch.Tensor, s: torch.Tensor, lo: float, hi: float) -> torch.Tensor:
+    """S⁻² clamp(S² diag(JᵀJ), lo, hi) of one parameter group (S: its Jacobi scaling)."""
+    if _small(cn) and s.is_cpu and cn.dtype == s.dtype:
+        c, q = cn.numpy(), s.numpy()
+        squared = q * q  # torch's s ** 2 is s * s
+        return torch.from_numpy(np.minimum(np.maximum(c * squared, lo), hi) / squared)
+    squared = s ** 2
+    return torch.clamp(cn * squared, lo, hi) / squared
+
+
 class LevenbergMarquardtStrategy(TrustRegionStrategy):
     def __init__(self, options, linear_solver):
         super().__init__(options, linear_solver)
@@ -76,11 +96,13 @@ class LevenbergMarquardtStrategy(TrustRegionStrategy):
         # the same point with a smaller radius, divides the same diagonal by the new radius.
         cached = self._unit_damping
         if cached is None or cached[0]() is not lin or cached[1] is not scaling:
-            squared = {n: scaling[n] ** 2 for n in scaling}
-            diag = self._scaled_diagonal(lin, scaling, squared)
+            o = self.options
+            cn = lin.jacobian_column_norms_squared()
+            unit = {n: _unit_damping(cn[n], scaling[n], o.min_lm_diagonal, o.max_lm_diagonal) for n in cn}
             # a weak reference: the loop frees the old Jacobian before it builds the next one
-            self._unit_damping = cached = (weakref.ref(lin), scaling, {n: diag[n] / squared[n] for n in diag})
-        damping = {n: d / self.radius for n, d in cached[2].items()}
+            self._unit_damping = cached = (weakref.ref(lin), scaling, unit)
+        radius = self.radius
+        damping = {n: torch.from_numpy(d.numpy() / radius) if _small(d) else d / radius for n, d in cached[2].items()}
         step, summary = self.linear_solver.solve(lin, damping, eta=self.options.eta)
         return StepResult(step, summary)
 

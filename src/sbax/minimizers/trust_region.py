@@ -125,7 +125,7 @@ _SMALL = 4096
 
 def _small_host(v: torch.Tensor):
     """The tensor as a flat NumPy array where it is a small CPU tensor, else None."""
-    if v.numel() <= _SMALL and v.device.type == "cpu" and not v.requires_grad:
+    if v.numel() <= _SMALL and v.is_cpu and not v.requires_grad:
         return v.numpy().reshape(-1)
     return None
 
@@ -135,6 +135,20 @@ def _norm(d) -> float:
     for v in d.values():
         a = _small_host(v)
         total += float(a @ a) if a is not None else float((v * v).sum())
+    return math.sqrt(total)
+
+
+def _distance(a, b) -> float:
+    """‖a − b‖ of two points held as dicts of tensors with the same keys (Ceres's step norm)."""
+    total = 0.0
+    for n, v in a.items():
+        x, y = _small_host(v), _small_host(b[n])
+        if x is not None and y is not None:
+            d = x - y
+            total += float(d @ d)
+        else:
+            d = v - b[n]
+            total += float((d * d).sum())
     return math.sqrt(total)
 
 
@@ -155,7 +169,8 @@ def gradient_max_norm(problem, values, g) -> float:
         if name not in g or not g[name].numel():
             continue
         if group.manifold.is_euclidean:
-            worst = max(worst, float(g[name].abs().max()))
+            a = _small_host(g[name])
+            worst = max(worst, float(np.abs(a).max()) if a is not None else float(g[name].abs().max()))
         else:
             moved = group.manifold.plus(values[name], -g[name])
             worst = max(worst, float((values[name] - moved).abs().max()))
@@ -228,7 +243,12 @@ class TrustRegionMinimizer:
         """Runs the loop from ``values``, or continues from ``state`` (``values`` is then ignored).
 
         ``setup_s``: time already spent preparing this solve (the linear solver's structure, STBA's
-        camera graph), counted in every reported time as Ceres counts its preprocessor."""
+        camera graph), counted in every reported time as Ceres counts its preprocessor. The loop
+        records no autograd graph (a residual function's Jacobian pass turns it on for itself)."""
+        with torch.no_grad():
+            return self._minimize(values, state, setup_s)
+
+    def _minimize(self, values, state, setup_s):
         o = self.options
         start = time.perf_counter() - setup_s
         elapsed_before = state.elapsed_s if state is not None else 0.0
@@ -280,6 +300,7 @@ class TrustRegionMinimizer:
             grad_norm = self._gradient_norm(x, lin)
         x_norm = _norm(x)
         successful_steps = 0  # in this call (a resumed solve counts its own)
+        by_cost = StepAcceptance(o.step_acceptance) == StepAcceptance.COST_DECREASE
 
         def close(record, successful: bool, iter_start: float) -> bool:
             """Completes an iteration's record, stores it and tells the callbacks; False: a callback said stop."""
@@ -329,7 +350,6 @@ class TrustRegionMinimizer:
                         Js = lin.j(step)
                         model_change = -float(sum(((gl.residuals + 0.5 * y) * y).sum()
                                                   for gl, y in zip(lin.groups, Js)))
-                by_cost = StepAcceptance(o.step_acceptance) == StepAcceptance.COST_DECREASE
                 valid = step is not None and math.isfinite(model_change) and (model_change > 0.0 or by_cost)
                 if not valid:
                     invalid_steps += 1
@@ -348,7 +368,7 @@ class TrustRegionMinimizer:
                 invalid_steps = 0
                 candidate = _plus(self.problem, x, step)
                 candidate_cost = self._cost(candidate)
-                step_norm = _norm({n: candidate[n] - x[n] for n in x})
+                step_norm = _distance(candidate, x)
                 record.step_norm = step_norm
                 cost_change = cost - candidate_cost
                 record.cost_change = cost_change
