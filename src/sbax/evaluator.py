@@ -215,10 +215,14 @@ class DenseColumns:
         for rg in problem.residual_groups:
             q, r = rg.num_residuals, rg.function.residual_dim
             rows = (self.rows + np.arange(q * r)).reshape(q, r)
-            self.places.append([(rows[:, :, None] * self.layout.size
-                                 + self.layout.scalar_index(arg, idx).numpy()[:, None, :]).reshape(-1)
+            self.places.append([(rows[:, :, None] * self.layout.size + self._columns(arg, idx)[:, None, :]).reshape(-1)
                                 for arg, idx in zip(rg.arguments, rg.indices)])
             self.rows += q * r
+
+    def _columns(self, name: str, idx: torch.Tensor) -> np.ndarray:
+        """``layout.scalar_index(name, idx)`` in NumPy (the same integers, without torch's calls)."""
+        _, d = self.layout.shapes[name]
+        return self.layout.offsets[name] + idx.numpy()[:, None] * d + np.arange(d)
 
     @classmethod
     def fits(cls, problem: Problem) -> bool:
