@@ -226,3 +226,34 @@ def test_the_solve_clock_holds_no_compilation(ladybug_subset, extra, colmap, mon
         extra = [*extra, "--fix-intrinsics"]  # STBA solves shared intrinsics as one small group; here each image has its own
     assert main(["solve", str(path), "--max-iterations", "3", "--verbose", "0", *extra]) == 0
     assert not compiled_in_solve, f"compiled inside the solve's clock: {compiled_in_solve}"
+
+
+_AFTER_SET_UP = """
+import sys
+from numba.core.registry import CPUDispatcher
+
+def overloads():
+    return {f"{n}.{a}": len(v.overloads) for n, m in list(sys.modules.items()) if n.startswith("sbax")
+            for a, v in list(vars(m).items()) if isinstance(v, CPUDispatcher)}
+
+from sbax.warmup import warm_up_all
+warm_up_all(report=lambda line: None)
+before = overloads()
+from sbax.cli import main
+assert main(["solve", *sys.argv[1:], "--max-iterations", "2", "--verbose", "0"]) == 0
+after = overloads()
+print({k: n - before.get(k, 0) for k, n in after.items() if n != before.get(k, 0)})
+"""
+
+
+@pytest.mark.parametrize("extra", [["--linear-solver", "iterative-schur", "--jacobian-dtype", "float32"],
+                                   ["--linear-solver", "sparse-schur", "--jacobian-dtype", "float32"],
+                                   ["--fix-intrinsics", "--jacobian-dtype", "float32"]])
+def test_set_up_warm_up_leaves_nothing_to_compile(ladybug_subset, extra):
+    """After ``sbax warm-up`` (the set-up's, in a fresh process) a solve compiles no kernel at all, not
+    even in its own warm-up: a kernel compiled there would still be paid for in seconds and, since
+    LLVM keeps its memory, in the solve's peak (about 150 MB; float32 storage had eight kernels missing)."""
+    proc = subprocess.run([sys.executable, "-c", _AFTER_SET_UP, str(ladybug_subset), *extra], capture_output=True,
+                          text=True, timeout=600, cwd=REPO)
+    assert proc.returncode == 0, proc.stderr[-2000:]
+    assert proc.stdout.strip().splitlines()[-1] == "{}", proc.stdout[-2000:]

@@ -325,6 +325,8 @@ def rows_dot(a: torch.Tensor, b: torch.Tensor) -> torch.Tensor:
     one chunk exist at once, not a third [q, R] array (17 MB at 1.1M observations, at the peak of an LM
     iteration). Elementwise and summed in a fixed order (no BLAS, whose sum depends on the memory's
     alignment): the same rows give the same sum, run after run."""
+    if a.shape[0] <= ROWS_CHUNK:  # one chunk: the arrays themselves (no slices; small problems call this per step)
+        return (a * b).sum(1).sum()
     total = None
     for s in range(0, a.shape[0], ROWS_CHUNK):
         part = (a[s:s + ROWS_CHUNK] * b[s:s + ROWS_CHUNK]).sum(1).sum()

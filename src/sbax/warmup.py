@@ -171,6 +171,16 @@ def warm_up_all(report=print) -> float:
                                                 decomposition=DecompositionOptions(global_reinit=True)), ba)
                 report(f"  {str(dtype).removeprefix('torch.'):8s} {'intrinsics' if refine_intrinsics else 'poses':10s} "
                        f"{method:6s} {linear_solver:15s} {preconditioner:14s} {time.perf_counter() - t0:6.1f} s")
+        if dtype == torch.float64:  # float32 storage of float64 blocks (--jacobian-dtype float32): kernels of their own
+            from sbax.evaluator import EvaluatorOptions
+
+            narrow = EvaluatorOptions(jacobian_dtype=torch.float32)
+            for method, linear_solver, preconditioner in PLANS:
+                if method == "lm" and linear_solver in ("sparse-schur", "iterative-schur"):
+                    ls = LinearSolverOptions(type=linear_solver, preconditioner=preconditioner, cluster_size=3)
+                    for refine_intrinsics in (True, False):
+                        warm_up_solve(SolverOptions(method=method, linear_solver=ls, evaluator=narrow),
+                                      BundleAdjustmentOptions(dtype=dtype, refine_intrinsics=refine_intrinsics))
         # COLMAP's layout (poses and shared intrinsics as their own groups): the generic Schur kernels.
         from sbax.io.convert import convert_camera_model
 
