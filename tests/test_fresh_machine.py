@@ -254,6 +254,6 @@ def test_set_up_warm_up_leaves_nothing_to_compile(ladybug_subset, extra):
     even in its own warm-up: a kernel compiled there would still be paid for in seconds and, since
     LLVM keeps its memory, in the solve's peak (about 150 MB; float32 storage had eight kernels missing)."""
     proc = subprocess.run([sys.executable, "-c", _AFTER_SET_UP, str(ladybug_subset), *extra], capture_output=True,
-                          text=True, timeout=600, cwd=REPO)
+                          text=True, timeout=1800, cwd=REPO)  # a cold cache compiles everything: minutes
     assert proc.returncode == 0, proc.stderr[-2000:]
     assert proc.stdout.strip().splitlines()[-1] == "{}", proc.stdout[-2000:]
