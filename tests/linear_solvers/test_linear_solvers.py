@@ -196,14 +196,14 @@ def test_compiled_implicit_schur_equals_torch(ladybug_subset, lam):
 
 def test_compiled_point_blocks_report_a_singular_point():
     """A point seen once, undamped, has a rank-2 block: the compiled path reports it as torch's does."""
-    from sbax.kernels.schur import point_block_inverses
+    from sbax.kernels.cluster import physical_point_inverses
 
     V = torch.randn(3, 2, 3, dtype=torch.float64, generator=torch.Generator().manual_seed(4)).numpy()
     order, ptr = np.array([0, 1, 2]), np.array([0, 2, 3])  # point 0: two observations, point 1: one
     damp = np.zeros((2, 3))
-    Cinv, ok = point_block_inverses(V, damp, ptr, order, 2)
+    Cinv, ok = physical_point_inverses(V, order, ptr, damp)
     assert not ok
-    Cinv, ok = point_block_inverses(V, damp + 1e-3, ptr, order, 2)
+    Cinv, ok = physical_point_inverses(V, order, ptr, damp + 1e-3)
     C0 = V[0].T @ V[0] + V[1].T @ V[1] + 1e-3 * np.eye(3)
     assert ok and np.allclose(Cinv[0] @ C0, np.eye(3), atol=1e-9)
 

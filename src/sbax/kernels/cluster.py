@@ -146,12 +146,12 @@ def point_back_substitute(W, V, order, ptr, cam, damp_p, g_p, dc, out):
             for rr in range(R):
                 u = 0.0
                 for col in range(D):
-                    u += W[i, rr, col] * dc[c, col]
+                    u += np.float64(W[i, rr, col]) * dc[c, col]
                 for a in range(3):
-                    va = V[i, rr, a]
+                    va = np.float64(V[i, rr, a])  # widened: float32 storage multiplies in float64 (a no-op for float64)
                     z[a] += va * u
                     for b in range(3):
-                        C[a, b] += va * V[i, rr, b]
+                        C[a, b] += va * np.float64(V[i, rr, b])
         if not _spd_inverse(C, L, Ci):
             bad[p] = True
         for a in range(3):
@@ -244,9 +244,9 @@ def physical_point_inverses(V, order, ptr, damp_p):
             i = order[k]
             for rr in range(R):
                 for a in range(3):
-                    va = V[i, rr, a]
+                    va = np.float64(V[i, rr, a])  # widened, as in point_back_substitute
                     for b in range(3):
-                        C[a, b] += va * V[i, rr, b]
+                        C[a, b] += va * np.float64(V[i, rr, b])
         if not _spd_inverse(C, L, Ci):
             bad[p] = True
         for a in range(3):

@@ -527,59 +527,6 @@ def camera_diagonal_blocks(W, V, Cinv, cam, pt, num_cameras, with_schur, num_chu
 
 
 @njit(parallel=True, fastmath={"contract", "reassoc"})
-def point_block_inverses(V, damp_e, ptr, order, num_chunks):
-    """(C_p⁻¹ [n, 3, 3], ok) with C_p = Σ_{i ∈ O_p} V_iᵀV_i + diag(damp_e[p]): the point blocks of the
-    iterative Schur operator, accumulated point by point (observations of p: order[ptr[p]:ptr[p+1]]),
-    so no [q, 3, 3] product exists at any time. ok is False if any C_p is not positive definite (its
-    inverse is then 0)."""
-    n = ptr.shape[0] - 1
-    R = V.shape[1]
-    Cinv = np.zeros((n, 3, 3))
-    ok_parts = np.ones(num_chunks, dtype=np.bool_)
-    for chunk in nb.prange(num_chunks):
-        p0 = (n * chunk) // num_chunks
-        p1 = (n * (chunk + 1)) // num_chunks
-        C = np.empty((3, 3))
-        L = np.empty((3, 3))
-        Ci = np.empty((3, 3))
-        for p in range(p0, p1):
-            c00 = damp_e[p, 0]
-            c11 = damp_e[p, 1]
-            c22 = damp_e[p, 2]
-            c01 = 0.0
-            c02 = 0.0
-            c12 = 0.0
-            for k in range(ptr[p], ptr[p + 1]):
-                i = order[k]
-                for rr in range(R):
-                    v0 = np.float64(V[i, rr, 0])
-                    v1 = np.float64(V[i, rr, 1])
-                    v2 = np.float64(V[i, rr, 2])
-                    c00 += v0 * v0
-                    c01 += v0 * v1
-                    c02 += v0 * v2
-                    c11 += v1 * v1
-                    c12 += v1 * v2
-                    c22 += v2 * v2
-            C[0, 0] = c00
-            C[0, 1] = c01
-            C[0, 2] = c02
-            C[1, 0] = c01
-            C[1, 1] = c11
-            C[1, 2] = c12
-            C[2, 0] = c02
-            C[2, 1] = c12
-            C[2, 2] = c22
-            if not _spd_inverse(C, L, Ci):
-                ok_parts[chunk] = False
-            Cinv[p] = Ci
-    ok = True
-    for chunk in range(num_chunks):
-        ok = ok and ok_parts[chunk]
-    return Cinv, ok
-
-
-@njit(parallel=True, fastmath={"contract", "reassoc"})
 def implicit_schur_rhs(W, V, Cinv, ptr, order, cam, g_f, g_e, num_chunks):
     """−g_f + E C⁻¹ g_e, the iterative Schur system's right-hand side, for one camera-side argument
     and 3-d points: for each point u = C_p⁻¹ g_e[p], and each of its observations i adds
@@ -612,33 +559,3 @@ def implicit_schur_rhs(W, V, Cinv, ptr, order, cam, g_f, g_e, num_chunks):
             out[c, col] -= g_f[c, col]
     return out
 
-
-@njit(parallel=True, fastmath={"contract", "reassoc"})
-def implicit_schur_back_substitute(W, V, Cinv, ptr, order, cam, g_e, dx, num_chunks):
-    """The points' step dp = C_p⁻¹ (−g_e[p] − Σ_{i ∈ O_p} V_iᵀ W_i dx[cam[i]]) [n, 3] for one
-    camera-side argument and 3-d points; each point is written by one thread, no [q, ·] array is made."""
-    n = ptr.shape[0] - 1
-    D = dx.shape[1]
-    R = W.shape[1]
-    out = np.empty((n, 3))
-    for chunk in nb.prange(num_chunks):
-        p0 = (n * chunk) // num_chunks
-        p1 = (n * (chunk + 1)) // num_chunks
-        for p in range(p0, p1):
-            z0 = -g_e[p, 0]
-            z1 = -g_e[p, 1]
-            z2 = -g_e[p, 2]
-            for k in range(ptr[p], ptr[p + 1]):
-                i = order[k]
-                c = cam[i]
-                for rr in range(R):
-                    acc = 0.0
-                    for col in range(D):
-                        acc += np.float64(W[i, rr, col]) * dx[c, col]
-                    z0 -= np.float64(V[i, rr, 0]) * acc
-                    z1 -= np.float64(V[i, rr, 1]) * acc
-                    z2 -= np.float64(V[i, rr, 2]) * acc
-            out[p, 0] = Cinv[p, 0, 0] * z0 + Cinv[p, 0, 1] * z1 + Cinv[p, 0, 2] * z2
-            out[p, 1] = Cinv[p, 1, 0] * z0 + Cinv[p, 1, 1] * z1 + Cinv[p, 1, 2] * z2
-            out[p, 2] = Cinv[p, 2, 0] * z0 + Cinv[p, 2, 1] * z1 + Cinv[p, 2, 2] * z2
-    return out

@@ -111,7 +111,8 @@ class ImplicitSchur:
     def __init__(self, problem, lin, damping, *, num_threads: int, order_ptr=None):
         """``order_ptr`` (:func:`point_order`): the observations ordered by point; with it, where the
         numba kernels serve (:meth:`_kernel_applies`), the point blocks, the products, the right-hand side
-        and the back substitution run compiled, point by point, with no [q, ·] temporary."""
+        and the back substitution run compiled, point by point, with no [q, ·] temporary (the point
+        blocks and the back substitution are STBA's kernels, :mod:`sbax.kernels.cluster`)."""
         self.num_threads = num_threads
         e_name = problem.eliminate
         if e_name is None:
@@ -135,11 +136,10 @@ class ImplicitSchur:
         self.e_idx = e_idx
         self.lin = lin
         if order_ptr is not None and self._kernel_applies():
-            from sbax.kernels.schur import point_block_inverses
+            from sbax.kernels.cluster import physical_point_inverses
 
             order, ptr, _ = order_ptr
-            Cinv, self.ok = point_block_inverses(V.contiguous().numpy(), damping[e_name].contiguous().numpy(), ptr,
-                                                 order, self._chunks(ptr.shape[0] - 1))
+            Cinv, self.ok = physical_point_inverses(V.contiguous().numpy(), order, ptr, damping[e_name].contiguous().numpy())
             self.Cinv = torch.from_numpy(Cinv)
             self.compiled(order_ptr)
             return
@@ -191,7 +191,8 @@ class ImplicitSchur:
         (:meth:`_kernel_applies`); ``order_ptr`` from :func:`point_order`."""
         if not self._kernel_applies():
             return self
-        from sbax.kernels.schur import implicit_schur_apply, implicit_schur_back_substitute, implicit_schur_rhs
+        from sbax.kernels.cluster import point_back_substitute
+        from sbax.kernels.schur import implicit_schur_apply, implicit_schur_rhs
 
         order, ptr, max_track = order_ptr
         name = self.rg.arguments[self.f_pos[0]]
@@ -200,6 +201,7 @@ class ImplicitSchur:
         Cinv = self.Cinv.contiguous().numpy()
         cam = self.rg.indices[self.f_pos[0]].numpy()
         damp = self.damping[name].contiguous().numpy()
+        damp_e = self.damping[self.e_name].contiguous().numpy()
         chunks = self._chunks(Cinv.shape[0])
         g, e_name = self.lin.gradient, self.e_name  # the closures below hold no reference to self (no cycle)
 
@@ -211,9 +213,11 @@ class ImplicitSchur:
             return {name: torch.from_numpy(implicit_schur_rhs(
                 W, V, Cinv, ptr, order, cam, g[name].contiguous().numpy(), g[e_name].contiguous().numpy(), chunks))}
 
-        def back_substitute(df):
-            return torch.from_numpy(implicit_schur_back_substitute(
-                W, V, Cinv, ptr, order, cam, g[e_name].contiguous().numpy(), df[name].contiguous().numpy(), chunks))
+        def back_substitute(df):  # STBA's Eq. 15 kernel: C_p rebuilt point by point, no [q, ·] array
+            out = np.empty((Cinv.shape[0], 3))
+            point_back_substitute(W, V, order, ptr, cam, damp_e, g[e_name].contiguous().numpy(),
+                                  df[name].contiguous().numpy(), out)
+            return torch.from_numpy(out)
 
         self.apply, self.rhs, self.back_substitute = apply, rhs, back_substitute
         return self
