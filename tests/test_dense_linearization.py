@@ -55,15 +55,22 @@ def test_dense_products_equal_the_block_products(name):
     _close(dense.jt(ys), blocks.jt(ys))
 
 
-@pytest.mark.parametrize("name", ["pose-graph", "pose-graph-huber", "rosenbrock-chain"])
-def test_the_numpy_dense_solve_equals_the_torch_one(name):
-    problem = _problems()[name]
+def _numpy_and_torch_steps(problem):
+    """(the dense linearization, the NumPy solve's step and summary, the torch-path solver, its step) at
+    the problem's values, with LM's damping at λ = 1e-3."""
     lin = Evaluator(problem, dense=True).linearize(problem.values())
     damping = {k: torch.clamp(v, 1e-6, 1e32) * 1e-3 for k, v in lin.jacobian_column_norms_squared().items()}
     step, summary = DenseSolver(problem).solve(lin, damping)
     reference = DenseSolver(problem)
     reference.use_numpy = False
     ref, _ = reference.solve(Evaluator(problem).linearize(problem.values()), damping)
+    return lin, step, summary, reference, ref
+
+
+@pytest.mark.parametrize("name", ["pose-graph", "pose-graph-huber", "rosenbrock-chain"])
+def test_the_numpy_dense_solve_equals_the_torch_one(name):
+    problem = _problems()[name]
+    lin, step, summary, reference, ref = _numpy_and_torch_steps(problem)
     assert isinstance(reference._normal[1], torch.Tensor)  # the torch path really ran
     _close(step, ref)
     # its model decrease is the loop's −(r + ½ JΔ)ᵀ JΔ
@@ -116,12 +123,7 @@ def test_the_lapack_solve_reports_a_matrix_that_is_not_positive_definite():
 
 def test_float32_problems_take_the_single_precision_routines():
     problem = _problems()["rosenbrock-chain"].to(dtype=torch.float32)
-    lin = Evaluator(problem, dense=True).linearize(problem.values())
-    damping = {k: torch.clamp(v, 1e-6, 1e32) * 1e-3 for k, v in lin.jacobian_column_norms_squared().items()}
-    step, summary = DenseSolver(problem).solve(lin, damping)
-    reference = DenseSolver(problem)
-    reference.use_numpy = False
-    ref, _ = reference.solve(Evaluator(problem).linearize(problem.values()), damping)
+    _, step, _, _, ref = _numpy_and_torch_steps(problem)
     assert step["x"].dtype == torch.float32
     torch.testing.assert_close(step["x"], ref["x"], rtol=1e-4, atol=1e-5)
 

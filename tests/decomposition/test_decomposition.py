@@ -152,7 +152,10 @@ def test_a_subproblem_evaluates_its_first_cost_once(ladybug_problem, monkeypatch
     monkeypatch.setattr(subproblem, "_LinearizeFirst", lambda evaluator: evaluator)
     twice = solve_subproblem(task)
     assert len(calls) == twice.num_iterations + 1
-    assert (once.initial_cost, once.final_cost, once.radius) == (twice.initial_cost, twice.final_cost, twice.radius)
+    # the same step: equal to rounding (the first cost comes from the residual kernel's Jacobian
+    # variant, which another CPU's compiler may contract differently)
+    assert (once.initial_cost, once.final_cost, once.radius) == pytest.approx(
+        (twice.initial_cost, twice.final_cost, twice.radius), rel=1e-12)
     assert all(torch.equal(once.values[n], twice.values[n]) for n in once.values)
 
 

@@ -420,6 +420,21 @@ def schur_eliminate_ba(W, V, r, ptr, order, row_ptr, col_idx, blk, damp_e, f_sca
     return S_out, rhs_parts[0], Cinv_all, ge_all, ok
 
 
+@nb.njit(inline="always")
+def _chunk_range(n, chunk, num_chunks):
+    """Chunk ``chunk``'s share [p0, p1) of n items split into ``num_chunks`` near-equal ranges."""
+    return (n * chunk) // num_chunks, (n * (chunk + 1)) // num_chunks
+
+
+@nb.njit(inline="always")
+def _summed(parts):
+    """parts[0] += every other chunk's copy; returns parts[0]."""
+    out = parts[0]
+    for chunk in range(1, parts.shape[0]):
+        out += parts[chunk]
+    return out
+
+
 @njit(parallel=True, fastmath={"contract", "reassoc"})
 def implicit_schur_apply(W, V, Cinv, ptr, order, cam, damp_f, x, num_chunks, max_track):
     """y = (B + diag(damp_f)) x − E C⁻¹ Eᵀ x through the Jacobian blocks, for one camera-side
@@ -434,8 +449,7 @@ def implicit_schur_apply(W, V, Cinv, ptr, order, cam, damp_f, x, num_chunks, max
     R = W.shape[1]
     parts = np.zeros((num_chunks, m, D))
     for chunk in nb.prange(num_chunks):
-        p0 = (n * chunk) // num_chunks
-        p1 = (n * (chunk + 1)) // num_chunks
+        p0, p1 = _chunk_range(n, chunk, num_chunks)
         y = parts[chunk]
         u = np.empty((max_track, R))
         for p in range(p0, p1):
@@ -466,9 +480,7 @@ def implicit_schur_apply(W, V, Cinv, ptr, order, cam, damp_f, x, num_chunks, max
                                     + np.float64(V[i, rr, 2]) * v2)
                     for col in range(D):
                         y[c, col] += np.float64(W[i, rr, col]) * w
-    out = parts[0]
-    for chunk in range(1, num_chunks):
-        out += parts[chunk]
+    out = _summed(parts)
     for c in range(m):
         for col in range(D):
             out[c, col] += damp_f[c, col] * x[c, col]
@@ -537,8 +549,7 @@ def implicit_schur_rhs(W, V, Cinv, ptr, order, cam, g_f, g_e, num_chunks):
     R = W.shape[1]
     parts = np.zeros((num_chunks, m, D))
     for chunk in nb.prange(num_chunks):
-        p0 = (n * chunk) // num_chunks
-        p1 = (n * (chunk + 1)) // num_chunks
+        p0, p1 = _chunk_range(n, chunk, num_chunks)
         y = parts[chunk]
         for p in range(p0, p1):
             u0 = Cinv[p, 0, 0] * g_e[p, 0] + Cinv[p, 0, 1] * g_e[p, 1] + Cinv[p, 0, 2] * g_e[p, 2]
@@ -551,9 +562,7 @@ def implicit_schur_rhs(W, V, Cinv, ptr, order, cam, g_f, g_e, num_chunks):
                     w = np.float64(V[i, rr, 0]) * u0 + np.float64(V[i, rr, 1]) * u1 + np.float64(V[i, rr, 2]) * u2
                     for col in range(D):
                         y[c, col] += np.float64(W[i, rr, col]) * w
-    out = parts[0]
-    for chunk in range(1, num_chunks):
-        out += parts[chunk]
+    out = _summed(parts)
     for c in range(m):
         for col in range(D):
             out[c, col] -= g_f[c, col]
