@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import json
+import os
 import subprocess
 import sys
 
@@ -73,3 +74,59 @@ def test_solve_report_has_the_breakdown(ladybug, tmp_path):
     assert phases["imports"]["peak_rss_mb"] > phases["start-up"]["peak_rss_mb"]  # torch and numba
     for p in phases.values():
         assert p["peak_rss_mb"] >= p["end_rss_mb"] - 1.0
+
+
+_LIBRARY_PROBE = """
+import json, os, sys
+import numpy as np
+from sbax import memory
+hooked = sys.argv[1] == "hook" and memory.release_library_pages_at_torch_import()
+import torch
+from sbax.kernels.schur import implicit_schur_apply  # a numba kernel (loaded from the cache or compiled)
+def resident(pattern):
+    return sum(rss for _, _, rss in memory._clean_library_mappings(pattern)) / 1024.0
+cuda_after_import = resident(memory.CUDA_LIBRARIES)
+g = torch.Generator().manual_seed(3)
+a = torch.randn(200, 200, dtype=torch.float64, generator=g, requires_grad=True)
+def work():
+    (y,) = torch.autograd.grad(((a @ a).sin() ** 2).sum(), a)
+    return y.sum().item(), float(np.linalg.norm(np.cos(np.arange(1000.0))))
+before = work()
+released_llvm = memory.release_library_pages(memory.COMPILER_LIBRARIES)
+after = work()
+print(json.dumps({"hooked": hooked, "cuda_after_import": cuda_after_import, "same": before == after,
+                  "released_llvm": released_llvm, "llvm_left": resident(memory.COMPILER_LIBRARIES)}))
+"""
+
+
+def _library_probe(mode: str, **env) -> dict:
+    run = subprocess.run([sys.executable, "-c", _LIBRARY_PROBE, mode], capture_output=True, text=True, check=True,
+                         env={**os.environ, **env})
+    return json.loads(run.stdout.strip().splitlines()[-1])
+
+
+def test_the_cuda_libraries_pages_go_at_torch_import_and_results_stay():
+    kept = _library_probe("plain", SBAX_KEEP_LIBRARY_PAGES="")
+    hooked = _library_probe("hook", SBAX_KEEP_LIBRARY_PAGES="")
+    assert hooked["hooked"] and not kept["hooked"]
+    assert kept["same"] and hooked["same"]  # a page read back is the file's page: the same numbers
+    if kept["cuda_after_import"] > 20.0:  # torch's CUDA wheel (a CPU wheel maps no CUDA library)
+        assert hooked["cuda_after_import"] < 0.25 * kept["cuda_after_import"], (kept, hooked)
+    assert hooked["released_llvm"] > 1.0 and hooked["llvm_left"] < 0.5 * hooked["released_llvm"], hooked
+    off = _library_probe("hook", SBAX_KEEP_LIBRARY_PAGES="1")  # turned off: nothing released
+    assert not off["hooked"] and off["released_llvm"] == 0.0
+
+
+def test_a_solve_without_the_library_pages_is_the_same_solve_in_less_memory(ladybug_subset, tmp_path):
+    reports = {}
+    for keep in ("1", ""):
+        report = tmp_path / f"r{keep}.json"
+        subprocess.run([sys.executable, "-m", "sbax.cli", "solve", str(ladybug_subset), "--max-iterations", "3",
+                        "--verbose", "0", "--no-progress", "--report-json", str(report)], check=True,
+                       capture_output=True, env={**os.environ, "SBAX_KEEP_LIBRARY_PAGES": keep})
+        reports[keep] = json.loads(report.read_text())
+    kept, released = reports["1"], reports[""]
+    assert released["final_cost"] == kept["final_cost"]
+    assert [r["cost"] for r in released["iterations"]] == [r["cost"] for r in kept["iterations"]]
+    solve_peak = {k: r["memory"]["phases"]["solve"]["peak_rss_mb"] for k, r in reports.items()}
+    assert solve_peak[""] < solve_peak["1"] - 30.0, solve_peak  # at least LLVM's pages, on any wheel

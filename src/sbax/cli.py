@@ -143,6 +143,9 @@ def run_solve(scene, args, *, input_path: str | None, progress=None, meter=None)
         warm_up_solve(options, problem_options, scene)  # this solve's kernels compiled or loaded, before its clock
         if any(isinstance(rg.function, RigReprojectionError) for rg in problem.residual_groups):
             warm_up_rig_kernel()
+    from sbax.memory import COMPILER_LIBRARIES, release_library_pages
+
+    release_library_pages(COMPILER_LIBRARIES)  # the compiler's pages: the solve runs loaded kernels only
     try:
         with phase("solve"):
             values, summary = solve(problem, options, callbacks=callbacks,
@@ -288,7 +291,7 @@ def _write_outputs(writes) -> list[str]:
 def cmd_solve(args) -> int:
     from sbax.error_measures import solve_error_table, solve_errors
     from sbax.io.formats import load_scene, save_scene
-    from sbax.memory import MemoryMeter, give_back_freed_arrays
+    from sbax.memory import MemoryMeter, give_back_freed_arrays, release_library_pages
     from sbax.progress import Progress
     from sbax.summary import TerminationType
 
@@ -299,6 +302,7 @@ def cmd_solve(args) -> int:
         import sbax.ba  # noqa: F401
         import sbax.solver  # noqa: F401
 
+        release_library_pages()  # what loaded outside the hook at torch's import (sbax.memory)
         _validate_solve_options(args)
     fmt = _check_outputs(args)
     with Progress(enabled=False if args.no_progress else None, max_num_iterations=args.max_iterations) as progress:
@@ -689,7 +693,10 @@ def _one_line(exc: BaseException) -> str:
 
 
 def main(argv: list[str] | None = None) -> int:
+    from sbax.memory import release_library_pages_at_torch_import
     from sbax.pipes import pipe_safe_stdio
+
+    release_library_pages_at_torch_import()  # the CUDA libraries torch maps, which a CPU command never runs
 
     with pipe_safe_stdio(), _TERMINATION:  # a reader that goes away (| head) never aborts the work
         logging.basicConfig(level=logging.WARNING, format="sbax: %(levelname)s: %(message)s")

@@ -19,7 +19,10 @@ from __future__ import annotations
 import contextlib
 import ctypes
 import ctypes.util
+import os
+import re
 import resource
+import sys
 from collections.abc import Iterator
 
 # glibc's mallopt parameters (malloc.h)
@@ -42,6 +45,98 @@ def give_back_freed_arrays(threshold: int = MMAP_THRESHOLD) -> bool:
         return False
     mallopt.argtypes, mallopt.restype = [ctypes.c_int, ctypes.c_int], ctypes.c_int
     return bool(mallopt(_M_MMAP_THRESHOLD, int(threshold))) and bool(mallopt(_M_TRIM_THRESHOLD, 2 * int(threshold)))
+
+
+# The libraries of torch's CUDA wheel (the CUDA runtime, cuBLAS, cuDNN, NVRTC, ... and torch's own
+# CUDA half), which a CPU solve maps because torch links them, but never runs.
+CUDA_LIBRARIES = re.compile(r"/nvidia/|/lib(torch_cuda|c10_cuda|cud|cublas|cusparse|cufft|curand|cusolver|nvrtc|nvJitLink"
+                            r"|nccl|nvToolsExt|cupti|nvshmem)[^/]*$")
+# numba's compiler (LLVM): once a solve's kernels are loaded (the command line's warm-up) the solve
+# compiles nothing, and a kernel compiled later faults back in what it runs.
+COMPILER_LIBRARIES = re.compile(r"/libllvmlite[^/]*$")
+_MAPPING = re.compile(r"^([0-9a-f]+)-([0-9a-f]+) (\S+) \S+ \S+ \S+\s*(.*)$")
+_MADV_DONTNEED = 4
+
+
+def _clean_library_mappings(pattern: re.Pattern) -> list[tuple[int, int, int]]:
+    """(start, end, resident KiB) of this process's read-only or executable mappings of files whose path
+    matches ``pattern`` and that hold no page of their own (smaps ``Anonymous: 0``: never written, so
+    every page equals the file's)."""
+    found, current = [], None
+    with open("/proc/self/smaps") as f:
+        for line in f:
+            m = _MAPPING.match(line)
+            if m:
+                current = None
+                if m[3] in ("r-xp", "r--p") and pattern.search(m[4]):
+                    current = [int(m[1], 16), int(m[2], 16), 0, 0]
+                    found.append(current)
+            elif current is not None and line.startswith(("Rss:", "Anonymous:")):
+                current[2 if line[0] == "R" else 3] = int(line.split()[1])
+    return [(a, b, rss) for a, b, rss, anon in found if anon == 0]
+
+
+def release_library_pages(pattern: re.Pattern = CUDA_LIBRARIES) -> float:
+    """Drops from this process's resident set the pages of the libraries ``pattern`` names (by default
+    the CUDA libraries that torch's CUDA wheel loads into every process, about 280 MB of a CPU solve's
+    resident memory on torch 2.15) and returns the MiB it dropped. Only mappings that were never
+    written are touched (``madvise(MADV_DONTNEED)`` on a clean private file mapping): a page used again
+    is read back from the page cache as it was, so this changes the process's memory, never its results;
+    a CUDA solve faults back in what it runs. 0 off Linux, where ``SBAX_KEEP_LIBRARY_PAGES`` is set, or
+    where the C library refuses."""
+    if os.environ.get("SBAX_KEEP_LIBRARY_PAGES") or not sys.platform.startswith("linux"):
+        return 0.0
+    try:
+        mappings = _clean_library_mappings(pattern)
+        libc = ctypes.CDLL(None, use_errno=True)
+        madvise = libc.madvise
+    except (OSError, AttributeError):
+        return 0.0
+    madvise.argtypes, madvise.restype = [ctypes.c_void_p, ctypes.c_size_t, ctypes.c_int], ctypes.c_int
+    released = 0
+    for start, end, rss in mappings:
+        if madvise(start, end - start, _MADV_DONTNEED) == 0:
+            released += rss
+    return released / 1024.0
+
+
+class _ReleaseAroundTorchC:
+    """A meta-path finder that lets ``torch._C`` (the extension whose loading maps torch's libraries)
+    load as usual, and releases the CUDA libraries' pages just before it (those ``torch`` preloaded)
+    and just after: so the import's own peak does not hold them either."""
+
+    def find_spec(self, name, path, target=None):
+        if name != "torch._C":
+            return None
+        from importlib.machinery import PathFinder
+
+        spec = PathFinder.find_spec(name, path)
+        if spec is None or spec.loader is None or not hasattr(spec.loader, "create_module"):
+            return spec
+        create = spec.loader.create_module
+
+        def create_module(s):
+            release_library_pages()
+            try:
+                return create(s)
+            finally:
+                release_library_pages()
+                with contextlib.suppress(ValueError):
+                    sys.meta_path.remove(self)
+
+        spec.loader.create_module = create_module
+        return spec
+
+
+def release_library_pages_at_torch_import() -> bool:
+    """Arranges for :func:`release_library_pages` to run as torch loads (the command line calls this
+    before it imports torch). False, doing nothing, where torch is imported already (call
+    :func:`release_library_pages` then) or the release is turned off."""
+    if "torch" in sys.modules or os.environ.get("SBAX_KEEP_LIBRARY_PAGES") or not sys.platform.startswith("linux"):
+        return False
+    if not any(isinstance(finder, _ReleaseAroundTorchC) for finder in sys.meta_path):
+        sys.meta_path.insert(0, _ReleaseAroundTorchC())
+    return True
 
 
 def _status_mb(key: str) -> float | None:

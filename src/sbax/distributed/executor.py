@@ -61,7 +61,19 @@ def _run_task(fn, task, num_threads: int):
     """The body of every Ray task (its process title reads ``ray::_run_task`` while it runs)."""
     register_torch()  # the result's tensors go back as NumPy buffers too
     set_worker_threads(num_threads)
+    _release_library_pages_once()
     return fn(task)
+
+
+_RELEASED = []
+
+
+def _release_library_pages_once() -> None:
+    """A worker process drops the CUDA libraries' pages its torch import mapped (sbax.memory), once."""
+    if not _RELEASED:
+        from sbax.memory import release_library_pages
+
+        _RELEASED.append(release_library_pages())
 
 
 class RayExecutor:

@@ -199,7 +199,9 @@ class ShardWorker:
 
     def __init__(self, data: ShardData, options: ShardOptions):
         from sbax.evaluator import Evaluator
+        from sbax.memory import release_library_pages
 
+        release_library_pages()  # the CUDA libraries' pages the actor's torch import mapped
         self.pid = os.getpid()
         if options.num_threads:
             from sbax.distributed.runtime import set_worker_threads
