@@ -46,3 +46,35 @@ def test_the_compiled_jt_chunks_by_the_given_threads_not_torch(monkeypatch):
     few = 2 * evaluator.COMPILED_MIN_ROWS - 1
     evaluator.scatter_jt_into(torch.zeros(50, 3, dtype=torch.float64), idx[:few], J[:few], y[:few], False, num_threads=3)
     assert seen == [1]
+
+
+def test_rows_dot_compiled_is_the_reference_sum_whatever_the_threads(monkeypatch):
+    import math
+
+    import numba
+
+    from sbax import evaluator
+
+    g = torch.Generator().manual_seed(4)
+    q = 5 * evaluator.ROWS_CHUNK + 123  # several fixed chunks and a partial one
+    a, b = torch.randn(q, 2, generator=g, dtype=torch.float64), torch.randn(q, 2, generator=g, dtype=torch.float64)
+    exact = math.fsum((a * b).reshape(-1).tolist())
+    sums = []
+    before = numba.get_num_threads()
+    try:
+        for threads in (1, min(2, numba.config.NUMBA_NUM_THREADS)):
+            numba.set_num_threads(threads)
+            sums.append(float(evaluator.rows_dot(a, b)))
+    finally:
+        numba.set_num_threads(before)
+    assert sums[0] == sums[1]  # fixed chunks: the same bits on any number of threads
+    assert abs(sums[0] - exact) <= 1e-12 * (a.abs() * b.abs()).sum().item()
+    monkeypatch.setattr(evaluator, "COMPILED_MIN_ROWS", 10 * q)  # the torch reference
+    reference = float(evaluator.rows_dot(a, b))
+    assert abs(sums[0] - reference) <= 1e-12 * (a.abs() * b.abs()).sum().item()
+    monkeypatch.undo()
+    a[q // 2, 1] = float("nan")  # a residual that is not finite makes the cost not finite
+    assert math.isnan(float(evaluator.rows_dot(a, b)))
+    f32 = evaluator.rows_dot(a[:q // 3].float(), b[:q // 3].float())
+    assert f32.dtype == torch.float32 and math.isclose(float(f32), math.fsum((a[:q // 3] * b[:q // 3]).reshape(-1).tolist()),
+                                                     rel_tol=1e-5)

@@ -324,7 +324,16 @@ def rows_dot(a: torch.Tensor, b: torch.Tensor) -> torch.Tensor:
     """Σ_i a_i·b_i of two ``[q, R]`` arrays (a 0-d tensor), ``ROWS_CHUNK`` rows at a time: the products of
     one chunk exist at once, not a third [q, R] array (17 MB at 1.1M observations, at the peak of an LM
     iteration). Elementwise and summed in a fixed order (no BLAS, whose sum depends on the memory's
-    alignment): the same rows give the same sum, run after run."""
+    alignment): the same rows give the same sum, run after run. CPU arrays of ``COMPILED_MIN_ROWS``
+    rows or more: a compiled kernel's one pass (:func:`sbax.kernels.products.rows_dot`, the same
+    order of sums on every CPU and thread count), no temporaries; torch's reductions, one parallel
+    region per chunk, slow down badly on a loaded machine (1 s for 1.1M rows with 2 threads at a
+    load of 5, against 2 ms)."""
+    if (a.shape[0] >= COMPILED_MIN_ROWS and a.dtype == b.dtype and a.dtype in (torch.float32, torch.float64)
+            and a.dim() == 2 and use_kernels(a, b)):
+        from sbax.kernels.products import rows_dot as compiled
+
+        return torch.tensor(compiled(_host(a), _host(b), ROWS_CHUNK), dtype=a.dtype)
     if a.shape[0] <= ROWS_CHUNK:  # one chunk: the arrays themselves (no slices; small problems call this per step)
         return (a * b).sum(1).sum()
     total = None

@@ -69,3 +69,26 @@ def gather_j(J, x, idx, y):
             for d in range(D):
                 s += x.dtype.type(J[i, rr, d]) * x[k, d]
             y[i, rr] += s
+
+
+@njit(parallel=True)  # no fastmath: the products and sums in the order written, on every CPU
+def rows_dot(a, b, chunk):
+    """Σ_i Σ_r a[i, r] b[i, r] of two [q, R] arrays, in float64: row by row in order within each
+    ``chunk`` rows, the chunks' sums then added in order. The chunks are fixed (not one per thread),
+    so the sum is the same whatever the threads; nothing of size q is allocated."""
+    q = a.shape[0]
+    R = a.shape[1]
+    n = (q + chunk - 1) // chunk
+    parts = np.zeros(n)
+    for c in nb.prange(n):
+        s = 0.0
+        for i in range(c * chunk, min(q, (c + 1) * chunk)):
+            row = 0.0
+            for r in range(R):
+                row += a[i, r] * b[i, r]
+            s += row
+        parts[c] = s
+    total = 0.0
+    for c in range(n):
+        total += parts[c]
+    return total
