@@ -163,7 +163,7 @@ def _sbax(*args, **kw):
                             stderr=subprocess.PIPE, text=True, **kw)
 
 
-def _wait_for_checkpoint(proc, folder: Path, min_iteration: int, timeout: float = 240.0) -> int:
+def _wait_for_checkpoint(proc, folder: Path, min_iteration: int, timeout: float = 240.0, poll_s: float = 0.05) -> int:
     info = folder / "checkpoint.json"
     deadline = time.monotonic() + timeout
     while time.monotonic() < deadline:
@@ -177,7 +177,7 @@ def _wait_for_checkpoint(proc, folder: Path, min_iteration: int, timeout: float 
                 iteration = -1
             if iteration >= min_iteration:
                 return iteration
-        time.sleep(0.05)
+        time.sleep(poll_s)
     proc.kill()
     pytest.fail("no checkpoint appeared in time")
 
@@ -224,11 +224,15 @@ def test_sigint_ends_cleanly_and_keeps_the_best_point(unbroken, tmp_path):
     ck = tmp_path / "ck"
     out = tmp_path / "out.txt"
     proc = _sbax("solve", path, *SOLVE_ARGS, "--checkpoint", ck, "--report-json", tmp_path / "r.json", "--output", out)
-    _wait_for_checkpoint(proc, ck, 3)
+    _wait_for_checkpoint(proc, ck, 3, poll_s=0.005)
+    # Stopped first, so the signal lands while the loop runs: iterations of ~30 ms would otherwise
+    # often finish the solve before it (the test skipped itself then).
+    proc.send_signal(signal.SIGSTOP)
+    iteration = json.loads((ck / "checkpoint.json").read_text())["iteration"]
+    assert proc.poll() is None and iteration < 9, iteration  # the loop still has iterations to run
     proc.send_signal(signal.SIGINT)
+    proc.send_signal(signal.SIGCONT)
     _, err = proc.communicate(timeout=300)
-    if proc.returncode == 0:
-        pytest.skip("the solve finished before the signal arrived")
     assert proc.returncode == 130, err
     assert "Traceback" not in err and "interrupted" in err
     report = json.loads((tmp_path / "r.json").read_text())
