@@ -5,6 +5,7 @@ from __future__ import annotations
 import csv
 import hashlib
 import json
+import os
 import shutil
 import subprocess
 import sys
@@ -178,3 +179,14 @@ def test_every_enum_backed_option_offers_exactly_its_enums_values():
     for option, enum in enum_backed.items():
         offered = choices[option]
         assert len(offered) == len(set(offered)) and set(offered) == {m.value for m in enum}, option
+
+
+def test_openmp_threads_sleep_at_barriers_unless_the_user_says(monkeypatch, capsys):
+    from sbax.cli import main
+
+    monkeypatch.delenv("OMP_WAIT_POLICY", raising=False)
+    assert main(["--version"]) == 0
+    assert os.environ["OMP_WAIT_POLICY"] == "PASSIVE"
+    monkeypatch.setenv("OMP_WAIT_POLICY", "ACTIVE")
+    assert main(["--version"]) == 0
+    assert os.environ["OMP_WAIT_POLICY"] == "ACTIVE"

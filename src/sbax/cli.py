@@ -697,6 +697,11 @@ def main(argv: list[str] | None = None) -> int:
     from sbax.pipes import pipe_safe_stdio
 
     release_library_pages_at_torch_import()  # the CUDA libraries torch maps, which a CPU command never runs
+    # OpenMP threads (numba's and torch's kernels) that sleep at a barrier instead of spinning: on a
+    # machine that other work shares, spinning threads take the cores from the ones with work (an LM
+    # iteration of 95k observations 0.6 s instead of 0.1 s at a load of 2); set before any OpenMP
+    # runtime starts, and never over the user's own setting
+    os.environ.setdefault("OMP_WAIT_POLICY", "PASSIVE")
 
     with pipe_safe_stdio(), _TERMINATION:  # a reader that goes away (| head) never aborts the work
         logging.basicConfig(level=logging.WARNING, format="sbax: %(levelname)s: %(message)s")

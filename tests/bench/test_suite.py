@@ -218,6 +218,7 @@ def test_tiny_suite_end_to_end(tmp_path):
         assert all(b["cost"] == a["cost"] for a, b in zip(its, its[1:]) if not b["step_is_successful"])  # current cost
         assert rep["peak_rss_mb"] > 1 and r["machine"]["cpu_model"] and r["machine"]["versions"]["numpy"]
         assert r["settings"]["threads"] == 2 and r["settings"]["max_iterations"] == 10 and r["command_str"]
+        assert r["machine"]["thread_env"]["OMP_WAIT_POLICY"] == "PASSIVE"  # both peers' OpenMP threads sleep
         assert "commit" in r["git"]
     text = (out / "report.md").read_text()
     assert "## Final MSE" in text and "`ceres-sparse-schur`" in text and "reference solver" in text

@@ -255,8 +255,9 @@ def measure(names=PROBLEMS, repeats: int = DEFAULT_REPEATS, threads: int = 2) ->
 
 def _run_child(names, repeats: int, threads: int, timeout_s: float) -> list[dict] | dict:
     env = dict(os.environ)
-    for k in ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS"):
-        env[k] = str(threads)
+    from sbax.bench.records import thread_variables
+
+    env.update(thread_variables(threads))
     env.pop("SBAX_NO_NUMBA", None)
     cmd = [sys.executable, "-m", "sbax.bench.api", "--worker", ",".join(names), str(repeats), str(threads)]
     try:

@@ -97,8 +97,9 @@ def _worker(path: str, variant: str, repeats: int, threads: int) -> dict:
 
 def _run_worker(path: str, variant: str, repeats: int, threads: int, timeout_s: float) -> dict:
     env = dict(os.environ)
-    for k in ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS"):
-        env[k] = str(threads)
+    from sbax.bench.records import thread_variables
+
+    env.update(thread_variables(threads))
     if variant == "analytic-torch":
         env["SBAX_NO_NUMBA"] = "1"
     else:

@@ -194,7 +194,7 @@ def machine_info(ceres_binary: str | os.PathLike | None = None) -> dict:
     info["blas"] = blas
     with contextlib.suppress(OSError, AttributeError):
         info["load_average"] = [round(x, 2) for x in os.getloadavg()]
-    info["thread_env"] = {k: os.environ.get(k) for k in ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS", "NUMBA_NUM_THREADS")}
+    info["thread_env"] = {k: os.environ.get(k) for k in (*THREAD_VARS, "NUMBA_NUM_THREADS", "OMP_WAIT_POLICY")}
     return info
 
 
@@ -223,11 +223,20 @@ def git_info() -> dict:
 THREAD_VARS = ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS")
 
 
+def thread_variables(threads: int) -> dict[str, str]:
+    """The variables every run of a suite gets, sbax's and Ceres's alike (both use OpenMP: numba's and
+    torch's kernels, Debian's libceres): ``threads`` for the BLAS / OpenMP pools, and OpenMP threads
+    that sleep at a barrier instead of spinning (``OMP_WAIT_POLICY=PASSIVE``, sbax's command line's
+    default too), so that a run on a shared machine is not slowed by its own threads' spinning."""
+    return {**{k: str(threads) for k in THREAD_VARS}, "OMP_WAIT_POLICY": "PASSIVE"}
+
+
 @contextlib.contextmanager
 def thread_env(threads: int):
     """Sets the BLAS / OpenMP thread variables of this process (and so of its children) for a while."""
-    saved = {k: os.environ.get(k) for k in THREAD_VARS}
-    os.environ.update({k: str(threads) for k in THREAD_VARS})
+    wanted = thread_variables(threads)
+    saved = {k: os.environ.get(k) for k in wanted}
+    os.environ.update(wanted)
     try:
         yield
     finally:

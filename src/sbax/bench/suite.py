@@ -60,7 +60,6 @@ from sbax.bench import memory_sweep as _memory
 from sbax.bench.ceres import ceres_evaluations
 from sbax.bench.paths import data_root
 from sbax.bench.records import (
-    THREAD_VARS,
     append_jsonl,
     clean,
     display,
@@ -72,6 +71,7 @@ from sbax.bench.records import (
     sbax_command,
     tail,
     thread_env,
+    thread_variables,
     to_float,
     write_text,
 )
@@ -375,7 +375,7 @@ def run_suite(
     settings = _common_settings(spec, timeout_s, max_iterations)
     n_repeats = int(repeats or spec.repeats)
     env = dict(os.environ)
-    env.update({k: str(settings["threads"]) for k in THREAD_VARS})
+    env.update(thread_variables(settings["threads"]))
     env.pop("SBAX_NO_NUMBA", None)
 
     # Ceres: build once, up front (its build time counts in the suite's time).
