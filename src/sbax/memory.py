@@ -79,7 +79,7 @@ def _clean_library_mappings(pattern: re.Pattern) -> list[tuple[int, int, int]]:
 def release_library_pages(pattern: re.Pattern = CUDA_LIBRARIES) -> float:
     """Drops from this process's resident set the pages of the libraries ``pattern`` names (by default
     the CUDA libraries that torch's CUDA wheel loads into every process, about 280 MB of a CPU solve's
-    resident memory on torch 2.15) and returns the MiB it dropped. Only mappings that were never
+    resident memory on torch 2.16) and returns the MiB it dropped. Only mappings that were never
     written are touched (``madvise(MADV_DONTNEED)`` on a clean private file mapping): a page used again
     is read back from the page cache as it was, so this changes the process's memory, never its results;
     a CUDA solve faults back in what it runs. 0 off Linux, where ``SBAX_KEEP_LIBRARY_PAGES`` is set, or
