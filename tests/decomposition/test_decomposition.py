@@ -22,7 +22,7 @@ from sbax.decomposition import (
     check_partition,
     extract,
 )
-from sbax.decomposition.acceleration import chunked_cost, secant_extrapolation
+from sbax.decomposition.acceleration import SecantHistory, chunked_cost, chunked_residuals, secant_extrapolation
 from sbax.decomposition.descriptors import DESCRIPTOR_GROUP, TransformedReprojection
 from sbax.decomposition.subproblem import solve_subproblem
 from sbax.evaluator import Evaluator
@@ -264,6 +264,29 @@ def test_secant_extrapolation_lowers_the_cost_or_keeps_the_point(ladybug_subset)
     same, cost_same, flat = secant_extrapolation(problem, x2, [x2])
     assert not flat.accepted and cost_same == pytest.approx(c2, rel=1e-12)
     assert all(torch.equal(same[n], x2[n]) for n in x2)
+
+
+def test_secant_history_reuses_residuals_equal_to_recomputed_ones(ladybug_subset):
+    """SecantHistory evaluates each point's residuals once and keeps them: the residuals it keeps
+    equal, to the bit, those evaluated again at the point, and its points and costs over several
+    epochs are those of secant_extrapolation evaluating every iterate afresh."""
+    problem = problem_from_scene(load_scene(ladybug_subset))
+    m = _minimizer(problem, num_clusters=5)
+    x = problem.values()
+    history, fresh = SecantHistory(problem, 2), []
+    assert history.cost(x) == chunked_cost(problem, x)
+    y, accepted = x, []
+    for epoch in range(1, 5):
+        history.push(x)
+        fresh = [y, *fresh][:2]
+        x_bar, _ = m.block_step(x, m.partition(epoch), 1e4)
+        x, cost, step = history.extrapolate(x_bar)
+        y, cost_fresh, step_fresh = secant_extrapolation(problem, x_bar, fresh)
+        assert cost == cost_fresh and step.beta == step_fresh.beta and all(torch.equal(x[n], y[n]) for n in x)
+        accepted.append(step.accepted)
+        kept, recomputed = history._current, chunked_residuals(problem, x)[0]
+        assert len(kept) == len(recomputed) and all(torch.equal(a, b) for a, b in zip(kept, recomputed))
+    assert len(history.iterates) == 2 and any(accepted)
 
 
 def test_acceleration_beats_the_papers_epochs_on_the_subset(ladybug_subset):

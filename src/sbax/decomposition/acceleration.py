@@ -17,9 +17,13 @@ with the residuals modelled by their own secants, r(x̂) ≈ r̄ + Σ_i β_i (r�
 ``depth`` × ``depth`` least-squares problem whose normal equations AᵀA, Aᵀr̄ are summed
 chunk by chunk, so no residual vector of the whole problem is ever held. x̂ is kept only if
 its true cost is lower than x̄'s (else x̂ with β halved once), so the epochs stay monotone.
-The price per epoch is ``depth`` + 1 residual evaluations of the whole problem (the first
-gives the epoch's cost, which the loop needs anyway) and one or two cost evaluations, all
-without Jacobians; the memory, ``depth`` copies of the parameters.
+The price per epoch is one residual evaluation of the whole problem (x̄'s, which gives the
+epoch's cost the loop needs anyway) and one or two of a trial point, all without Jacobians:
+the residuals of the earlier iterates were evaluated when they were reached (as x̄ or as the
+trial point kept) and :class:`SecantHistory` keeps them, so they are not evaluated again
+(sequential-3000, 3.1M observations: two passes of about 0.4 s fewer per epoch); the memory,
+``depth`` copies of the parameters and ``depth`` + 1 of the weighted residuals (50 MB each
+at 3.1M observations), + 1 while a trial point's are evaluated.
 
 With robust losses the residuals are weighted by √(ρ(s)/s), s = ‖r‖², so that ½‖r̃‖² is
 the cost being minimised. This is not in DeepLM (Huang et al., CVPR 2021), which runs the
@@ -74,6 +78,17 @@ def chunked_cost(problem: Problem, values: dict[str, torch.Tensor]) -> float:
     return float(sum(float(chunk[0][1]) for chunk in _chunk_residuals(problem, [values])))
 
 
+def chunked_residuals(problem: Problem, values: dict[str, torch.Tensor]) -> tuple[list[torch.Tensor], float]:
+    """The weighted residuals r̃ at ``values``, one flat tensor per chunk of :func:`chunked_cost`,
+    and the cost as :func:`chunked_cost` sums it (the same value)."""
+    chunks, total = [], 0.0
+    for chunk in _chunk_residuals(problem, [values]):
+        r, c = chunk[0]
+        chunks.append(r)
+        total += float(c)
+    return chunks, total
+
+
 @dataclass
 class SecantStep:
     """What one extrapolation did: the cost of x̄, the β tried and whether x̂ was kept."""
@@ -82,13 +97,22 @@ class SecantStep:
     beta: list[float]
     accepted: bool
     num_cost_evaluations: int
+    residuals: list[torch.Tensor] | None = None  # r̃ at the point returned, per chunk (when asked for)
 
 
-def secant_extrapolation(problem: Problem, x: dict[str, torch.Tensor], history: list[dict[str, torch.Tensor]]
-                         ) -> tuple[dict[str, torch.Tensor], float, SecantStep]:
+def secant_extrapolation(problem: Problem, x: dict[str, torch.Tensor], history: list[dict[str, torch.Tensor]],
+                         history_residuals: list[list[torch.Tensor] | None] | None = None, *,
+                         keep_residuals: bool = False) -> tuple[dict[str, torch.Tensor], float, SecantStep]:
     """The extrapolated point and its cost (or ``x`` and its cost when extrapolating does not
     lower it); costs as :func:`chunked_cost`. ``history``: the previous iterates, newest first
     (may be empty: then only the cost of ``x`` is computed).
+
+    ``history_residuals``: per iterate of ``history``, its r̃ chunks (:func:`chunked_residuals`,
+    or ``SecantStep.residuals`` of the call that returned it), or None to evaluate them here;
+    the residual function gives every row the same value wherever it is evaluated, so the β and
+    the point are the same either way, to the bit. The list is emptied once the normal equations
+    are summed, so that residuals the caller no longer holds are freed before the trial point's
+    are evaluated. ``keep_residuals``: ``SecantStep.residuals`` holds r̃ at the point returned.
 
     >>> import torch
     >>> from sbax.problem import Problem
@@ -102,32 +126,84 @@ def secant_extrapolation(problem: Problem, x: dict[str, torch.Tensor], history: 
     (1.0, True)
     """
     m = len(history)
+    known = list(history_residuals) if history_residuals is not None else [None] * m
+    if history_residuals is not None:
+        history_residuals.clear()
+    missing = [i for i in range(m) if known[i] is None]
     dtype = torch.float64
     G = torch.zeros(m, m, dtype=dtype)
     rhs = torch.zeros(m, dtype=dtype)
     total = 0.0
-    for chunk in _chunk_residuals(problem, [x, *history]):
+    kept = [] if keep_residuals else None
+    for k, chunk in enumerate(_chunk_residuals(problem, [x, *(history[i] for i in missing)])):
         r_bar, c = chunk[0]
         total += float(c)
+        if kept is not None:
+            kept.append(r_bar)
         if m:
-            A = torch.stack([r_bar - r for r, _ in chunk[1:]], 1).to(dtype)
+            evaluated = dict(zip(missing, (r for r, _ in chunk[1:])))
+            A = torch.stack([r_bar - (evaluated[i] if i in evaluated else known[i][k]) for i in range(m)], 1).to(dtype)
             G += (A.T @ A).cpu()
             rhs += (A.T @ r_bar.to(dtype)).cpu()
+    known = None  # the earlier iterates' residuals: only the caller's references keep them now
     cost = total
     if m == 0 or not math.isfinite(cost):
-        return x, cost, SecantStep(cost, [], False, 0)
+        return x, cost, SecantStep(cost, [], False, 0, kept)
     # Least squares by the pseudo-inverse: directions may be (nearly) parallel.
     scale = G.diagonal().clamp_min(1e-300).sqrt()
     Gs = G / scale[:, None] / scale[None, :]
     beta = -(torch.linalg.pinv(Gs, rtol=1e-10, hermitian=True) @ (rhs / scale)) / scale
     if not bool(torch.isfinite(beta).all()):
-        return x, cost, SecantStep(cost, [], False, 0)
+        return x, cost, SecantStep(cost, [], False, 0, kept)
     evaluations = 0
     for _ in range(2):
         trial = {name: v + sum(float(b) * (v - h[name]) for b, h in zip(beta, history)) for name, v in x.items()}
-        trial_cost = chunked_cost(problem, trial)
+        if keep_residuals:
+            trial_residuals, trial_cost = chunked_residuals(problem, trial)
+        else:
+            trial_residuals, trial_cost = None, chunked_cost(problem, trial)
         evaluations += 1
         if math.isfinite(trial_cost) and trial_cost < cost:
-            return trial, trial_cost, SecantStep(cost, beta.tolist(), True, evaluations)
+            return trial, trial_cost, SecantStep(cost, beta.tolist(), True, evaluations, trial_residuals)
+        trial_residuals = None
         beta = 0.5 * beta
-    return x, cost, SecantStep(cost, beta.tolist(), False, evaluations)
+    return x, cost, SecantStep(cost, beta.tolist(), False, evaluations, kept)
+
+
+class SecantHistory:
+    """The iterates at the start of the last ``depth`` epochs, newest first, with their weighted
+    residuals, and the secant step over them: each point's residuals are evaluated once, when it
+    is reached (the loop's start point, an epoch's x̄ or the trial point kept), not again in the
+    ``depth`` epochs that extrapolate along it. ``depth`` 0: no step, only the epoch's cost.
+
+    >>> # DomainDecompositionMinimizer: cost(x0) once, then per epoch push(x) and extrapolate(x̄)
+    """
+
+    def __init__(self, problem: Problem, depth: int):
+        self.problem = problem
+        self.depth = depth
+        self.iterates: list[tuple[dict[str, torch.Tensor], list[torch.Tensor] | None]] = []  # newest first
+        self._current: list[torch.Tensor] | None = None  # r̃ at the point last returned
+
+    def cost(self, x: dict[str, torch.Tensor]) -> float:
+        """The cost at the loop's start point, its residuals kept for the first :meth:`push`."""
+        if not self.depth:
+            return chunked_cost(self.problem, x)
+        self._current, cost = chunked_residuals(self.problem, x)
+        return cost
+
+    def push(self, x: dict[str, torch.Tensor]) -> None:
+        """An epoch starts at ``x``, the point :meth:`cost` or :meth:`extrapolate` returned last."""
+        if self.depth:
+            self.iterates = [(x, self._current), *self.iterates][:self.depth]
+            self._current = None
+
+    def extrapolate(self, x: dict[str, torch.Tensor]) -> tuple[dict[str, torch.Tensor], float, SecantStep]:
+        """:func:`secant_extrapolation` of the epoch's result ``x`` over the iterates pushed."""
+        history = [v for v, _ in self.iterates]
+        residuals = [r for _, r in self.iterates]
+        if self.depth and len(self.iterates) == self.depth:  # the oldest leaves at the next push: freed once its part is summed
+            self.iterates[-1] = (self.iterates[-1][0], None)
+        new, cost, step = secant_extrapolation(self.problem, x, history, residuals, keep_residuals=bool(self.depth))
+        self._current, step.residuals = step.residuals, None
+        return new, cost, step

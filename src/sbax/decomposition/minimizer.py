@@ -60,7 +60,7 @@ from scipy.sparse.csgraph import connected_components
 
 from sbax.chunking import MIN_PARALLEL_DDLM_RESIDUALS, threads_for
 from sbax.clustering import ClusteringType, ModularityType, StochasticClusteringOptions, stochastic_graph_clustering
-from sbax.decomposition.acceleration import chunked_cost, secant_extrapolation
+from sbax.decomposition.acceleration import SecantHistory
 from sbax.decomposition.descriptors import DESCRIPTOR_GROUP, BlockDescriptor, DescriptorType, make_descriptor
 from sbax.decomposition.partition import SEPARATOR, Partition, SeparatorRule, VariableGraph
 from sbax.decomposition.subproblem import SubproblemTask, extract, solve_subproblem, threads
@@ -320,11 +320,6 @@ class DomainDecompositionMinimizer:
             g = Evaluator(self.problem, EvaluatorOptions(chunk_size=GRADIENT_CHUNK)).gradient(values)
             return gradient_max_norm(self.problem, values, g)
 
-    def _cost(self, values) -> float:
-        """The whole problem's cost, in chunks (never more residuals alive than a chunk)."""
-        with self.times.phase("residual_evaluation"), threads(self.pass_threads):
-            return chunked_cost(self.problem, values)
-
     def minimize(self, values: dict[str, torch.Tensor], state: TrustRegionState | None = None, *, setup_s: float = 0.0
                  ) -> tuple[dict[str, torch.Tensor], SolverSummary]:
         """Runs the epochs from ``values``. ``state``: none (the epochs are not resumable);
@@ -342,7 +337,9 @@ class DomainDecompositionMinimizer:
         dd, tr = self.dd, self.options.trust_region
         start = time.perf_counter() - setup_s
         x = dict(values)
-        cost = self._cost(x)
+        secant = SecantHistory(self.problem, dd.acceleration_depth)
+        with self.times.phase("residual_evaluation"), threads(self.pass_threads):
+            cost = secant.cost(x)
         initial_cost = cost
         records = [IterationSummary(0, cost, cumulative_time_s=time.perf_counter() - start,
                                     iteration_time_s=time.perf_counter() - start)]
@@ -361,14 +358,12 @@ class DomainDecompositionMinimizer:
         if grad_norm <= tr.gradient_tolerance:
             return finish(TerminationType.CONVERGENCE, gradient_tolerance_reached(grad_norm, tr.gradient_tolerance))
         sep_radius = block_radius = tr.initial_trust_region_radius
-        history: list[dict[str, torch.Tensor]] = []  # iterates at the start of the last epochs, newest first
         for epoch in range(1, dd.max_num_epochs + 1):
             elapsed = time.perf_counter() - start
             if elapsed >= tr.max_solver_time_in_seconds:
                 return finish(TerminationType.NO_CONVERGENCE, max_time_reached(elapsed, tr.max_solver_time_in_seconds))
             t0 = time.perf_counter()
-            if dd.acceleration_depth:
-                history = [x, *history][:dd.acceleration_depth]
+            secant.push(x)
             with self.times.phase("clustering"):
                 partition = self.partition(epoch)
             with self.times.phase("separators"):
@@ -380,8 +375,8 @@ class DomainDecompositionMinimizer:
             sep_radius, block_radius = (min(r, tr.max_trust_region_radius) if math.isfinite(r) else tr.initial_trust_region_radius
                                         for r in (sep_radius, block_radius))
             # The epoch's cost, and with acceleration the secant step over the last epochs.
-            with self.times.phase("acceleration" if history else "residual_evaluation"), threads(self.pass_threads):
-                x, new_cost, _ = secant_extrapolation(self.problem, x, history)
+            with self.times.phase("acceleration" if secant.iterates else "residual_evaluation"), threads(self.pass_threads):
+                x, new_cost, _ = secant.extrapolate(x)
             change = cost - new_cost
             cost = new_cost
             grad_norm = self._gradient_norm(x)
