@@ -470,3 +470,34 @@ def test_global_reinit_close_to_lm_on_ladybug(ladybug_problem):
     above LM (earlier defaults: 1.4 %)."""
     ratio = _ratio_to_lm(ladybug_problem, num_clusters=3, global_reinit=True)
     assert ratio <= 1.01, ratio
+
+
+def test_held_points_pair_only_with_themselves_in_the_schur_complement(ladybug_problem):
+    """A block's separator points are held constant: SchurStructure leaves out the camera pairs
+    only they link, and the elimination skips their products (all zero): the same step as with
+    the full pattern (the reference: the structure built as if no point were held)."""
+    from sbax.linear_solvers.schur import SparseSchurSolver
+
+    m = _minimizer(ladybug_problem, num_clusters=5)
+    part = m.partition(1)
+    blocks = m.graph.residual_blocks(part)
+    free = {name: lab == 0 for name, lab in part.labels.items()}
+    sub, free_local, _ = extract(ladybug_problem, ladybug_problem.values(), free,
+                                 [np.flatnonzero(rb == 0) for rb in blocks])
+    points = sub.parameter_groups[sub.eliminate]
+    lin = Evaluator(sub).linearize(sub.values())
+    damping = {n: 1e-2 * v.clamp_min(1e-6) for n, v in lin.jacobian_column_norms_squared().items()}
+    held = SparseSchurSolver(sub)
+    mask, points.constant_mask = points.constant_mask, None
+    try:
+        full = SparseSchurSolver(sub)
+    finally:
+        points.constant_mask = mask
+    assert held.structure.point_held.sum() == points.num_blocks - free_local[sub.eliminate].size > 0
+    assert full.structure.point_held is None and held.structure.num_blocks_s < full.structure.num_blocks_s
+    step, _ = held.solve(lin, damping)
+    ref, _ = full.solve(lin, damping)
+    for name in ref:
+        assert torch.allclose(step[name], ref[name], rtol=1e-9, atol=1e-12 * float(ref[name].abs().max()))
+    assert float(step[sub.eliminate][~torch.from_numpy(held.structure.point_held)].abs().max()) > 0
+    assert float(step[sub.eliminate][torch.from_numpy(held.structure.point_held)].abs().max()) == 0

@@ -22,8 +22,8 @@ epoch's cost the loop needs anyway) and one or two of a trial point, all without
 the residuals of the earlier iterates were evaluated when they were reached (as x̄ or as the
 trial point kept) and :class:`SecantHistory` keeps them, so they are not evaluated again
 (sequential-3000, 3.1M observations: two passes of about 0.4 s fewer per epoch); the memory,
-``depth`` copies of the parameters and ``depth`` + 1 of the weighted residuals (50 MB each
-at 3.1M observations), + 1 while a trial point's are evaluated.
+``depth`` copies of the parameters and at most ``depth`` + 1 of the weighted residuals (50 MB
+each at 3.1M observations).
 
 With robust losses the residuals are weighted by √(ρ(s)/s), s = ‖r‖², so that ½‖r̃‖² is
 the cost being minimised. This is not in DeepLM (Huang et al., CVPR 2021), which runs the

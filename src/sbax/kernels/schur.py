@@ -323,7 +323,7 @@ def _block_update(S, blk, ld, f0v, f1v, f2v, e0v, e1v, e2v, W, i, add_wtw):
 
 @njit(parallel=True, fastmath={"contract", "reassoc"})
 def schur_eliminate_ba(W, V, r, ptr, order, row_ptr, col_idx, blk, damp_e, f_scalar, num_f_scalars, flat_size,
-                       num_chunks, max_track, point_order, ge_in, use_ge_in, scalar_csr=False):
+                       num_chunks, max_track, point_order, ge_in, use_ge_in, scalar_csr=False, point_held=None):
     """The same as :func:`schur_eliminate` for one camera-side argument and 3-d points.
 
     S is stored as the upper block triangle in block-CSR order (``row_ptr``, sorted ``col_idx``);
@@ -338,6 +338,10 @@ def schur_eliminate_ba(W, V, r, ptr, order, row_ptr, col_idx, blk, damp_e, f_sca
     block (cam_i, cam_j) is in the upper triangle and rows are written contiguously.
     With ``use_ge_in`` the point gradients ``ge_in [n, 3]`` replace Σ Vᵀr in the right-hand side
     (STBA's corrected gradient).
+    ``point_held`` (bool [n], optional): points held constant (their blocks V are zero, as the
+    evaluator zeroes a constant entry's column), whose observations pair only with themselves: the
+    products with their other observations are zero, so they are skipped and S need not hold the
+    camera pairs only such a point links (a ddlm block's separator points).
     """
     n = ptr.shape[0] - 1
     D = W.shape[2]
@@ -377,12 +381,15 @@ def schur_eliminate_ba(W, V, r, ptr, order, row_ptr, col_idx, blk, damp_e, f_sca
             for a in range(3):
                 ge_all[p, a] = g[a]
             _eliminate_point(Et, Ci, g, order, s0, t, rhs_base, Ft, rhs)
+            held = False
+            if point_held is not None:
+                held = point_held[p]
             for k1 in range(t):
                 i = order[s0 + k1]
                 f0v = Ft[k1, 0]
                 f1v = Ft[k1, 1]
                 f2v = Ft[k1, 2]
-                for k2 in range(k1, t):
+                for k2 in range(k1, k1 + 1 if held else t):
                     j = order[s0 + k2]
                     row = blk[i, 0]
                     col = blk[j, 0]

@@ -250,19 +250,33 @@ class SchurStructure:
         # The compact path (one camera-side argument, 3-d points): the kernel finds each pair's block
         # by a binary search in the block-CSR rows of S, so no per-pair table is stored.
         self.compact = A == 1 and self.e_dim == 3
+        # Points held constant as a whole (a ddlm block's separator points): on the compact path their
+        # observations pair only with themselves (their products with the others are zero), so S has no
+        # block for a camera pair that only such points link (sequential-3000, 16 blocks: 10 % of a
+        # block's pairs, a sparser S to factorise).
+        self.point_held = None
+        mask = groups[e_name].constant_mask
+        if self.compact and mask is not None:
+            held = mask.all(1).cpu().numpy()
+            self.point_held = held if held.any() else None
         if self.compact:
             self.order = np.lexsort((self.blk[:, 0], e_idx)).astype(np.int64)
             counts = np.bincount(e_idx, minlength=self.num_points).astype(np.int64)
             self.ptr = np.concatenate([[0], np.cumsum(counts)]).astype(np.int64)
             self.pair_ptr = self.pair_slot = None
-            M = sp.csr_matrix((np.ones(q), (self.blk[:, 0], e_idx)), shape=(NB, self.num_points))
+            cam, pt = self.blk[:, 0], e_idx
+            if self.point_held is not None:
+                paired = ~self.point_held[e_idx]
+                cam, pt = cam[paired], pt[paired]
+            M = sp.csr_matrix((np.ones(pt.shape[0]), (cam, pt)), shape=(NB, self.num_points))
             G = sp.triu(M @ M.T + sp.identity(NB, format="csr"), format="csr")
             G.sort_indices()
             self.block_row_ptr = G.indptr.astype(np.int64)
             self.block_col = G.indices.astype(np.int64)
             rows_of = np.repeat(np.arange(NB, dtype=np.int64), np.diff(self.block_row_ptr))
             uniq = rows_of * NB + self.block_col
-            P = int((counts * (counts + 1) // 2).sum())
+            pairs = counts * (counts + 1) // 2
+            P = int(pairs.sum() if self.point_held is None else np.where(self.point_held, counts, pairs).sum())
         else:
             self.order, self.ptr, self.pair_ptr, obs_i, obs_j = observation_pairs(e_idx, self.num_points,
                                                                                   self.blk[:, 0] if A else None)
@@ -357,7 +371,7 @@ def eliminate(structure: SchurStructure, lin, damping, num_threads: int = 2):
         S, rhs, Cinv, ge, ok = schur_eliminate_ba(
             W, V, r, structure.ptr, structure.order, structure.block_row_ptr, structure.block_col, structure.blk,
             damp_e, structure.f_scalar, structure.num_f_scalars, structure.flat_size, chunks, structure.max_track,
-            structure.point_order, np.zeros((1, 3)), False, structure.scalar_csr,
+            structure.point_order, np.zeros((1, 3)), False, structure.scalar_csr, structure.point_held,
         )
     else:
         S, rhs, Cinv, ge, ok = schur_eliminate(
