@@ -50,6 +50,20 @@ def _minimizer(problem, **dd):
 
 
 # -- partition ---------------------------------------------------------------------------
+@pytest.mark.parametrize("rule", list(SeparatorRule))
+def test_partition_skips_the_last_pass_only_when_it_cuts_nothing(ladybug_problem, monkeypatch, rule):
+    """The third pass's draws are skipped when no residual is left between two blocks: the same
+    partitions, for both rules, as with the draws always made."""
+    import sbax.decomposition.partition as partition
+
+    m = _minimizer(ladybug_problem, num_clusters=5, separator_rule=rule)
+    skipped = [m.partition(epoch) for epoch in (1, 2, 3)]
+    monkeypatch.setattr(partition, "_any_cut", lambda labels, u, v: True)
+    drawn = [m.partition(epoch) for epoch in (1, 2, 3)]
+    for a, b in zip(skipped, drawn):
+        assert a.num_blocks == b.num_blocks and all(np.array_equal(a.labels[n], b.labels[n]) for n in a.labels)
+
+
 @pytest.mark.parametrize("num_clusters", [3, 5, 17])
 def test_partition_has_no_residual_between_blocks(ladybug_problem, num_clusters):
     m = _minimizer(ladybug_problem, num_clusters=num_clusters)

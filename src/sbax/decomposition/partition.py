@@ -69,6 +69,16 @@ def _cut_pairs(labels, u, v, order, coin):  # pragma: no cover - compiled
 
 
 @njit()
+def _any_cut(labels, u, v):  # pragma: no cover - compiled
+    """True when some pair (u[k], v[k]) has its ends in two different blocks."""
+    for k in range(u.shape[0]):
+        la, lb = labels[u[k]], labels[v[k]]
+        if la >= 0 and lb >= 0 and la != lb:
+            return True
+    return False
+
+
+@njit()
 def _attach(labels, cluster_var, other_var, out):  # pragma: no cover - compiled
     """Accumulates into ``out`` (−2: no clustered neighbour in a block yet) the label of each
     attached variable: the one block of its clustered neighbours, or −1 for two blocks."""
@@ -216,12 +226,15 @@ class VariableGraph:
         is_other = np.ones(self.num_variables, bool)
         is_other[off:off + m] = False
         labels[is_other] = attached[is_other]
-        for rv in self.residual_vars:
-            k = rv.shape[1]
-            for a in range(k):
-                for b in range(a + 1, k):
-                    q = rv.shape[0]
-                    _cut_pairs(labels, rv[:, a], rv[:, b], rng.permutation(q), rng.random(q))
+        # Pass 3 draws an order and coins for every residual (sequential-3000: 60 ms); with the default
+        # rule on BA no pair is left to cut, and as the generator is not used after this pass, skipping
+        # the draws when nothing is cut gives the same partition.
+        pairs = [(rv[:, a], rv[:, b]) for rv in self.residual_vars
+                 for a in range(rv.shape[1]) for b in range(a + 1, rv.shape[1])]
+        if any(_any_cut(labels, u, v) for u, v in pairs):
+            for u, v in pairs:
+                q = u.shape[0]
+                _cut_pairs(labels, u, v, rng.permutation(q), rng.random(q))
         out = {name: labels[o:o + self.group_sizes[name]].copy() for name, o in self.offsets.items()}
         return Partition(out, num_blocks)
 
