@@ -22,7 +22,7 @@ from sbax.decomposition import (
     check_partition,
     extract,
 )
-from sbax.decomposition.acceleration import chunked_cost, secant_extrapolation
+from sbax.decomposition.acceleration import SecantHistory, chunked_cost, chunked_residuals, secant_extrapolation
 from sbax.decomposition.descriptors import DESCRIPTOR_GROUP, TransformedReprojection
 from sbax.decomposition.subproblem import solve_subproblem
 from sbax.evaluator import Evaluator
@@ -50,6 +50,20 @@ def _minimizer(problem, **dd):
 
 
 # -- partition ---------------------------------------------------------------------------
+@pytest.mark.parametrize("rule", list(SeparatorRule))
+def test_partition_skips_the_last_pass_only_when_it_cuts_nothing(ladybug_problem, monkeypatch, rule):
+    """The third pass's draws are skipped when no residual is left between two blocks: the same
+    partitions, for both rules, as with the draws always made."""
+    import sbax.decomposition.partition as partition
+
+    m = _minimizer(ladybug_problem, num_clusters=5, separator_rule=rule)
+    skipped = [m.partition(epoch) for epoch in (1, 2, 3)]
+    monkeypatch.setattr(partition, "_any_cut", lambda labels, u, v: True)
+    drawn = [m.partition(epoch) for epoch in (1, 2, 3)]
+    for a, b in zip(skipped, drawn):
+        assert a.num_blocks == b.num_blocks and all(np.array_equal(a.labels[n], b.labels[n]) for n in a.labels)
+
+
 @pytest.mark.parametrize("num_clusters", [3, 5, 17])
 def test_partition_has_no_residual_between_blocks(ladybug_problem, num_clusters):
     m = _minimizer(ladybug_problem, num_clusters=num_clusters)
@@ -266,6 +280,29 @@ def test_secant_extrapolation_lowers_the_cost_or_keeps_the_point(ladybug_subset)
     assert all(torch.equal(same[n], x2[n]) for n in x2)
 
 
+def test_secant_history_reuses_residuals_equal_to_recomputed_ones(ladybug_subset):
+    """SecantHistory evaluates each point's residuals once and keeps them: the residuals it keeps
+    equal, to the bit, those evaluated again at the point, and its points and costs over several
+    epochs are those of secant_extrapolation evaluating every iterate afresh."""
+    problem = problem_from_scene(load_scene(ladybug_subset))
+    m = _minimizer(problem, num_clusters=5)
+    x = problem.values()
+    history, fresh = SecantHistory(problem, 2), []
+    assert history.cost(x) == chunked_cost(problem, x)
+    y, accepted = x, []
+    for epoch in range(1, 5):
+        history.push(x)
+        fresh = [y, *fresh][:2]
+        x_bar, _ = m.block_step(x, m.partition(epoch), 1e4)
+        x, cost, step = history.extrapolate(x_bar)
+        y, cost_fresh, step_fresh = secant_extrapolation(problem, x_bar, fresh)
+        assert cost == cost_fresh and step.beta == step_fresh.beta and all(torch.equal(x[n], y[n]) for n in x)
+        accepted.append(step.accepted)
+        kept, recomputed = history._current, chunked_residuals(problem, x)[0]
+        assert len(kept) == len(recomputed) and all(torch.equal(a, b) for a, b in zip(kept, recomputed))
+    assert len(history.iterates) == 2 and any(accepted)
+
+
 def test_acceleration_beats_the_papers_epochs_on_the_subset(ladybug_subset):
     """17 clusters, 8 epochs, on the 1800-point Ladybug subset (49 cameras, 3 a block; 58 % of
     the points separators): measured 5.8 % above LM without the acceleration and 1.1 % with it."""
@@ -447,3 +484,34 @@ def test_global_reinit_close_to_lm_on_ladybug(ladybug_problem):
     above LM (earlier defaults: 1.4 %)."""
     ratio = _ratio_to_lm(ladybug_problem, num_clusters=3, global_reinit=True)
     assert ratio <= 1.01, ratio
+
+
+def test_held_points_pair_only_with_themselves_in_the_schur_complement(ladybug_problem):
+    """A block's separator points are held constant: SchurStructure leaves out the camera pairs
+    only they link, and the elimination skips their products (all zero): the same step as with
+    the full pattern (the reference: the structure built as if no point were held)."""
+    from sbax.linear_solvers.schur import SparseSchurSolver
+
+    m = _minimizer(ladybug_problem, num_clusters=5)
+    part = m.partition(1)
+    blocks = m.graph.residual_blocks(part)
+    free = {name: lab == 0 for name, lab in part.labels.items()}
+    sub, free_local, _ = extract(ladybug_problem, ladybug_problem.values(), free,
+                                 [np.flatnonzero(rb == 0) for rb in blocks])
+    points = sub.parameter_groups[sub.eliminate]
+    lin = Evaluator(sub).linearize(sub.values())
+    damping = {n: 1e-2 * v.clamp_min(1e-6) for n, v in lin.jacobian_column_norms_squared().items()}
+    held = SparseSchurSolver(sub)
+    mask, points.constant_mask = points.constant_mask, None
+    try:
+        full = SparseSchurSolver(sub)
+    finally:
+        points.constant_mask = mask
+    assert held.structure.point_held.sum() == points.num_blocks - free_local[sub.eliminate].size > 0
+    assert full.structure.point_held is None and held.structure.num_blocks_s < full.structure.num_blocks_s
+    step, _ = held.solve(lin, damping)
+    ref, _ = full.solve(lin, damping)
+    for name in ref:
+        assert torch.allclose(step[name], ref[name], rtol=1e-9, atol=1e-12 * float(ref[name].abs().max()))
+    assert float(step[sub.eliminate][~torch.from_numpy(held.structure.point_held)].abs().max()) > 0
+    assert float(step[sub.eliminate][torch.from_numpy(held.structure.point_held)].abs().max()) == 0
