@@ -37,6 +37,7 @@ from dataclasses import dataclass
 
 import torch
 
+from sbax.evaluator import half_sum_of_squares
 from sbax.problem import Problem
 
 # Residuals evaluated at once: 2^18 BA residuals are 4 MB per point evaluated, a few alive at once;
@@ -45,10 +46,11 @@ CHUNK = 1 << 18
 
 
 def _weighted(rg, r: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
-    """(r̃ flattened, ½ Σ ρ) for one chunk of one residual group."""
-    s = (r * r).sum(1)
+    """(r̃ flattened, ½ Σ ρ) for one chunk of one residual group; ½ Σ ‖r‖² as the evaluator sums it
+    (:func:`sbax.evaluator.half_sum_of_squares`: one compiled pass, not two torch reductions)."""
     if rg.loss.is_trivial:
-        return r.reshape(-1), 0.5 * s.sum()
+        return r.reshape(-1), half_sum_of_squares(r)
+    s = (r * r).sum(1)
     rho = rg.loss.evaluate(s)[0]
     w = torch.sqrt(torch.where(s > 0, rho / torch.where(s > 0, s, torch.ones_like(s)), torch.ones_like(s)))
     return (w[:, None] * r).reshape(-1), 0.5 * rho.sum()
