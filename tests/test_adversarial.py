@@ -835,10 +835,13 @@ def test_sigterm_to_a_running_solve(case):
     while time.monotonic() < limit and proc.poll() is None:
         if info.exists() and json.loads(info.read_text())["iteration"] >= 2:
             break
-        time.sleep(0.05)
-    if proc.poll() is not None:
-        pytest.skip(f"the solve ended before the signal (rc={proc.returncode})")
+        time.sleep(0.005)
+    # Stopped first, so the signal lands while the loop runs (a fast machine may otherwise finish
+    # the solve between the check and the signal).
+    proc.send_signal(signal.SIGSTOP)
+    assert proc.poll() is None, f"the solve ended before checkpoint 2 (rc={proc.returncode})"
     proc.send_signal(signal.SIGTERM)
+    proc.send_signal(signal.SIGCONT)
     _, err = proc.communicate(timeout=120)
     assert proc.returncode == 143, err
     assert "Traceback" not in err
