@@ -126,6 +126,7 @@ def test_a_solve_without_the_library_pages_is_the_same_solve_in_less_memory(lady
                        capture_output=True, env={**os.environ, "SBAX_KEEP_LIBRARY_PAGES": keep})
         reports[keep] = json.loads(report.read_text())
     kept, released = reports["1"], reports[""]
+    # exact on purpose: the same solve, threads and machine; only which pages are resident differs
     assert released["final_cost"] == kept["final_cost"]
     assert [r["cost"] for r in released["iterations"]] == [r["cost"] for r in kept["iterations"]]
     solve_peak = {k: r["memory"]["phases"]["solve"]["peak_rss_mb"] for k, r in reports.items()}

@@ -19,6 +19,7 @@ from __future__ import annotations
 import contextlib
 import ctypes
 import ctypes.util
+import functools
 import os
 import re
 import resource
@@ -84,7 +85,7 @@ def release_library_pages(pattern: re.Pattern = CUDA_LIBRARIES) -> float:
     is read back from the page cache as it was, so this changes the process's memory, never its results;
     a CUDA solve faults back in what it runs. 0 off Linux, where ``SBAX_KEEP_LIBRARY_PAGES`` is set, or
     where the C library refuses."""
-    if os.environ.get("SBAX_KEEP_LIBRARY_PAGES") or not sys.platform.startswith("linux"):
+    if not _release_enabled():
         return 0.0
     try:
         mappings = _clean_library_mappings(pattern)
@@ -98,6 +99,17 @@ def release_library_pages(pattern: re.Pattern = CUDA_LIBRARIES) -> float:
         if madvise(start, end - start, _MADV_DONTNEED) == 0:
             released += rss
     return released / 1024.0
+
+
+def _release_enabled() -> bool:
+    return sys.platform.startswith("linux") and not os.environ.get("SBAX_KEEP_LIBRARY_PAGES")
+
+
+@functools.lru_cache(maxsize=None)
+def release_library_pages_once() -> float:
+    """:func:`release_library_pages` the first time a process calls it (a Ray worker's tasks, the
+    shard actors of one process), the MiB it dropped then after."""
+    return release_library_pages()
 
 
 class _ReleaseAroundTorchC:
@@ -132,7 +144,7 @@ def release_library_pages_at_torch_import() -> bool:
     """Arranges for :func:`release_library_pages` to run as torch loads (the command line calls this
     before it imports torch). False, doing nothing, where torch is imported already (call
     :func:`release_library_pages` then) or the release is turned off."""
-    if "torch" in sys.modules or os.environ.get("SBAX_KEEP_LIBRARY_PAGES") or not sys.platform.startswith("linux"):
+    if "torch" in sys.modules or not _release_enabled():
         return False
     if not any(isinstance(finder, _ReleaseAroundTorchC) for finder in sys.meta_path):
         sys.meta_path.insert(0, _ReleaseAroundTorchC())

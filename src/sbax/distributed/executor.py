@@ -37,6 +37,7 @@ from sbax.distributed.runtime import (
     set_worker_threads,
     wait_results,
 )
+from sbax.memory import release_library_pages_once
 
 
 def _writable(obj):
@@ -61,19 +62,8 @@ def _run_task(fn, task, num_threads: int):
     """The body of every Ray task (its process title reads ``ray::_run_task`` while it runs)."""
     register_torch()  # the result's tensors go back as NumPy buffers too
     set_worker_threads(num_threads)
-    _release_library_pages_once()
+    release_library_pages_once()  # the CUDA libraries' pages the worker's torch import mapped (sbax.memory)
     return fn(task)
-
-
-_RELEASED = []
-
-
-def _release_library_pages_once() -> None:
-    """A worker process drops the CUDA libraries' pages its torch import mapped (sbax.memory), once."""
-    if not _RELEASED:
-        from sbax.memory import release_library_pages
-
-        _RELEASED.append(release_library_pages())
 
 
 class RayExecutor:

@@ -199,9 +199,9 @@ class ShardWorker:
 
     def __init__(self, data: ShardData, options: ShardOptions):
         from sbax.evaluator import Evaluator
-        from sbax.memory import release_library_pages
+        from sbax.memory import release_library_pages_once
 
-        release_library_pages()  # the CUDA libraries' pages the actor's torch import mapped
+        release_library_pages_once()  # the CUDA libraries' pages the actor's torch import mapped
         self.pid = os.getpid()
         if options.num_threads:
             from sbax.distributed.runtime import set_worker_threads
