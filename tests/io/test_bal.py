@@ -111,3 +111,55 @@ def test_scene_arrays_hold_no_view_of_the_parsed_file(ladybug_subset):
             while isinstance(base.base, np.ndarray):
                 base = base.base
             assert base.nbytes <= value.nbytes, name
+
+
+def _whole_file_read(path):
+    """read_bal through its whole-file path alone (the checked one it falls back to)."""
+    import sbax.io.bal as bal
+
+    streamed = bal.read_numbers
+    bal.read_numbers = lambda *args, **kwargs: None
+    try:
+        return read_bal(path)
+    finally:
+        bal.read_numbers = streamed
+
+
+@pytest.mark.parametrize("suffix", [".txt", ".txt.bz2"])
+@pytest.mark.parametrize("chunk", [5, 64, 1 << 23])
+def test_chunked_parse_reads_the_same_scene(ladybug_subset, tmp_path, monkeypatch, suffix, chunk):
+    """The chunk-by-chunk parse gives the whole-file parse's arrays, to the bit, wherever the chunks
+    end (5 bytes: inside most numbers, so nearly every chunk is carried into the next)."""
+    import sbax.io._text as text
+
+    path = tmp_path / f"scene{suffix}"
+    write_bal(path, read_bal(ladybug_subset))
+    expected = _whole_file_read(path)
+    monkeypatch.setattr(text, "STREAM_CHUNK", chunk)
+    scene = read_bal(path)
+    for name in ARRAYS:
+        np.testing.assert_array_equal(getattr(scene, name), getattr(expected, name), err_msg=name)
+
+
+def test_chunked_parse_holds_one_chunk_of_the_text(tmp_path, monkeypatch):
+    """Reading a BAL file allocates its numbers, the scene's arrays and a few chunks of text at
+    most, not the file's bytes (traced by tracemalloc, which NumPy reports its arrays to)."""
+    import tracemalloc
+
+    import sbax.io._text as text
+    from sbax.synth import SceneKind, SynthSpec, generate_scene
+
+    scene = generate_scene(SynthSpec(kind=SceneKind.SEQUENTIAL, num_cameras=200, num_points=60_000, seed=1))
+    path = tmp_path / "scene.txt"
+    write_bal(path, scene)
+    numbers = 3 + 4 * scene.num_observations + 9 * scene.num_cameras + 3 * scene.num_points
+    arrays = sum(getattr(scene, name).nbytes for name in ARRAYS)
+    monkeypatch.setattr(text, "STREAM_CHUNK", 1 << 20)
+    assert path.stat().st_size > 8 * text.STREAM_CHUNK  # the text is many chunks
+    tracemalloc.start()
+    try:
+        read_bal(path)
+        peak = tracemalloc.get_traced_memory()[1]
+    finally:
+        tracemalloc.stop()
+    assert peak <= 8 * numbers + arrays + 4 * text.STREAM_CHUNK + (1 << 20), peak

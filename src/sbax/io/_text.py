@@ -170,6 +170,72 @@ def to_int(token: str | bytes) -> int:
     return int(text)
 
 
+STREAM_CHUNK = 1 << 23  # bytes of text parsed at a time by read_numbers
+_SEPARATORS = tuple(bytes([c]) for c in (32, 10, 9, 13, 11, 12))
+
+
+def read_numbers(path: str | os.PathLike, expected_count) -> np.ndarray | None:
+    """All whitespace-separated numbers of a file (plain, ``.bz2`` or ``.gz``), parsed a chunk of
+    :data:`STREAM_CHUNK` bytes at a time into one array of the count the file's header gives:
+    ``expected_count(head)`` of its first :data:`PREFIX_BYTES` bytes (decompressed), None where
+    the header is not usable. The file's text is never in memory whole, only a chunk of it beside
+    the numbers: at 3M BAL observations, 150 MB less at the peak than :func:`read_bytes` and
+    :func:`parse_numbers`, which also grows its array as it goes.
+
+    The same numbers as :func:`parse_numbers` (each chunk ends at whitespace, so every token is
+    parsed whole by the same C parser). None wherever anything is not as expected: a token that
+    is not a number, another count, more bytes than :data:`MAX_BYTES_PER_NUMBER` per number or
+    :data:`MAX_COMPRESSION_RATIO` times the compressed size (a decompression bomb), a read
+    error. The caller then reads the file whole, whose checks say what is wrong and where."""
+    path = Path(path)
+    fd, size = _open_regular(path)
+    try:
+        with os.fdopen(fd, "rb") as raw:
+            if path.suffix in (".bz2", ".gz"):
+                opener = bz2.open if path.suffix == ".bz2" else gzip.open
+                with opener(raw, "rb") as f:
+                    return _stream_numbers(f, expected_count, MAX_COMPRESSION_RATIO * size + _READ_CHUNK)
+            return _stream_numbers(raw, expected_count, size)
+    except (OSError, EOFError, ValueError, MemoryError, zlib.error):
+        return None
+
+
+def _stream_numbers(f, expected_count, max_size: int) -> np.ndarray | None:
+    """:func:`read_numbers` of the open (decompressed) stream ``f`` of at most ``max_size`` bytes."""
+    head = f.read(PREFIX_BYTES)
+    count = expected_count(head) if head else None
+    # a number takes two bytes at least (a digit and a separator): more than the bytes can hold is
+    # a header that lies, which the whole-file path reports without allocating for it
+    if count is None or count > max_size // 2 + 1:
+        return None
+    limit = min(MAX_BYTES_PER_NUMBER * count + PREFIX_BYTES, max_size)
+    values = np.empty(count)
+    filled, total, carry, chunk = 0, len(head), b"", head
+    while True:
+        end = not chunk
+        text = carry + chunk
+        if end:
+            piece, carry = text, b""
+        else:
+            cut = max(text.rfind(c) for c in _SEPARATORS)
+            piece, carry = (text[: cut + 1], text[cut + 1 :]) if cut >= 0 else (b"", text)
+            if len(carry) > MAX_BYTES_PER_NUMBER:
+                return None  # a token longer than any number
+        del text
+        if piece and not piece.isspace():
+            numbers = _fromstring(piece)
+            if numbers is None or filled + numbers.size > count:
+                return None
+            values[filled : filled + numbers.size] = numbers
+            filled += numbers.size
+        if end:
+            return values if filled == count else None
+        chunk = f.read(STREAM_CHUNK)
+        total += len(chunk)
+        if total > limit:
+            return None
+
+
 def parse_numbers(data: bytes) -> np.ndarray:
     """Parses all whitespace-separated numbers at C speed.
 

@@ -24,6 +24,7 @@ from sbax.io._text import (
     parse_numbers,
     quiet_floating,
     read_bytes,
+    read_numbers,
     to_float,
 )
 from sbax.io.scene import CameraModel, Scene
@@ -31,8 +32,18 @@ from sbax.io.scene import CameraModel, Scene
 
 @quiet_floating
 def read_bal(path: str | os.PathLike) -> Scene:
-    """Reads a BAL problem. Raises :class:`SbaxInputError` naming the line on bad input."""
+    """Reads a BAL problem. Raises :class:`SbaxInputError` naming the line on bad input.
+
+    The numbers are parsed chunk by chunk (:func:`~sbax.io._text.read_numbers`: the file's text
+    is never whole in memory); where that finds anything wrong, the file is read again whole and
+    checked token by token, so that the error names the line."""
     path = str(path)
+    counts: list[tuple[int, int, int]] = []
+    values = read_numbers(path, lambda head: _expected_numbers(path, head, counts))
+    if values is not None:
+        m, n, q = counts[0]
+        if _first_problem(values, m, n, q) is None:
+            return _scene(values, m, n, q)
     data = read_bytes(path, limit=lambda head: _justified_size(path, head))
     values = parse_numbers(data)
 
@@ -66,46 +77,55 @@ def read_bal(path: str | os.PathLike) -> Scene:
         )
     if values.size > expected:
         fail(expected, f"unexpected data after the last point: header says {m} cameras, {n} points, {q} observations")
+    problem = _first_problem(values, m, n, q)
+    if problem is not None:
+        fail(*problem)
+    data = b""  # checked: the arrays are built without the file's bytes alive
+    return _scene(values, m, n, q)
 
-    obs = values[3 : 3 + 4 * q].reshape(q, 4)
-    cams = values[3 + 4 * q : 3 + 4 * q + 9 * m].reshape(m, 9)
-    pts = values[3 + 4 * q + 9 * m :].reshape(n, 3)
 
+def _first_problem(values: np.ndarray, m: int, n: int, q: int) -> tuple[int, str] | None:
+    """(token, what is wrong) of the first bad number among a BAL file's ``values`` (of the right
+    count), or None: a number that is not finite, a camera or point index that is not an
+    integer or out of range."""
     bad = ~np.isfinite(values)
     if bad.any():
         token = int(np.argmax(bad))
-        fail(token, f"non-finite number in the {_section_of(token, m, n, q)}")
-    idx = obs[:, :2]
+        return token, f"non-finite number in the {_section_of(token, m, n, q)}"
+    idx = values[3 : 3 + 4 * q].reshape(q, 4)[:, :2]
     bad_int = idx != np.round(idx)
     if bad_int.any():
         row, col = np.argwhere(bad_int)[0]
-        fail(3 + 4 * int(row) + int(col), "camera and point indices must be integers")
+        return 3 + 4 * int(row) + int(col), "camera and point indices must be integers"
     for k, (limit, what) in enumerate(((m, "camera"), (n, "point"))):
         out = (idx[:, k] < 0) | (idx[:, k] >= limit)  # in float64, before any cast
         if out.any():
             row = int(np.argmax(out))
-            fail(3 + 4 * row + k, f"{what} index {idx[row, k]:.17g} out of range [0, {limit})")
-    data = b""  # checked (fail is not called below): the arrays are built without the file's bytes alive
-    cam_idx = idx[:, 0].astype(np.int64)
-    pt_idx = idx[:, 1].astype(np.int64)
+            return 3 + 4 * row + k, f"{what} index {idx[row, k]:.17g} out of range [0, {limit})"
+    return None
 
+
+def _scene(values: np.ndarray, m: int, n: int, q: int) -> Scene:
+    """The scene of a checked BAL file's numbers. Every array is its own: a view would keep all
+    the file's numbers alive (36 MB at 1.1M observations)."""
+    obs = values[3 : 3 + 4 * q].reshape(q, 4)
+    cams = values[3 + 4 * q : 3 + 4 * q + 9 * m].reshape(m, 9)
     return Scene(
         camera_model=CameraModel.SNAVELY,
         rotations=np.ascontiguousarray(cams[:, 0:3]),
         translations=np.ascontiguousarray(cams[:, 3:6]),
         intrinsics=np.ascontiguousarray(cams[:, 6:9]),
         camera_intrinsics_index=np.arange(m, dtype=np.int64),
-        points=pts.copy(),  # its own array: a view keeps all the file's numbers alive (36 MB at 1.1M observations)
+        points=values[3 + 4 * q + 9 * m :].reshape(n, 3).copy(),
         observations=np.ascontiguousarray(obs[:, 2:4]),
-        camera_index=cam_idx,
-        point_index=pt_idx,
+        camera_index=obs[:, 0].astype(np.int64),
+        point_index=obs[:, 1].astype(np.int64),
     )
 
 
-def _justified_size(path: str, head: bytes) -> int | None:
-    """The most bytes a BAL file with this header can hold (:data:`MAX_BYTES_PER_NUMBER` per
-    number); None when the header is not three counts (the parser then says what is wrong
-    from the first bytes alone)."""
+def _header_counts(path: str, head: bytes) -> tuple[int, int, int] | None:
+    """(m, n, q) of the BAL header in a file's first bytes; None when it is not three counts (the
+    parser then says what is wrong from the first bytes alone)."""
     tokens = head.split(None, 3)[:3]
     if len(tokens) < 3:
         if len(head) >= PREFIX_BYTES:
@@ -119,7 +139,28 @@ def _justified_size(path: str, head: bytes) -> int | None:
         return None
     if not all(v >= 0 and v == round(v) and v < 2**62 for v in (m, n, q)):
         return None
-    return MAX_BYTES_PER_NUMBER * (3 + 4 * int(q) + 9 * int(m) + 3 * int(n)) + PREFIX_BYTES
+    return int(m), int(n), int(q)
+
+
+def _expected_numbers(path: str, head: bytes, counts: list) -> int | None:
+    """How many numbers a BAL file with this header holds (its (m, n, q) appended to ``counts``);
+    None when the header is not three counts."""
+    found = _header_counts(path, head)
+    if found is None:
+        return None
+    counts.append(found)
+    m, n, q = found
+    return 3 + 4 * q + 9 * m + 3 * n
+
+
+def _justified_size(path: str, head: bytes) -> int | None:
+    """The most bytes a BAL file with this header can hold (:data:`MAX_BYTES_PER_NUMBER` per
+    number); None when the header is not three counts."""
+    found = _header_counts(path, head)
+    if found is None:
+        return None
+    m, n, q = found
+    return MAX_BYTES_PER_NUMBER * (3 + 4 * q + 9 * m + 3 * n) + PREFIX_BYTES
 
 
 def _section_of(token: int, m: int, n: int, q: int) -> str:
