@@ -9,6 +9,7 @@ import torch
 from sbax.ba import problem_from_scene
 from sbax.evaluator import Evaluator
 from sbax.io.bal import read_bal
+from sbax.linear_solvers.base import LinearSolverOptions
 from sbax.linear_solvers.cluster_schur import ClusterSchurSolver, padded_cluster_size, solve_cluster_systems
 from sbax.linear_solvers.schur import SparseSchurSolver
 from tests.conftest import DATA
@@ -135,9 +136,9 @@ def test_padded_size_classes_give_the_same_step(ladybug_subset):
         assert summary.termination == "SUCCESS" and solver.num_clusters == 3
         sizes = [g[2] for g in solver.groups]
         if path.get("batched"):
-            assert 36 in sizes and len(solver.pad_index) == 9  # one padding camera, its 9 diagonal entries
+            assert 36 in sizes and sum(len(b.pad_index) for b in solver.batches) == 9  # one padding camera, its 9 diagonal entries
         elif not path:
-            assert 35 in sizes and len(solver.pad_index) == 0
+            assert 35 in sizes and sum(len(b.pad_index) for b in solver.batches) == 0
         steps.append(step)
     for step in steps[1:]:
         for k in step:
@@ -469,3 +470,49 @@ def test_adaptive_rule_takes_the_split_step_only_where_the_bound_allows(ladybug_
         assert np.isfinite(solver.last_split_efficiency)
         decrease[split] = _reduced_model(S, b, step["cameras"].numpy().reshape(-1))
     assert decrease[False] > decrease[True] > 0.0
+
+
+def test_batch_starts_cut_by_bytes_with_enough_clusters_each():
+    """Batches of consecutive clusters: as few as the byte limit allows, each with at least
+    ``min_count`` clusters (a few left at the front join the next batch), the largest as small as
+    that number of batches allows."""
+    from sbax.linear_solvers.cluster_schur import batch_starts
+
+    assert batch_starts(np.array([1, 1, 1, 1, 2, 2, 2, 2]), 4, 2) == [0, 4, 6]
+    assert batch_starts(np.array([1, 1, 1, 1, 2, 2, 2, 2]), 0, 2) == [0]  # no limit: one batch
+    assert batch_starts(np.array([9, 9, 9]), 1, 2) == [0]  # too few clusters for two batches
+    assert batch_starts(np.array([5, 1, 1, 1, 1, 1]), 5, 1) == [0, 1]
+    assert batch_starts(np.zeros(0, dtype=np.int64), 4, 2) == [0]
+
+
+@pytest.mark.parametrize("mode", ["split", "two-level", "split-tried"])
+def test_batched_clusters_give_the_same_step(ladybug_subset, mode):
+    """The dense clusters assembled and used a few at a time (one thread: batches of two clusters)
+    give the same step, bit for bit, as all at once: the split step, the two-level step built
+    batch by batch during the split solve, and the two-level step after a split step tried and
+    not taken (the batches assembled again, the one still in the buffer first)."""
+    problem, lin, damping = _setup(ladybug_subset, lam=1e-2)
+    options = LinearSolverOptions(num_threads=1)
+    steps, num_batches = [], []
+    for limit in (0, 1):
+        solver = ClusterSchurSolver(problem, options, coarse_vectors=None if mode == "split" else 8, dense_batch_bytes=limit)
+        solver.set_clustering(LABELS_7)
+        solver.min_split_efficiency = 1.1 if mode == "split-tried" else None  # η ≤ 1: never taken
+        step, summary = solver.solve(lin, damping)
+        assert summary.termination == "SUCCESS"
+        steps.append(step)
+        num_batches.append(len(solver.batches))
+    assert num_batches == [1, 3]  # 7 clusters: 3 + 2 + 2
+    for k in steps[0]:
+        assert torch.equal(steps[0][k], steps[1][k])
+
+
+def test_batched_reduced_camera_system_is_the_same(ladybug_subset):
+    problem, lin, damping = _setup(ladybug_subset, lam=1e-2)
+    systems = []
+    for limit in (0, 1):
+        solver = ClusterSchurSolver(problem, LinearSolverOptions(num_threads=1), dense_batch_bytes=limit)
+        solver.set_clustering(LABELS_7)
+        systems.append(solver.reduced_camera_system(lin, damping))
+    assert (systems[0][0] != systems[1][0]).nnz == 0
+    assert np.array_equal(systems[0][1], systems[1][1])

@@ -82,14 +82,13 @@ def _cluster_pair_updates(S, W, Et, Ft, order, s0, t, cam, cam_base, cam_block, 
 
 @njit(parallel=True, fastmath={"contract", "reassoc"})
 def cluster_schur_eliminate(W, V, r, order, vptr, vpoint, cam, damp_p, cn_p, g_p, correct,
-                            cam_base, cam_block, cam_ld, rhs_base, chunk_ptr, zero_ptr, max_track, S, rhs):
+                            cam_base, cam_block, cam_ld, chunk_ptr, zero_ptr, max_track, S, rhs):
     """Accumulates the dense per-cluster S_c into ``S`` and E C⁻¹ g into ``rhs [m·D]`` (camera
     scalar order). Virtual points ``chunk_ptr[k]:chunk_ptr[k+1]`` form chunk k. Returns False if
     a virtual point block C_v is not positive definite.
 
     W [q, R, D], V [q, R, 3], r [q, R]; order [q], vptr [nv+1], vpoint [nv], cam [q];
     damp_p, cn_p, g_p [n, 3]: the physical points' damping, diag(Σ VᵀV) and gradient;
-    rhs_base [q]: where observation i's camera starts in ``rhs`` (cam[i]·D).
     """
     D = W.shape[2]
     num_chunks = chunk_ptr.shape[0] - 1
@@ -113,7 +112,7 @@ def cluster_schur_eliminate(W, V, r, order, vptr, vpoint, cam, damp_p, cn_p, g_p
             _damp_virtual_point(C, g, damp_p, cn_p, g_p, p, correct)
             if not _spd_inverse(C, L, Ci):
                 ok_parts[chunk] = False
-            _eliminate_point(Et, Ci, g, order, s0, t, rhs_base, Ft, rhs)
+            _eliminate_point(Et, Ci, g, order, s0, t, cam, D, Ft, rhs)
             _cluster_pair_updates(S, W, Et, Ft, order, s0, t, cam, cam_base, cam_block, cam_ld, True)
     ok = True
     for chunk in range(num_chunks):
@@ -313,7 +312,7 @@ def mirror_cluster_blocks(S, mat_off, sizes, ld, D, diag, cams):
 
 @njit(parallel=True, fastmath={"contract", "reassoc"})
 def cluster_exact_correction(W, V, r, order, vptr, vpoint, cam, vsplit, damp_p, cn_p, g_p, correct, Cpi, cam_base, cam_block,
-                             cam_ld, rhs_base, chunk_ptr, max_track, S, diag, rhs):
+                             cam_ld, chunk_ptr, max_track, S, diag, rhs):
     """Turns copies of the split cluster matrices (:func:`mirror_cluster_blocks`: in the lower block
     triangle of ``S``, the diagonal blocks in ``diag``; as :func:`cluster_schur_eliminate` left them,
     same chunks, damping included) into the diagonal cluster blocks
@@ -347,11 +346,11 @@ def cluster_exact_correction(W, V, r, order, vptr, vpoint, cam, vsplit, damp_p, 
                 for b in range(3):
                     Ci[a, b] = Cpi[p, a, b]
             if not vsplit[v]:
-                _eliminate_point(Et, Ci, gp, order, s0, t, rhs_base, Ft, rhs)  # the rhs term only
+                _eliminate_point(Et, Ci, gp, order, s0, t, cam, D, Ft, rhs)  # the rhs term only
                 continue
             _damp_virtual_point(C, g, damp_p, cn_p, g_p, p, correct)
             _spd_inverse(C, L, Cvi)  # positive definite: the split pass factored the same matrix
-            _eliminate_point(Et, Ci, gp, order, s0, t, rhs_base, Ft, rhs)
+            _eliminate_point(Et, Ci, gp, order, s0, t, cam, D, Ft, rhs)
             for a in range(3):
                 for b in range(3):
                     Ci[a, b] -= Cvi[a, b]  # C_p⁻¹ − C_v⁻¹: the block update subtracts E (C_p⁻¹ − C_v⁻¹) Eᵀ
@@ -360,63 +359,72 @@ def cluster_exact_correction(W, V, r, order, vptr, vpoint, cam, vsplit, damp_p, 
 
 
 @njit(parallel=True, fastmath={"contract", "reassoc"})
-def coarse_cross_terms(W, V, order, vptr, vpoint, cam, vcluster, Ucam, col_off, Cpi, pv_ptr, pv_idx, num_chunks, G):
+def coarse_cross_terms(W, V, order, vptr, vpoint, cam, vcluster, Ucam, col_off, Cpi, pv_ptr, pv_idx, num_chunks, num_parts, G):
     """Adds the coupling between clusters of the exact reduced camera system, projected on the
     coarse vectors, to ``G [nU, nU]``: G_kl −= Σ_p Y_pkᵀ C_p⁻¹ Y_pl for k ≠ l, where
     Y_pk = Σ_{i ∈ p, cam(i) ∈ k} V_iᵀ W_i U_k[cam(i)] [3, nc] is virtual point (p, k)'s image of
     cluster k's vectors. ``Ucam [m, D, nc]`` holds each camera's rows of its cluster's vectors,
     cluster k's columns being ``col_off[k]:col_off[k]+nc``; the virtual points of the split physical
     point j are ``pv_idx[pv_ptr[j]:pv_ptr[j+1]]`` (numbered as ``vptr``, of clusters ``vcluster``
-    and physical points ``vpoint``)."""
+    and physical points ``vpoint``).
+
+    Each of the ``num_chunks`` chunks sums into a [nU, nU] matrix of its own, ``num_parts`` chunks
+    at a time (one per thread: that many matrices exist at once), added up in chunk order, so the
+    sum does not depend on ``num_parts``."""
     R = W.shape[1]
     D = W.shape[2]
     nc = Ucam.shape[2]
     nU = G.shape[0]
     ns = pv_ptr.shape[0] - 1
-    parts = np.zeros((num_chunks, nU, nU))
-    for chunk in nb.prange(num_chunks):
-        Gc = parts[chunk]
-        tmax = 1
-        for j in range((ns * chunk) // num_chunks, (ns * (chunk + 1)) // num_chunks):
-            tmax = max(tmax, pv_ptr[j + 1] - pv_ptr[j])
-        Y = np.zeros((tmax, 3, nc))
-        CY = np.zeros((3, nc))
-        for j in range((ns * chunk) // num_chunks, (ns * (chunk + 1)) // num_chunks):
-            a0 = pv_ptr[j]
-            t = pv_ptr[j + 1] - a0
-            for a in range(t):
-                v = pv_idx[a0 + a]
-                for b in range(3):
-                    for c in range(nc):
-                        Y[a, b, c] = 0.0
-                for k in range(vptr[v], vptr[v + 1]):
-                    i = order[k]
-                    ci = cam[i]
-                    for rr in range(R):
-                        for c in range(nc):
-                            u = 0.0
-                            for d in range(D):
-                                u += W[i, rr, d] * Ucam[ci, d, c]
-                            for b in range(3):
-                                Y[a, b, c] += V[i, rr, b] * u
-            p_phys = vpoint[pv_idx[a0]]
-            for a in range(t):
-                ka = vcluster[pv_idx[a0 + a]]
-                for b in range(3):
-                    for c in range(nc):
-                        CY[b, c] = Cpi[p_phys, b, 0] * Y[a, 0, c] + Cpi[p_phys, b, 1] * Y[a, 1, c] + Cpi[p_phys, b, 2] * Y[a, 2, c]
-                for a2 in range(t):
-                    kb = vcluster[pv_idx[a0 + a2]]
-                    if a2 == a or kb == ka:
-                        continue
-                    for c2 in range(nc):
-                        row = Gc[col_off[kb] + c2, col_off[ka] : col_off[ka] + nc]
-                        y0 = Y[a2, 0, c2]
-                        y1 = Y[a2, 1, c2]
-                        y2 = Y[a2, 2, c2]
-                        for c in range(nc):
-                            row[c] -= y0 * CY[0, c] + y1 * CY[1, c] + y2 * CY[2, c]
+    P = max(1, min(num_parts, num_chunks))
+    parts = np.empty((P, nU, nU))
     out = np.zeros((nU, nU))
-    for chunk in range(num_chunks):
-        out += parts[chunk]
+    for first in range(0, num_chunks, P):
+        count = min(P, num_chunks - first)
+        for part in nb.prange(count):
+            chunk = first + part
+            Gc = parts[part]
+            Gc[:] = 0.0
+            tmax = 1
+            for j in range((ns * chunk) // num_chunks, (ns * (chunk + 1)) // num_chunks):
+                tmax = max(tmax, pv_ptr[j + 1] - pv_ptr[j])
+            Y = np.zeros((tmax, 3, nc))
+            CY = np.zeros((3, nc))
+            for j in range((ns * chunk) // num_chunks, (ns * (chunk + 1)) // num_chunks):
+                a0 = pv_ptr[j]
+                t = pv_ptr[j + 1] - a0
+                for a in range(t):
+                    v = pv_idx[a0 + a]
+                    for b in range(3):
+                        for c in range(nc):
+                            Y[a, b, c] = 0.0
+                    for k in range(vptr[v], vptr[v + 1]):
+                        i = order[k]
+                        ci = cam[i]
+                        for rr in range(R):
+                            for c in range(nc):
+                                u = 0.0
+                                for d in range(D):
+                                    u += W[i, rr, d] * Ucam[ci, d, c]
+                                for b in range(3):
+                                    Y[a, b, c] += V[i, rr, b] * u
+                p_phys = vpoint[pv_idx[a0]]
+                for a in range(t):
+                    ka = vcluster[pv_idx[a0 + a]]
+                    for b in range(3):
+                        for c in range(nc):
+                            CY[b, c] = Cpi[p_phys, b, 0] * Y[a, 0, c] + Cpi[p_phys, b, 1] * Y[a, 1, c] + Cpi[p_phys, b, 2] * Y[a, 2, c]
+                    for a2 in range(t):
+                        kb = vcluster[pv_idx[a0 + a2]]
+                        if a2 == a or kb == ka:
+                            continue
+                        for c2 in range(nc):
+                            row = Gc[col_off[kb] + c2, col_off[ka] : col_off[ka] + nc]
+                            y0 = Y[a2, 0, c2]
+                            y1 = Y[a2, 1, c2]
+                            y2 = Y[a2, 2, c2]
+                            for c in range(nc):
+                                row[c] -= y0 * CY[0, c] + y1 * CY[1, c] + y2 * CY[2, c]
+        for part in range(count):
+            out += parts[part]
     G += out

@@ -287,15 +287,15 @@ def _point_factors(Et, Ci, t, Ft):
 
 
 @nb.njit(inline="always")
-def _eliminate_point(Et, Ci, g, order, s0, t, rhs_base, Ft, rhs):
-    """Ft[k] = (E_k C⁻¹)ᵀ [3, D] per observation and rhs[rhs_base[i] + c] += (E_i C⁻¹ g)_c."""
+def _eliminate_point(Et, Ci, g, order, s0, t, rhs_base, rhs_stride, Ft, rhs):
+    """Ft[k] = (E_k C⁻¹)ᵀ [3, D] per observation and rhs[rhs_base[i]·rhs_stride + c] += (E_i C⁻¹ g)_c."""
     D = Et.shape[2]
     _point_factors(Et, Ci, t, Ft)
     w0 = Ci[0, 0] * g[0] + Ci[0, 1] * g[1] + Ci[0, 2] * g[2]
     w1 = Ci[1, 0] * g[0] + Ci[1, 1] * g[1] + Ci[1, 2] * g[2]
     w2 = Ci[2, 0] * g[0] + Ci[2, 1] * g[1] + Ci[2, 2] * g[2]
     for k in range(t):
-        base = rhs_base[order[s0 + k]]
+        base = rhs_base[order[s0 + k]] * rhs_stride
         for c in range(D):
             rhs[base + c] += Et[k, 0, c] * w0 + Et[k, 1, c] * w1 + Et[k, 2, c] * w2
 
@@ -380,7 +380,7 @@ def schur_eliminate_ba(W, V, r, ptr, order, row_ptr, col_idx, blk, damp_e, f_sca
                     g[a] = ge_in[p, a]
             for a in range(3):
                 ge_all[p, a] = g[a]
-            _eliminate_point(Et, Ci, g, order, s0, t, rhs_base, Ft, rhs)
+            _eliminate_point(Et, Ci, g, order, s0, t, rhs_base, 1, Ft, rhs)
             held = False
             if point_held is not None:
                 held = point_held[p]

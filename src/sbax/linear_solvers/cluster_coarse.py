@@ -77,8 +77,7 @@ def _top_generalised_eigenvectors(A: np.ndarray, B_lower: np.ndarray, count: int
     result is deterministic) and the Rayleigh–Ritz vectors of the last subspace: 4·d²·p flops
     per step instead of ~11·d³. The μ of BA clusters spread over decades (docs/stba.md), so the
     top directions converge in a few steps."""
-    Bt = torch.from_numpy(np.ascontiguousarray(B_lower))
-    L, info = torch.linalg.cholesky_ex(Bt)
+    L, info = torch.linalg.cholesky_ex(torch.from_numpy(B_lower))  # a view: the factor is the only copy
     if int(info) != 0:
         return None
     At = torch.from_numpy(A)
@@ -154,12 +153,14 @@ def _orthonormal_columns(U: np.ndarray, S: np.ndarray, width: int) -> np.ndarray
     return out
 
 
-def _clusters(solver):
-    """(cluster index, group, position in the group, its camera scalar rows) of every dense cluster."""
+def _clusters(solver, batch: int | None = None):
+    """(cluster index, group, position in the group, its camera scalar rows) of every dense cluster
+    (of ``solver.batches[batch]`` only, if given)."""
     k = 0
     for g, (_, count, _, scal, dims) in enumerate(solver.groups):
         for j in range(count):
-            yield k, g, j, scal[j, : int(dims[j])]
+            if batch is None or k in solver.batches[batch].clusters:
+                yield k, g, j, scal[j, : int(dims[j])]
             k += 1
 
 
@@ -168,11 +169,11 @@ class ExactBlocks:
     solver's dense buffer: each cluster matrix is row-major with S'_k in its upper block triangle
     (the lower triangle LAPACK reads column-major), so its lower block triangle is free and holds
     S_kk's off-diagonal blocks; S_kk's diagonal blocks are in ``diag [m, D, D]``. No second set of
-    dense cluster matrices (130 MB at 2000 cameras and Γ = 100)."""
+    dense cluster matrices (130 MB at 2000 cameras and Γ = 100). Only the clusters of the batch in
+    the buffer can be read."""
 
     def __init__(self, solver, diag: np.ndarray):
         self.solver, self.diag = solver, diag
-        self._masks: dict[int, tuple[np.ndarray, np.ndarray]] = {}
 
     def cluster(self, g: int, j: int) -> np.ndarray:
         """S_kk [d, d] (full, symmetric) of cluster ``j`` of size class ``g``."""
@@ -180,23 +181,49 @@ class ExactBlocks:
         off, _, P, scal, dims = solver.groups[g]
         N, d = P * D, int(dims[j])
         B = solver._dense_buffer[off + j * N * N : off + (j + 1) * N * N].reshape(N, N)[:d, :d]
-        if d not in self._masks:
-            blk = np.arange(d) // D
-            self._masks[d] = (blk[:, None] > blk[None, :], blk[:, None] == blk[None, :])
-        below, on = self._masks[d]
-        full = np.where(below, B, 0.0)
-        full += full.T
-        full[on] = self.diag[scal[j, :d:D] // D].ravel()
+        full = np.empty((d, d))
+        for r in range(0, d, D):  # block row by block row: the blocks left of the diagonal, mirrored
+            full[r : r + D, :r] = B[r : r + D, :r]
+            full[:r, r : r + D] = B[r : r + D, :r].T
+            full[r : r + D, r : r + D] = self.diag[scal[j, r] // D]
         return full
 
 
-def exact_cluster_system(solver, x, Cpi: np.ndarray | None = None, *, assembled: bool = False):
-    """(C_p⁻¹ [n, 3, 3], the exact cluster blocks S_kk (:class:`ExactBlocks`), the exact
-    right-hand side b = −g_c + E C⁻¹ g_p [m·D]) of the current inputs ``x``, or None if a point
-    block C_p is not positive definite. ``assembled``: the solver's dense buffer holds the split
-    cluster matrices S' of the same inputs (after its solve; else they are assembled here): S_kk differs from S'_k only by the points that several clusters see
+def _exact_correction(solver, x, Cpi: np.ndarray, batch: int, diag: np.ndarray, rhs: np.ndarray) -> None:
+    """Turns the split matrices S'_k of ``solver.batches[batch]``, in the buffer, into S_kk beside
+    them (:class:`ExactBlocks`, diagonal blocks into ``diag``) and adds the exact E C⁻¹ g_p of
+    their cameras to ``rhs``."""
+    from sbax.kernels.cluster import cluster_exact_correction, mirror_cluster_blocks
+
+    D, bt = solver.D, solver.batches[batch]
+    S = solver._dense_buffer[: bt.size]
+    offsets, sizes, lds, cams = [], [], [], []
+    for g in bt.groups:
+        off, count, P, scal, dims = solver.groups[g]
+        N = P * D
+        offsets.append(off + np.arange(count, dtype=np.int64) * N * N)
+        sizes.append((dims // D).astype(np.int64))
+        lds.append(np.full(count, N, dtype=np.int64))
+        cams.extend(scal[j, : int(dims[j]) : D] // D for j in range(count))
+    if cams:
+        mirror_cluster_blocks(S, np.concatenate(offsets), np.concatenate(sizes), np.concatenate(lds), D, diag,
+                              np.concatenate(cams).astype(np.int64))
+    vsplit = np.bincount(solver.vpoint, minlength=solver.num_points)[solver.vpoint] > 1
+    cluster_exact_correction(x["W"], x["V"], x["r"], solver.order, solver.vptr, solver.vpoint, solver.cam,
+                             vsplit, x["damp_p"], x["cn_p"], x["g_p"], solver.correct, Cpi,
+                             solver.cam_base, solver.cam_block, solver.cam_ld, bt.chunk_ptr,
+                             solver.max_track, S, diag, rhs)
+
+
+def exact_cluster_system(solver, x, Cpi: np.ndarray | None = None, *, assembled: bool = False, batch: int = 0):
+    """(C_p⁻¹ [n, 3, 3], the exact cluster blocks S_kk (:class:`ExactBlocks`) of
+    ``solver.batches[batch]``, the exact right-hand side b = −g_c + E C⁻¹ g_p [m·D], exact on that
+    batch's cameras: on all of them where there is one batch) of the current inputs ``x``, or None
+    if a point block C_p is not positive definite. ``assembled``: the solver's dense buffer holds
+    that batch's split cluster matrices S' of the same inputs (after its solve; else they are
+    assembled here): S_kk differs from S'_k only by the points that several clusters see
     (:func:`cluster_exact_correction`), and is written into the buffer's free triangle."""
-    from sbax.kernels.cluster import cluster_exact_correction, mirror_cluster_blocks, physical_point_inverses
+    from sbax.kernels.cluster import physical_point_inverses
 
     m, D = solver.num_cameras, solver.D
     if Cpi is None:
@@ -204,26 +231,11 @@ def exact_cluster_system(solver, x, Cpi: np.ndarray | None = None, *, assembled:
         if not ok:
             return None
     if not assembled:
-        if solver._assemble(x) is None:
+        if solver._assemble_batch(x, batch, np.zeros(m * D)) is None:
             return None
-    S = solver._dense_buffer[: solver.dense_size]
-    offsets, sizes, lds, cams = [], [], [], []
-    for off, count, P, scal, dims in solver.groups:
-        N = P * D
-        offsets.append(off + np.arange(count, dtype=np.int64) * N * N)
-        sizes.append((dims // D).astype(np.int64))
-        lds.append(np.full(count, N, dtype=np.int64))
-        cams.extend(scal[j, : int(dims[j]) : D] // D for j in range(count))
     diag = np.empty((m, D, D))
-    if cams:
-        mirror_cluster_blocks(S, np.concatenate(offsets), np.concatenate(sizes), np.concatenate(lds), D, diag,
-                              np.concatenate(cams).astype(np.int64))
-    counts = np.bincount(solver.vpoint, minlength=solver.num_points)
     rhs = np.zeros(m * D)
-    cluster_exact_correction(x["W"], x["V"], x["r"], solver.order, solver.vptr, solver.vpoint, solver.cam,
-                             counts[solver.vpoint] > 1, x["damp_p"], x["cn_p"], x["g_p"], solver.correct, Cpi,
-                             solver.cam_base, solver.cam_block, solver.cam_ld, solver.cam_scalar, solver.chunk_ptr,
-                             solver.max_track, S, diag, rhs)
+    _exact_correction(solver, x, Cpi, batch, diag, rhs)
     return Cpi, ExactBlocks(solver, diag), rhs - x["g_c"].reshape(-1)
 
 
@@ -245,9 +257,11 @@ def coarse_matrix(solver, x, Ucam: np.ndarray, Se: ExactBlocks, Cpi: np.ndarray,
         else:
             G[k * nc : (k + 1) * nc, k * nc : (k + 1) * nc] = U.T @ Se.cluster(g, j) @ U
     pv_ptr, pv_idx, vcluster, _ = _split_structure(solver)
-    chunks = num_chunks(pv_ptr.size - 1, solver.options.num_threads, parallel_from=0, per_thread=4)
+    threads = solver.options.num_threads
+    chunks = num_chunks(pv_ptr.size - 1, threads, parallel_from=0, per_thread=4)
+    # a [K·nc, K·nc] matrix per thread at a time (2 MB each at 30 clusters), not per chunk
     coarse_cross_terms(x["W"], x["V"], solver.order, solver.vptr, solver.vpoint, solver.cam, vcluster, Ucam.reshape(m, D, nc),
-                       np.arange(K, dtype=np.int64) * nc, Cpi, pv_ptr, pv_idx, chunks, G)
+                       np.arange(K, dtype=np.int64) * nc, Cpi, pv_ptr, pv_idx, chunks, threads, G)
     return G
 
 
@@ -360,64 +374,112 @@ class SharedColumns:
         return lin.jt(lin.j(w))[self.solver.e_name].detach().to("cpu", torch.float64).numpy()
 
 
+class TwoLevelSpace:
+    """The coarse space of the two-level step (module docstring), built batch by batch of the
+    solver's dense clusters (:class:`~sbax.linear_solvers.cluster_schur.DenseBatch`) while each
+    batch's split matrices S'_k are in the solver's buffer, so that the split step and the coarse
+    vectors of a batch come from one assembly: :meth:`add_batch` after each batch's split solve,
+    then :meth:`step`.
+
+    ``x``: the solver's inputs (``_inputs``); ``free [m·D]`` (bool) the camera coordinates that are
+    not held constant; ``Cpi`` the points' C_p⁻¹; ``shared``: the shared parameters, whose coupling
+    S'⁻¹S_cs (the columns after the first of the solve's X) joins each cluster's coarse vectors."""
+
+    def __init__(self, solver, x, num_vectors: int, free: np.ndarray | None, Cpi: np.ndarray,
+                 shared: SharedColumns | None = None):
+        m, D = solver.num_cameras, solver.D
+        self.solver, self.x, self.num_vectors, self.free, self.Cpi, self.shared = solver, x, int(num_vectors), free, Cpi, shared
+        self.has_split = _split_structure(solver)[3]
+        self.ns = 0 if shared is None else shared.size
+        self.nc = 1 + self.num_vectors + self.ns
+        self.Ucam = np.zeros((m * D, self.nc))
+        self.diag = np.empty((m, D, D))
+        self.rhs = np.zeros(m * D)  # E C⁻¹ g_p, exact, batch by batch
+
+    def add_batch(self, batch: int, X: np.ndarray) -> str:
+        """The coarse vectors of the clusters of ``solver.batches[batch]``, whose split matrices are
+        in the buffer, from the rows of X [m·D, 1 + n_s] (the split step, the coupling) of their
+        cameras; returns "" or why the space cannot be formed."""
+        solver, nc, ns, num_vectors = self.solver, self.nc, self.ns, self.num_vectors
+        _exact_correction(solver, self.x, self.Cpi, batch, self.diag, self.rhs)
+        Se = ExactBlocks(solver, self.diag)
+        fine_S = solver._dense_matrices(solver._dense_buffer[: solver.batches[batch].size], batch)
+        threads = torch.get_num_threads()
+        torch.set_num_threads(1)  # small dense problems: one thread is fastest (measured; more oversubscribe a busy machine)
+        try:
+            for k, g, j, rows in _clusters(solver, batch):
+                d = rows.size
+                Sk = Se.cluster(g, j)
+                U = np.zeros((d, nc))
+                U[:, 0] = X[rows, 0]
+                if self.has_split[k] and num_vectors > 0:
+                    Z = _top_generalised_eigenvectors(Sk, fine_S[g][j, :d, :d], min(num_vectors, d), seed=k)
+                    if Z is None:
+                        return "a cluster's reduced camera system is not positive definite"
+                    U[:, 1 : 1 + Z.shape[1]] = Z
+                if ns:
+                    U[:, nc - ns :] = X[rows, 1:]
+                if self.free is not None:
+                    U[~self.free[rows]] = 0.0
+                self.Ucam[rows] = _orthonormal_columns(U, Sk, nc)
+        finally:
+            torch.set_num_threads(threads)
+        return ""
+
+    def step(self) -> tuple[np.ndarray | None, np.ndarray | None, str]:
+        """(Δc [m·D], Δs or None, why): the Galerkin step over the space, once every batch is added."""
+        solver, nc, ns, shared, Ucam = self.solver, self.nc, self.ns, self.shared, self.Ucam
+        D, K = solver.D, solver.num_clusters
+        lab_scalar = np.repeat(solver.cluster_of_camera, D)
+
+        def project(v: np.ndarray) -> np.ndarray:  # Uᵀv for a camera vector v: cluster k's vectors act on its rows only
+            out = np.zeros((K, nc))
+            np.add.at(out, lab_scalar, Ucam * v[:, None])
+            return out.reshape(-1)
+
+        G = coarse_matrix(solver, self.x, Ucam, ExactBlocks(solver, self.diag), self.Cpi, orthonormal=True)
+        r = project(self.rhs - self.x["g_c"].reshape(-1))
+        if ns:
+            cross = np.stack([project(shared.S_cs[:, j]) for j in range(ns)], 1)
+            G = np.block([[G, cross], [cross.T, shared.S_ss]])
+            r = np.concatenate([r, shared.b_s])
+        coef = _galerkin_solve(G, r)
+        out = np.einsum("sc,sc->s", Ucam, coef[: K * nc].reshape(K, nc)[lab_scalar])
+        ds = coef[K * nc :] if ns else None
+        if not np.all(np.isfinite(out)) or (ds is not None and not np.all(np.isfinite(ds))):
+            return None, None, "non-finite two-level step"
+        return out, ds, ""
+
+
 def two_level_camera_step(solver, x, dc: np.ndarray, num_vectors: int, free: np.ndarray | None = None, *,
                           Cpi: np.ndarray | None = None, shared: SharedColumns | None = None,
                           coupling: np.ndarray | None = None) -> tuple[np.ndarray | None, np.ndarray | None, str]:
     """The camera step [m·D] of the two-level method from the split step ``dc`` (module docstring),
     and the shared parameters' step (None without ``shared``), coupled to it exactly.
 
-    ``solver`` is a :class:`~sbax.linear_solvers.cluster_schur.ClusterSchurSolver` whose dense
-    cluster matrices S' of this iteration are still in its buffer; ``x`` its inputs (``_inputs``);
-    ``free [m·D]`` (bool) the camera coordinates that are not held constant; ``Cpi`` the points'
-    C_p⁻¹ if already computed; ``coupling [m·D, n_s]`` = S'⁻¹ S_cs, whose cluster parts join each
-    cluster's coarse vectors (with one cluster the span then holds LM's step). Returns ``(None, None, why)`` where the exact system cannot be
-    formed (a point block not positive definite)."""
-    m, D, K = solver.num_cameras, solver.D, solver.num_clusters
-    system = exact_cluster_system(solver, x, Cpi, assembled=True)
-    if system is None:
-        return None, None, "a point block C_p is not positive definite"
-    Cpi, Se, b = system
-    has_split = _split_structure(solver)[3]
-    ns = 0 if shared is None else shared.size
-    nc = 1 + int(num_vectors) + ns
-    Ucam = np.zeros((m * D, nc))
-    fine_S = solver._dense_matrices(solver._dense_buffer[: solver.dense_size])
-    threads = torch.get_num_threads()
-    torch.set_num_threads(1)  # small dense problems: one thread is fastest (measured; more oversubscribe a busy machine)
-    try:
-        for k, g, j, rows in _clusters(solver):
-            d = rows.size
-            Sk = Se.cluster(g, j)
-            U = np.zeros((d, nc))
-            U[:, 0] = dc[rows]
-            if has_split[k] and num_vectors > 0:
-                Z = _top_generalised_eigenvectors(Sk, fine_S[g][j, :d, :d], min(num_vectors, d), seed=k)
-                if Z is None:
-                    return None, None, "a cluster's reduced camera system is not positive definite"
-                U[:, 1 : 1 + Z.shape[1]] = Z
-            if ns:
-                U[:, nc - ns :] = coupling[rows]
-            if free is not None:
-                U[~free[rows]] = 0.0
-            Ucam[rows] = _orthonormal_columns(U, Sk, nc)
-    finally:
-        torch.set_num_threads(threads)
-    lab_scalar = np.repeat(solver.cluster_of_camera, D)
+    ``solver`` is a :class:`~sbax.linear_solvers.cluster_schur.ClusterSchurSolver` that has solved
+    the split systems of the inputs ``x`` (``_inputs``): the batch of clusters whose matrices are
+    still in its buffer is used as it is, the others are assembled again (the solver builds the
+    space during its split solve instead, :class:`TwoLevelSpace`, where it knows that the split
+    step is not taken). ``free [m·D]`` (bool): the camera coordinates that are not held constant;
+    ``Cpi`` the points' C_p⁻¹ if already computed; ``coupling [m·D, n_s]`` = S'⁻¹ S_cs, whose
+    cluster parts join each cluster's coarse vectors (with one cluster the span then holds LM's
+    step). Returns ``(None, None, why)`` where the exact system cannot be formed (a point block not
+    positive definite)."""
+    from sbax.kernels.cluster import physical_point_inverses
 
-    def project(v: np.ndarray) -> np.ndarray:  # Uᵀv for a camera vector v: cluster k's vectors act on its rows only
-        out = np.zeros((K, nc))
-        np.add.at(out, lab_scalar, Ucam * v[:, None])
-        return out.reshape(-1)
-
-    G = coarse_matrix(solver, x, Ucam, Se, Cpi, orthonormal=True)
-    r = project(b)
-    if ns:
-        cross = np.stack([project(shared.S_cs[:, j]) for j in range(ns)], 1)
-        G = np.block([[G, cross], [cross.T, shared.S_ss]])
-        r = np.concatenate([r, shared.b_s])
-    coef = _galerkin_solve(G, r)
-    out = np.einsum("sc,sc->s", Ucam, coef[: K * nc].reshape(K, nc)[lab_scalar])
-    ds = coef[K * nc :] if ns else None
-    if not np.all(np.isfinite(out)) or (ds is not None and not np.all(np.isfinite(ds))):
-        return None, None, "non-finite two-level step"
-    return out, ds, ""
+    m, D = solver.num_cameras, solver.D
+    if Cpi is None:
+        Cpi, ok = physical_point_inverses(x["V"], solver.phys_order, solver.phys_ptr, x["damp_p"])
+        if not ok:
+            return None, None, "a point block C_p is not positive definite"
+    space = TwoLevelSpace(solver, x, num_vectors, free, Cpi, shared)
+    X = dc[:, None] if coupling is None or coupling.shape[1] == 0 else np.concatenate([dc[:, None], coupling], axis=1)
+    held = solver._buffer_batch
+    for batch in ([held] if held is not None else []) + [b for b in range(len(solver.batches)) if b != held]:
+        if batch != held and solver._assemble_batch(x, batch, np.zeros(m * D)) is None:
+            return None, None, "a virtual point block is not positive definite"
+        why = space.add_batch(batch, X)
+        if why:
+            return None, None, why
+    return space.step()

@@ -25,7 +25,10 @@ How the clusters are solved (``cluster_solve``):
 * ``dense`` (default; the paper's "dense LLᵀ factorization ... due to the dense connectivity
   inside camera clusters", Sec. 5.1): one compiled kernel writes each cluster's S'_i straight
   into a column-major dense matrix in one buffer kept from iteration to iteration
-  (:mod:`sbax.kernels.cluster`, in parallel over chunks of whole clusters). The clusters are
+  (:mod:`sbax.kernels.cluster`, in parallel over chunks of whole clusters). The clusters go in
+  batches (:class:`DenseBatch`, about ``DENSE_BATCH_BYTES`` each) that take the buffer in turn:
+  each batch is assembled, factored and, for the two-level step, given its coarse vectors before
+  the next, so the buffer holds one batch, not all clusters' matrices. The clusters are
   grouped by size (on CUDA sizes above 16 are rounded up by at most 1/16, the padding rows set
   to the identity, so that each size class is one batch) and handed as zero-copy views to
   :func:`solve_cluster_systems`, a pure function of plain arrays: on CUDA one batched
@@ -57,6 +60,8 @@ cluster_coarse.SharedColumns`); with one cluster that step is LM's.
 
 from __future__ import annotations
 
+from dataclasses import dataclass
+
 import numpy as np
 import scipy.sparse as sp
 import torch
@@ -74,6 +79,27 @@ from sbax.linear_solvers.base import (
 from sbax.linear_solvers.schur import HAVE_CHOLMOD, _cholmod, symmetric_block_csc
 
 MAX_SHARED_PARAMETERS = 64  # free parameters of the groups that cameras share (a few Jacobian products each per step)
+# The dense clusters are assembled and used in batches whose matrices fill at most this many bytes
+# (and at least two clusters per thread): one buffer of that size instead of all clusters' matrices
+# at once (96 MB at 2000 cameras and Γ = 100, above LM's iterative Schur solve's whole working set).
+DENSE_BATCH_BYTES = 16 * 2**20
+BATCH_CLUSTERS_PER_THREAD = 2  # at least this many clusters per thread in a batch
+
+
+@dataclass(frozen=True, eq=False)
+class DenseBatch:
+    """Consecutive dense clusters whose matrices S'_k are assembled, factored and used together, at
+    their offsets from the start of the solver's one buffer (positions below are into it)."""
+
+    groups: range  # their size classes: indices into ClusterSchurSolver.groups
+    clusters: range  # their clusters, in processing order
+    size: int  # floats of their matrices
+    chunk_ptr: np.ndarray  # the kernel's chunks of whole clusters: virtual points chunk_ptr[c]:chunk_ptr[c+1]
+    zero_ptr: np.ndarray  # the part of the buffer chunk c zeroes: zero_ptr[c]:zero_ptr[c+1]
+    diag_index: np.ndarray  # the diagonal entries of their cameras
+    diag_scalar: np.ndarray  # the camera scalar of each of these entries
+    pad_index: np.ndarray  # the diagonal entries of padding rows (set to 1)
+
 
 
 def padded_cluster_size(size: np.ndarray) -> np.ndarray:
@@ -82,6 +108,39 @@ def padded_cluster_size(size: np.ndarray) -> np.ndarray:
     size = np.asarray(size, dtype=np.int64)
     step = np.where(size > 16, 2 ** np.maximum(np.floor(np.log2(np.maximum(size, 1))).astype(np.int64) - 4, 0), 1)
     return -(-size // step) * step
+
+
+def batch_starts(nbytes: np.ndarray, max_bytes: int, min_count: int) -> list[int]:
+    """The first cluster of each batch of consecutive clusters of ``nbytes`` bytes each: as few
+    batches as hold at most ``max_bytes`` each (0: no limit) where each has ``min_count`` clusters
+    or more, the largest batch as small as that number allows (a greedy cut under a bisected
+    capacity, from the last cluster back: the clusters come by size, the largest last, and too few
+    left at the front, small ones, join the next batch).
+
+    >>> batch_starts(np.array([1, 1, 1, 1, 2, 2, 2, 2]), 4, 2)
+    [0, 4, 6]
+    """
+    K, total = len(nbytes), int(np.sum(nbytes))
+    if K == 0:
+        return [0]
+    num = max(1, min(-(-total // max_bytes) if max_bytes else 1, K // max(min_count, 1)))
+
+    def greedy(cap: float) -> list[int]:
+        starts, used, count = [], 0, 0
+        for k in range(K - 1, -1, -1):  # a loop over the clusters
+            if count >= min_count and used + nbytes[k] > cap:
+                starts.append(k + 1)
+                used, count = 0, 0
+            used, count = used + int(nbytes[k]), count + 1
+        if count < min_count and starts:
+            starts.pop()  # too few clusters left for a batch of their own
+        return [0] + starts[::-1]
+
+    lo, hi = max(float(np.max(nbytes)), total / num) - 1.0, float(total)
+    while hi - lo > 1.0:  # the smallest capacity that the greedy cut fits into ``num`` batches
+        mid = 0.5 * (lo + hi)
+        lo, hi = (lo, mid) if len(greedy(mid)) <= num else (mid, hi)
+    return greedy(hi)
 
 
 def solve_cluster_systems(S_groups: list[np.ndarray], b_groups: list[np.ndarray], *, dims: list[np.ndarray] | None = None,
@@ -141,17 +200,24 @@ class ClusterSchurSolver(LinearSolver):
 
     def __init__(self, problem, options: LinearSolverOptions | None = None, *,
                  cluster_solve: ClusterSolveType | str = ClusterSolveType.DENSE, max_dense_cluster_size: int = 256,
-                 model: StepModel | str = StepModel.FULL, batched: bool | None = None, coarse_vectors: int | None = None):
+                 model: StepModel | str = StepModel.FULL, batched: bool | None = None, coarse_vectors: int | None = None,
+                 dense_batch_bytes: int | None = None):
         """``batched``: pad the clusters to size classes and factor each class in one batched call
         (default: when the problem lives on CUDA). ``coarse_vectors``: None for the split step of the
         paper; a number for the two-level step with that many coarse vectors per cluster besides
-        the cluster's own split step (:mod:`sbax.linear_solvers.cluster_coarse`)."""
+        the cluster's own split step (:mod:`sbax.linear_solvers.cluster_coarse`).
+        ``dense_batch_bytes``: the dense clusters' matrices are assembled and used in batches of
+        at most about this many bytes (:class:`DenseBatch`; default :data:`DENSE_BATCH_BYTES`; 0: all
+        at once); the step does not depend on it."""
         self.options = options or LinearSolverOptions()
         self.model = StepModel(model)
         self.cluster_solve = ClusterSolveType(cluster_solve)
         if max_dense_cluster_size < 1:
             raise ValueError(f"max_dense_cluster_size must be >= 1, got {max_dense_cluster_size}")
         self.max_dense = int(max_dense_cluster_size)
+        if dense_batch_bytes is not None and dense_batch_bytes < 0:
+            raise ValueError(f"dense_batch_bytes must be None or >= 0, got {dense_batch_bytes}")
+        self.dense_batch_bytes = DENSE_BATCH_BYTES if dense_batch_bytes is None else int(dense_batch_bytes)
         if coarse_vectors is not None and coarse_vectors < 0:
             raise ValueError(f"coarse_vectors must be None or >= 0, got {coarse_vectors}")
         self.coarse_vectors = coarse_vectors
@@ -188,12 +254,10 @@ class ClusterSchurSolver(LinearSolver):
         self.cam = np.asarray(rg.indices[self.c_pos].cpu().numpy(), dtype=np.int64)
         self.pt = np.asarray(rg.indices[self.e_pos].cpu().numpy(), dtype=np.int64)
         q = self.cam.shape[0]
-        self.index_dtype = np.int32 if max(q, self.num_cameras * self.D) < 2**31 - 1 else np.int64
-        # where each observation's camera starts in the camera vector
-        self.cam_scalar = (self.cam * self.D).astype(self.index_dtype)
+        self.index_dtype = np.int32 if max(q, self.num_points, self.num_cameras * self.D) < 2**31 - 1 else np.int64
         # Physical points' observations (for the point step), sorted by camera within a point.
         self.phys_order = np.lexsort((self.cam, self.pt)).astype(self.index_dtype)
-        self.phys_ptr = np.concatenate([[0], np.cumsum(np.bincount(self.pt, minlength=self.num_points))]).astype(np.int64)
+        self.phys_ptr = np.concatenate([[0], np.cumsum(np.bincount(self.pt, minlength=self.num_points))]).astype(self.index_dtype)
         self.used = "dense" if self.cluster_solve == ClusterSolveType.DENSE else ("cholmod" if HAVE_CHOLMOD else "scipy")
         self.correct = False  # apply the steepest-descent correction in the next solve
         # With the two-level step: take the split step instead where its efficiency bound reaches this (None: never).
@@ -227,7 +291,7 @@ class ClusterSchurSolver(LinearSolver):
 
     def _prepare(self) -> None:
         """Virtual points, the dense storage of each cluster's S'_i and the sparse remainder."""
-        m, n, D, q = self.num_cameras, self.num_points, self.D, self.cam.shape[0]
+        m, n, q = self.num_cameras, self.num_points, self.cam.shape[0]
         sizes = np.bincount(self.labels, minlength=int(self.labels.max()) + 1 if m else 0)
         present = np.flatnonzero(sizes)
         K = present.size
@@ -254,43 +318,10 @@ class ClusterSchurSolver(LinearSolver):
         self.cluster_cameras = cam_sorted
         self.cluster_start = cstart
 
-        # Dense storage: cluster k (< Kd) is [D P_k, D P_k] at mat_off[k], its upper triangle written
-        # row-major = its lower triangle column-major (see the kernel).
-        mat_off = np.concatenate([[0], np.cumsum((D * padded[:Kd]) ** 2)]).astype(np.int64)
-        self.dense_size = int(mat_off[-1])
-        is_dense_cam = lab < Kd
-        self.cam_base = np.zeros(m, dtype=np.int64)
-        self.cam_base[is_dense_cam] = mat_off[lab[is_dense_cam]]
-        self.cam_ld = np.zeros(m, dtype=np.int64)
-        self.cam_ld[is_dense_cam] = D * padded[lab[is_dense_cam]]
-        self.cam_block = loc.astype(np.int64)
-        dcams = np.flatnonzero(is_dense_cam)
-        a = np.arange(D)
-        ld = self.cam_ld[dcams][:, None]
-        self.diag_index = (self.cam_base[dcams][:, None] + (loc[dcams][:, None] * D + a) * (ld + 1)).ravel()
-        self.diag_scalar = (dcams[:, None] * D + a[None, :]).ravel()
-        # Groups of equal padded size: one batched factorisation each.
-        self.groups = []
-        pad_index = []
-        k = 0
-        while k < Kd:
-            k1 = k + int(np.searchsorted(padded[k:Kd], padded[k], side="right"))
-            P = int(padded[k])
-            cams = np.full((k1 - k, P), -1, dtype=np.int64)
-            for j, c in enumerate(range(k, k1)):  # a loop over the clusters of one size class
-                cams[j, : sizes[c]] = cam_sorted[cstart[c] : cstart[c + 1]]
-                pb = np.arange(sizes[c], P)
-                pad_index.append(mat_off[c] + ((pb[:, None] * D + a) * (P * D + 1)).ravel())
-            scal = np.where(cams[:, :, None] >= 0, cams[:, :, None] * D + a, m * D).reshape(k1 - k, P * D)
-            self.groups.append((int(mat_off[k]), k1 - k, P, scal, D * sizes[k:k1]))
-            k = k1
-        self.pad_index = np.concatenate(pad_index).ravel() if pad_index else np.zeros(0, np.int64)
-
         # Virtual points: observations sorted by (cluster, point, camera). Built every iteration
         # beside the Jacobian and the cluster matrices, so the temporaries are freed as soon as used.
         idt = self.index_dtype
         self.order = None  # the previous clustering's, freed before this one's is built
-        self.vid = None
         lab_obs = lab[self.cam]
         if K * max(n, 1) * max(m, 1) < 2**62:
             key = (lab_obs * n + self.pt) * m + self.cam
@@ -304,33 +335,75 @@ class ClusterSchurSolver(LinearSolver):
         del vkey
         starts = np.flatnonzero(new)
         self.order = order
-        self.vptr = np.concatenate([starts, [q]]).astype(np.int64)
+        self.vptr = np.concatenate([starts, [q]]).astype(idt)
         nv = starts.size
         self.num_virtual = int(nv)
-        self.vid = np.empty(q, dtype=idt)
-        self.vid[order] = np.cumsum(new, dtype=idt) - 1
         del new
-        self.vpoint = self.pt[order[starts]].astype(np.int64)
+        self.vpoint = self.pt[order[starts]].astype(idt)
         vlab = lab_obs[order[starts]]
         del lab_obs
         cluster_vptr = np.searchsorted(vlab, np.arange(K + 1)).astype(np.int64)
         counts = np.diff(self.vptr)
         self.max_track = int(counts.max()) if nv else 1
-        # Chunks of whole dense clusters with about equal work (observation pairs).
-        work = np.concatenate([[0], np.cumsum(counts * (counts + 1) // 2)])
-        cw = work[cluster_vptr[: Kd + 1]]
-        num_chunks = chunking.num_chunks(Kd, self.options.num_threads, parallel_from=0, per_thread=4) if Kd else 0
-        if num_chunks:
-            cuts = np.searchsorted(cw, np.linspace(0, cw[-1], num_chunks + 1)[1:-1])
-            bounds = np.unique(np.concatenate([[0], np.clip(cuts, 0, Kd), [Kd]]))
-            self.chunk_ptr = cluster_vptr[bounds].astype(np.int64)
-            self.zero_ptr = mat_off[bounds].astype(np.int64)  # each chunk zeroes its clusters' matrices
-        else:
-            self.chunk_ptr = np.zeros(1, dtype=np.int64)
-            self.zero_ptr = np.zeros(1, dtype=np.int64)
+        self._prepare_dense(sizes[:Kd], padded[:Kd], lab, loc, cam_sorted, cstart, cluster_vptr, counts)
         self.sparse_vptr0 = int(cluster_vptr[Kd]) if K else 0
         self._prepare_sparse(lab, Kd, cam_sorted, cstart)
         self._prepared = True
+
+    def _prepare_dense(self, sizes, padded, lab, loc, cam_sorted, cstart, cluster_vptr, counts) -> None:
+        """The dense clusters' storage (clusters ``0 … Kd−1`` in processing order, of ``sizes``
+        cameras, ``padded`` to their size class): batches of consecutive clusters, each as many as
+        fill ``dense_batch_bytes`` (at least two per thread, so that the kernel's chunks of whole
+        clusters keep the threads busy), laid out from the start of the one buffer they share in
+        turn; inside a batch, cluster k is [D P_k, D P_k] at its offset, its upper triangle written
+        row-major = its lower triangle column-major (see the kernel)."""
+        m, D, Kd = self.num_cameras, self.D, sizes.size
+        threads = self.options.num_threads
+        a = np.arange(D)
+        floats = (D * padded) ** 2
+        first = batch_starts(8 * floats, self.dense_batch_bytes, BATCH_CLUSTERS_PER_THREAD * threads) + [Kd] if Kd else [0]
+        mat_off = np.zeros(Kd, dtype=np.int64)  # each cluster's offset in its batch
+        for k0, k1 in zip(first[:-1], first[1:]):
+            mat_off[k0:k1] = np.concatenate([[0], np.cumsum(floats[k0 : k1 - 1])])
+        is_dense_cam = lab < Kd
+        dense_lab = lab[is_dense_cam]
+        self.cam_base = np.zeros(m, dtype=np.int64)
+        self.cam_base[is_dense_cam] = mat_off[dense_lab]
+        self.cam_ld = np.zeros(m, dtype=np.int64)
+        self.cam_ld[is_dense_cam] = D * padded[dense_lab]
+        self.cam_block = loc.astype(np.int64)
+        # Pairs of observations per virtual point: the kernel's work, cut into chunks of about equal work.
+        work = np.concatenate([[0], np.cumsum(counts * (counts + 1) // 2)])
+        self.groups, self.batches = [], []
+        for k0, k1 in zip(first[:-1], first[1:]):
+            end = int(mat_off[k1 - 1] + floats[k1 - 1])
+            local = np.append(mat_off[k0:k1], end)
+            cw = work[cluster_vptr[k0 : k1 + 1]]
+            num_chunks = chunking.num_chunks(k1 - k0, threads, parallel_from=0, per_thread=4)
+            cuts = np.searchsorted(cw, np.linspace(cw[0], cw[-1], num_chunks + 1)[1:-1])
+            bounds = np.unique(np.concatenate([[0], np.clip(cuts, 0, k1 - k0), [k1 - k0]]))
+            cams = cam_sorted[cstart[k0] : cstart[k1]]
+            diag_index = (self.cam_base[cams][:, None] + (loc[cams][:, None] * D + a) * (self.cam_ld[cams][:, None] + 1)).ravel()
+            # Size classes of equal padded size: one batched factorisation each (on CUDA).
+            g0, pad_index, k = len(self.groups), [], k0
+            while k < k1:
+                kn = k + int(np.searchsorted(padded[k:k1], padded[k], side="right"))
+                P = int(padded[k])
+                members = np.full((kn - k, P), -1, dtype=np.int64)
+                for j, c in enumerate(range(k, kn)):  # a loop over the clusters of one size class
+                    members[j, : sizes[c]] = cam_sorted[cstart[c] : cstart[c + 1]]
+                    pb = np.arange(sizes[c], P)
+                    pad_index.append(mat_off[c] + ((pb[:, None] * D + a) * (P * D + 1)).ravel())
+                scal = np.where(members[:, :, None] >= 0, members[:, :, None] * D + a, m * D).reshape(kn - k, P * D)
+                self.groups.append((int(mat_off[k]), kn - k, P, scal, D * sizes[k:kn]))
+                k = kn
+            self.batches.append(DenseBatch(
+                groups=range(g0, len(self.groups)), clusters=range(k0, k1), size=end,
+                chunk_ptr=cluster_vptr[k0 + bounds].astype(np.int64), zero_ptr=local[bounds].astype(np.int64),
+                diag_index=diag_index, diag_scalar=(cams[:, None] * D + a).ravel(),
+                pad_index=np.concatenate(pad_index).ravel() if pad_index else np.zeros(0, np.int64)))
+        self.dense_size = max((b.size for b in self.batches), default=0)  # floats of the buffer in use
+        self._buffer_batch = None  # the batch whose matrices are in the buffer
 
     def _prepare_sparse(self, lab, Kd, cam_sorted, cstart) -> None:
         """The block-CSR structure of the clusters solved by CHOLMOD (kept while they do not change)."""
@@ -348,7 +421,7 @@ class ClusterSchurSolver(LinearSolver):
         sub[self.sparse_cams] = np.arange(ms)
         v0, q0 = self.sparse_vptr0, int(self.vptr[self.sparse_vptr0])
         order = self.order[q0:]
-        ptr = self.vptr[v0:] - q0
+        ptr = (self.vptr[v0:] - q0).astype(np.int64)
         nvs = ptr.size - 1
         vloc = np.repeat(np.arange(nvs), np.diff(ptr))
         M = sp.csr_matrix((np.ones(order.size), (sub[self.cam[order]], vloc)), shape=(ms, nvs))
@@ -373,30 +446,31 @@ class ClusterSchurSolver(LinearSolver):
                     damp_c=host(damping[self.c_name]), damp_p=host(damping[self.e_name]), cn_p=host(cn[self.e_name]),
                     g_c=host(lin.gradient[self.c_name]), g_p=host(lin.gradient[self.e_name]))
 
-    def _assemble(self, x):
-        """Dense cluster matrices (flat), the sparse part (CSC or None) and b', or None if a C_v is not SPD."""
+    def _assemble_batch(self, x, batch: int, rhs: np.ndarray) -> np.ndarray | None:
+        """The dense cluster matrices of ``batches[batch]`` into the buffer (returned: the flat part
+        in use) and their cameras' E C⁻¹ g added to ``rhs [m·D]``; None if a C_v is not SPD."""
         from sbax.kernels.cluster import cluster_schur_eliminate
 
         self._ensure_prepared()
-        m, D = self.num_cameras, self.D
         if self._dense_buffer.size < self.dense_size:  # grown with headroom: the next clusterings differ a little
             self._dense_buffer = np.empty(self.dense_size + self.dense_size // 4)
-        S = self._dense_buffer[: self.dense_size]  # zeroed by the kernel, chunk by chunk
-        rhs = np.zeros(m * D)
+        bt = self.batches[batch]
+        S = self._dense_buffer[: bt.size]  # zeroed by the kernel, chunk by chunk
+        self._buffer_batch = batch
         ok = cluster_schur_eliminate(x["W"], x["V"], x["r"], self.order, self.vptr, self.vpoint, self.cam, x["damp_p"],
                                      x["cn_p"], x["g_p"], self.correct, self.cam_base, self.cam_block, self.cam_ld,
-                                     self.cam_scalar, self.chunk_ptr, self.zero_ptr, self.max_track, S, rhs)
+                                     bt.chunk_ptr, bt.zero_ptr, self.max_track, S, rhs)
         if not ok:
+            self._buffer_batch = None
             return None
-        S[self.diag_index] += x["damp_c"].reshape(-1)[self.diag_scalar]
-        S[self.pad_index] = 1.0
-        A = None
-        if self._sparse is not None:
-            A = self._sparse_system(x, rhs)
-            if A is None:
-                return None
-        rhs -= x["g_c"].reshape(-1)
-        return S, A, rhs
+        S[bt.diag_index] += x["damp_c"].reshape(-1)[bt.diag_scalar]
+        S[bt.pad_index] = 1.0
+        return S
+
+    def release_buffer(self) -> None:
+        """Frees the dense clusters' buffer (made again by the next assembly)."""
+        self._dense_buffer = np.zeros(0)
+        self._buffer_batch = None
 
     def _sparse_system(self, x, rhs):
         """The clusters above ``max_dense_cluster_size`` through the block-CSR Schur kernel."""
@@ -426,41 +500,59 @@ class ClusterSchurSolver(LinearSolver):
         perm, indices, indptr = sp_["csc"]
         return sp.csc_matrix((Ssp[perm], indices, indptr), shape=(ms * self.D,) * 2)
 
-    def _dense_matrices(self, S):
-        """The dense clusters as [n_g, D P_g, D P_g] matrices per group with the lower triangle
-        filled: column-major views of ``S`` (the kernel writes the upper triangle row-major)."""
+    def _dense_matrices(self, S, batch: int = 0) -> dict[int, np.ndarray]:
+        """The dense clusters of ``batches[batch]`` as [n_g, D P_g, D P_g] matrices per size class g
+        (keyed by its index in ``groups``) with the lower triangle filled: column-major views of
+        ``S``, the buffer holding that batch (the kernel writes the upper triangle row-major)."""
         D = self.D
-        return [S[off : off + count * (P * D) ** 2].reshape(count, P * D, P * D).transpose(0, 2, 1)
-                for off, count, P, _, _ in self.groups]
+        out = {}
+        for g in self.batches[batch].groups:
+            off, count, P, _, _ = self.groups[g]
+            out[g] = S[off : off + count * (P * D) ** 2].reshape(count, P * D, P * D).transpose(0, 2, 1)
+        return out
 
     def reduced_camera_system(self, lin, damping):
         """(S' as a full symmetric SciPy CSC matrix over all cameras, b'), or None if a block is not SPD.
 
         For inspection and tests; :meth:`solve` never forms it.
         """
-        system = self._assemble(self._inputs(lin, damping))
-        if system is None:
-            return None
-        S, A, rhs = system
+        x = self._inputs(lin, damping)
         m, D = self.num_cameras, self.D
+        rhs = np.zeros(m * D)
         rows, cols, vals = [], [], []
-        for blocks, (_, count, _, scal, _) in zip(self._dense_matrices(S), self.groups):
-            full = np.tril(blocks) + np.transpose(np.tril(blocks, -1), (0, 2, 1))
-            keep = scal < m * D
-            for j in range(count):
-                idx = scal[j][keep[j]]
-                sub = full[j][np.ix_(keep[j], keep[j])]
-                rows.append(np.repeat(idx, idx.size))
-                cols.append(np.tile(idx, idx.size))
-                vals.append(sub.ravel())
-        if A is not None:
+        for batch in range(len(self.batches)):
+            S = self._assemble_batch(x, batch, rhs)
+            if S is None:
+                return None
+            for g, blocks in self._dense_matrices(S, batch).items():
+                _, count, _, scal, _ = self.groups[g]
+                full = np.tril(blocks) + np.transpose(np.tril(blocks, -1), (0, 2, 1))
+                keep = scal < m * D
+                for j in range(count):
+                    idx = scal[j][keep[j]]
+                    sub = full[j][np.ix_(keep[j], keep[j])]
+                    rows.append(np.repeat(idx, idx.size))
+                    cols.append(np.tile(idx, idx.size))
+                    vals.append(sub.ravel())
+        if self._sparse is not None:
+            A = self._sparse_system(x, rhs)
+            if A is None:
+                return None
             coo = A.tocoo()
             s = self._sparse["scalars"]
             rows.append(s[coo.row])
             cols.append(s[coo.col])
             vals.append(coo.data)
+        rhs -= x["g_c"].reshape(-1)
         full = sp.csc_matrix((np.concatenate(vals), (np.concatenate(rows), np.concatenate(cols))), shape=(m * D,) * 2)
         return full, rhs
+
+    @property
+    def vid(self) -> np.ndarray:
+        """The virtual point of each observation [q] (made when asked: the kernels go by ``order``)."""
+        vid = np.empty(self.cam.shape[0], dtype=np.int64)
+        vid[self.order] = np.repeat(np.arange(self.num_virtual), np.diff(self.vptr))
+        return vid
 
     def corrected_point_gradient(self, V, r, cn_v, damp_v):
         """Σ Vᵀr per virtual point after the steepest-descent correction, from the projection of the
@@ -481,41 +573,61 @@ class ClusterSchurSolver(LinearSolver):
         X, why = self.cluster_solve_many(x, device)
         return (None, why) if X is None else (X[:, 0], "")
 
-    def cluster_solve_many(self, x, device: str | torch.device = "cpu", extra: np.ndarray | None = None
-                           ) -> tuple[np.ndarray | None, str]:
+    def cluster_solve_many(self, x, device: str | torch.device = "cpu", extra: np.ndarray | None = None,
+                           each_batch=None) -> tuple[np.ndarray | None, str]:
         """[m·D, 1 + k]: the camera step (column 0) and S'⁻¹ applied to the k columns of ``extra``
-        [m·D, k] by the same factorisations, or ``(None, why)``."""
-        system = self._assemble(x)
-        if system is None:
-            return None, "a virtual point block is not positive definite"
-        S, A, rhs = system
-        rhs = rhs[:, None] if extra is None else np.concatenate([rhs[:, None], extra], axis=1)
-        X = np.zeros(rhs.shape)
-        if self.groups:
-            rhs_ext = np.concatenate([rhs, np.zeros((1, rhs.shape[1]))])
-            S_groups = self._dense_matrices(S)
-            b_groups = [rhs_ext[scal] for _, _, _, scal, _ in self.groups]
-            xs, ok = solve_cluster_systems(S_groups, b_groups, dims=[g[4] for g in self.groups], device=device,
-                                           batched=self.batched)
+        [m·D, k] by the same factorisations, or ``(None, why)``. The dense clusters go batch by
+        batch (:class:`DenseBatch`); ``each_batch(batch, X)``, if given, is called after each, while
+        its matrices are in the buffer and the rows of its cameras in X are solved, and returns ""
+        or why the solve fails."""
+        m, D = self.num_cameras, self.D
+        g_c = x["g_c"].reshape(-1)
+        width = 1 if extra is None else 1 + extra.shape[1]
+        rhs_ext = np.zeros(m * D + 1)  # the last row: where padding rows gather from (zero)
+        rhs = rhs_ext[:-1]
+        extra_ext = None if extra is None else np.concatenate([extra, np.zeros((1, extra.shape[1]))])
+        X_ext = np.zeros((m * D + 1, width))
+        X = X_ext[:-1]
+        for batch, bt in enumerate(self.batches):
+            S = self._assemble_batch(x, batch, rhs)
+            if S is None:
+                return None, "a virtual point block is not positive definite"
+            rhs[bt.diag_scalar] -= g_c[bt.diag_scalar]
+            S_groups = self._dense_matrices(S, batch)
+            b_groups = []
+            for g in bt.groups:
+                scal = self.groups[g][3]
+                b_groups.append(rhs_ext[scal][..., None] if extra_ext is None
+                                else np.concatenate([rhs_ext[scal][..., None], extra_ext[scal]], axis=2))
+            xs, ok = solve_cluster_systems(list(S_groups.values()), b_groups, dims=[self.groups[g][4] for g in bt.groups],
+                                           device=device, batched=self.batched)
             if not ok:
                 return None, "a cluster's reduced camera system is not positive definite"
-            X_ext = np.zeros(rhs_ext.shape)
-            for (_, _, _, scal, _), xg in zip(self.groups, xs):
-                X_ext[scal] = xg
-            X = X_ext[:-1]
-        if A is not None:
+            for g, xg in zip(bt.groups, xs):
+                X_ext[self.groups[g][3]] = xg
+            if each_batch is not None:
+                why = each_batch(batch, X)
+                if why:
+                    return None, why
+        if self._sparse is not None:
+            A = self._sparse_system(x, rhs)
+            if A is None:
+                return None, "a virtual point block is not positive definite"
+            scalars = self._sparse["scalars"]
+            rhs[scalars] -= g_c[scalars]
+            b = rhs[scalars, None] if extra is None else np.concatenate([rhs[scalars, None], extra[scalars]], axis=1)
             try:
-                xs = self._sparse_solve(A, rhs[self._sparse["scalars"]])
+                xs = self._sparse_solve(A, b)
             except Exception as exc:  # CholmodNotPositiveDefiniteError, singular LU
                 return None, f"factorisation failed: {exc}"
-            X[self._sparse["scalars"]] = xs.reshape(-1, rhs.shape[1])
+            X[scalars] = xs.reshape(-1, width)
         if not np.all(np.isfinite(X)):
             return None, "non-finite cluster step"
         return X, ""
 
     def solve(self, lin, damping, eta: float = 0.1):
         from sbax.kernels.cluster import physical_point_inverses
-        from sbax.linear_solvers.cluster_coarse import SharedColumns, two_level_camera_step
+        from sbax.linear_solvers.cluster_coarse import SharedColumns, TwoLevelSpace, two_level_camera_step
 
         fail = lambda why: (None, LinearSolverSummary(LinearSolverTermination.FAILURE, 1, why))  # noqa: E731
         x = self._inputs(lin, damping)
@@ -526,19 +638,25 @@ class ClusterSchurSolver(LinearSolver):
             if not ok:
                 return fail("a point block C_p is not positive definite")
             shared = SharedColumns(self, lin, damping, Cpi) if self.shared else None
+        # The split step is tried first where it is nearly as good as LM's on the full model (its bound below).
+        try_split = two_level and shared is None and self.min_split_efficiency is not None
+        # Otherwise the two-level step's coarse space is built batch by batch during the split solve,
+        # from the same assembly of each batch's cluster matrices.
+        space = TwoLevelSpace(self, x, self.coarse_vectors, self.free, Cpi, shared) if two_level and not try_split else None
         # The shared parameters' coupling to the cameras goes through the cluster systems too (S'⁻¹S_cs).
         X, why = self.cluster_solve_many(x, lin.cost.device if lin.cost.device.type == "cuda" else "cpu",
-                                         None if shared is None else shared.S_cs)
+                                         None if shared is None else shared.S_cs,
+                                         each_batch=None if space is None else space.add_batch)
         if X is None:
             return fail(why)
         dc, Y = X[:, 0], X[:, 1:]
-        if two_level and shared is None and self.min_split_efficiency is not None:
-            # The split step where it is nearly as good as LM's on the full model (its bound below).
+        if try_split:
             taken = self._efficient_split_step(lin, damping, x, dc)
             if taken is not None:
                 return taken
-        if two_level:
-            dc, ds, why = two_level_camera_step(self, x, dc, self.coarse_vectors, self.free, Cpi=Cpi, shared=shared, coupling=Y)
+            dc, ds, why = two_level_camera_step(self, x, dc, self.coarse_vectors, self.free, Cpi=Cpi)
+        elif space is not None:
+            dc, ds, why = space.step()
         elif shared is not None:
             dc, ds, why = shared.galerkin_step(np.concatenate([dc[:, None], Y], axis=1))
         if dc is None:
