@@ -93,7 +93,8 @@ def cluster_schur_eliminate(W, V, r, order, vptr, vpoint, cam, damp_p, cn_p, g_p
     D = W.shape[2]
     num_chunks = chunk_ptr.shape[0] - 1
     ok_parts = np.ones(max(num_chunks, 1), dtype=np.bool_)
-    for chunk in nb.prange(num_chunks):
+    for c in nb.prange(num_chunks):
+        chunk = num_chunks - 1 - c  # the last first: the clusters come by size, and dynamically scheduled chunks end together
         v0 = chunk_ptr[chunk]
         v1 = chunk_ptr[chunk + 1]
         for z in range(zero_ptr[chunk], zero_ptr[chunk + 1]):
@@ -327,7 +328,8 @@ def cluster_exact_correction(W, V, r, order, vptr, vpoint, cam, vsplit, damp_p, 
     a full second pass over every pair of observations."""
     D = W.shape[2]
     num_chunks = chunk_ptr.shape[0] - 1
-    for chunk in nb.prange(num_chunks):
+    for c in nb.prange(num_chunks):
+        chunk = num_chunks - 1 - c  # the last first, as in cluster_schur_eliminate
         Et = np.empty((max_track, 3, D))
         Ft = np.empty((max_track, 3, D))
         C = np.empty((3, 3))

@@ -46,6 +46,7 @@ through CHOLMOD (above ``max_dense_cluster_size``) turn it off.
 
 from __future__ import annotations
 
+import numba
 import numpy as np
 import scipy.linalg as sla
 import torch
@@ -209,10 +210,11 @@ def _exact_correction(solver, x, Cpi: np.ndarray, batch: int, diag: np.ndarray, 
         mirror_cluster_blocks(S, np.concatenate(offsets), np.concatenate(sizes), np.concatenate(lds), D, diag,
                               np.concatenate(cams).astype(np.int64))
     vsplit = np.bincount(solver.vpoint, minlength=solver.num_points)[solver.vpoint] > 1
-    cluster_exact_correction(x["W"], x["V"], x["r"], solver.order, solver.vptr, solver.vpoint, solver.cam,
-                             vsplit, x["damp_p"], x["cn_p"], x["g_p"], solver.correct, Cpi,
-                             solver.cam_base, solver.cam_block, solver.cam_ld, bt.chunk_ptr,
-                             solver.max_track, S, diag, rhs)
+    with numba.parallel_chunksize(1):  # as the assembly's chunks
+        cluster_exact_correction(x["W"], x["V"], x["r"], solver.order, solver.vptr, solver.vpoint, solver.cam,
+                                 vsplit, x["damp_p"], x["cn_p"], x["g_p"], solver.correct, Cpi,
+                                 solver.cam_base, solver.cam_block, solver.cam_ld, bt.chunk_ptr,
+                                 solver.max_track, S, diag, rhs)
 
 
 def exact_cluster_system(solver, x, Cpi: np.ndarray | None = None, *, assembled: bool = False, batch: int = 0):
@@ -378,8 +380,8 @@ class TwoLevelSpace:
     """The coarse space of the two-level step (module docstring), built batch by batch of the
     solver's dense clusters (:class:`~sbax.linear_solvers.cluster_schur.DenseBatch`) while each
     batch's split matrices S'_k are in the solver's buffer, so that the split step and the coarse
-    vectors of a batch come from one assembly: :meth:`add_batch` after each batch's split solve,
-    then :meth:`step`.
+    vectors of a batch come from one assembly: :meth:`correct_batch` before each batch's split
+    solve, :meth:`add_batch` after it, then :meth:`step`.
 
     ``x``: the solver's inputs (``_inputs``); ``free [m·D]`` (bool) the camera coordinates that are
     not held constant; ``Cpi`` the points' C_p⁻¹; ``shared``: the shared parameters, whose coupling
@@ -396,12 +398,17 @@ class TwoLevelSpace:
         self.diag = np.empty((m, D, D))
         self.rhs = np.zeros(m * D)  # E C⁻¹ g_p, exact, batch by batch
 
+    def correct_batch(self, batch: int) -> None:
+        """The exact blocks S_kk of the clusters of ``solver.batches[batch]`` beside their split
+        matrices in the buffer (:class:`ExactBlocks`; the triangles a factorisation of S'_k does not
+        read) and their cameras' exact E C⁻¹ g_p."""
+        _exact_correction(self.solver, self.x, self.Cpi, batch, self.diag, self.rhs)
+
     def add_batch(self, batch: int, X: np.ndarray) -> str:
-        """The coarse vectors of the clusters of ``solver.batches[batch]``, whose split matrices are
-        in the buffer, from the rows of X [m·D, 1 + n_s] (the split step, the coupling) of their
-        cameras; returns "" or why the space cannot be formed."""
+        """The coarse vectors of the clusters of ``solver.batches[batch]``, whose split matrices and
+        exact blocks (:meth:`correct_batch`) are in the buffer, from the rows of X [m·D, 1 + n_s]
+        (the split step, the coupling) of their cameras; returns "" or why the space cannot be formed."""
         solver, nc, ns, num_vectors = self.solver, self.nc, self.ns, self.num_vectors
-        _exact_correction(solver, self.x, self.Cpi, batch, self.diag, self.rhs)
         Se = ExactBlocks(solver, self.diag)
         fine_S = solver._dense_matrices(solver._dense_buffer[: solver.batches[batch].size], batch)
         threads = torch.get_num_threads()
@@ -479,6 +486,7 @@ def two_level_camera_step(solver, x, dc: np.ndarray, num_vectors: int, free: np.
     for batch in ([held] if held is not None else []) + [b for b in range(len(solver.batches)) if b != held]:
         if batch != held and solver._assemble_batch(x, batch, np.zeros(m * D)) is None:
             return None, None, "a virtual point block is not positive definite"
+        space.correct_batch(batch)
         why = space.add_batch(batch, X)
         if why:
             return None, None, why

@@ -62,6 +62,7 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 
+import numba
 import numpy as np
 import scipy.sparse as sp
 import torch
@@ -345,18 +346,20 @@ class ClusterSchurSolver(LinearSolver):
         cluster_vptr = np.searchsorted(vlab, np.arange(K + 1)).astype(np.int64)
         counts = np.diff(self.vptr)
         self.max_track = int(counts.max()) if nv else 1
-        self._prepare_dense(sizes[:Kd], padded[:Kd], lab, loc, cam_sorted, cstart, cluster_vptr, counts)
+        self._prepare_dense(sizes[:Kd], padded[:Kd], lab, loc, cam_sorted, cstart, cluster_vptr)
         self.sparse_vptr0 = int(cluster_vptr[Kd]) if K else 0
         self._prepare_sparse(lab, Kd, cam_sorted, cstart)
         self._prepared = True
 
-    def _prepare_dense(self, sizes, padded, lab, loc, cam_sorted, cstart, cluster_vptr, counts) -> None:
+    def _prepare_dense(self, sizes, padded, lab, loc, cam_sorted, cstart, cluster_vptr) -> None:
         """The dense clusters' storage (clusters ``0 … Kd−1`` in processing order, of ``sizes``
         cameras, ``padded`` to their size class): batches of consecutive clusters, each as many as
-        fill ``dense_batch_bytes`` (at least two per thread, so that the kernel's chunks of whole
-        clusters keep the threads busy), laid out from the start of the one buffer they share in
-        turn; inside a batch, cluster k is [D P_k, D P_k] at its offset, its upper triangle written
-        row-major = its lower triangle column-major (see the kernel)."""
+        fill ``dense_batch_bytes`` (at least two per thread), laid out from the start of the one
+        buffer they share in turn; inside a batch, cluster k is [D P_k, D P_k] at its offset, its
+        upper triangle written row-major = its lower triangle column-major (see the kernel). The
+        kernels' chunks are the clusters, one each, handed out to the threads one at a time from
+        the largest (the last) down: with a few clusters per batch, equal-work chunks of several
+        clusters cannot keep two threads equally busy."""
         m, D, Kd = self.num_cameras, self.D, sizes.size
         threads = self.options.num_threads
         a = np.arange(D)
@@ -372,16 +375,11 @@ class ClusterSchurSolver(LinearSolver):
         self.cam_ld = np.zeros(m, dtype=np.int64)
         self.cam_ld[is_dense_cam] = D * padded[dense_lab]
         self.cam_block = loc.astype(np.int64)
-        # Pairs of observations per virtual point: the kernel's work, cut into chunks of about equal work.
-        work = np.concatenate([[0], np.cumsum(counts * (counts + 1) // 2)])
         self.groups, self.batches = [], []
         for k0, k1 in zip(first[:-1], first[1:]):
             end = int(mat_off[k1 - 1] + floats[k1 - 1])
             local = np.append(mat_off[k0:k1], end)
-            cw = work[cluster_vptr[k0 : k1 + 1]]
-            num_chunks = chunking.num_chunks(k1 - k0, threads, parallel_from=0, per_thread=4)
-            cuts = np.searchsorted(cw, np.linspace(cw[0], cw[-1], num_chunks + 1)[1:-1])
-            bounds = np.unique(np.concatenate([[0], np.clip(cuts, 0, k1 - k0), [k1 - k0]]))
+            bounds = np.arange(k1 - k0 + 1)  # one chunk per cluster
             cams = cam_sorted[cstart[k0] : cstart[k1]]
             diag_index = (self.cam_base[cams][:, None] + (loc[cams][:, None] * D + a) * (self.cam_ld[cams][:, None] + 1)).ravel()
             # Size classes of equal padded size: one batched factorisation each (on CUDA).
@@ -457,9 +455,10 @@ class ClusterSchurSolver(LinearSolver):
         bt = self.batches[batch]
         S = self._dense_buffer[: bt.size]  # zeroed by the kernel, chunk by chunk
         self._buffer_batch = batch
-        ok = cluster_schur_eliminate(x["W"], x["V"], x["r"], self.order, self.vptr, self.vpoint, self.cam, x["damp_p"],
-                                     x["cn_p"], x["g_p"], self.correct, self.cam_base, self.cam_block, self.cam_ld,
-                                     bt.chunk_ptr, bt.zero_ptr, self.max_track, S, rhs)
+        with numba.parallel_chunksize(1):  # the chunks handed out one at a time, the largest first (see the kernel)
+            ok = cluster_schur_eliminate(x["W"], x["V"], x["r"], self.order, self.vptr, self.vpoint, self.cam, x["damp_p"],
+                                         x["cn_p"], x["g_p"], self.correct, self.cam_base, self.cam_block, self.cam_ld,
+                                         bt.chunk_ptr, bt.zero_ptr, self.max_track, S, rhs)
         if not ok:
             self._buffer_batch = None
             return None
@@ -574,12 +573,14 @@ class ClusterSchurSolver(LinearSolver):
         return (None, why) if X is None else (X[:, 0], "")
 
     def cluster_solve_many(self, x, device: str | torch.device = "cpu", extra: np.ndarray | None = None,
-                           each_batch=None) -> tuple[np.ndarray | None, str]:
+                           space=None) -> tuple[np.ndarray | None, str]:
         """[m·D, 1 + k]: the camera step (column 0) and S'⁻¹ applied to the k columns of ``extra``
         [m·D, k] by the same factorisations, or ``(None, why)``. The dense clusters go batch by
-        batch (:class:`DenseBatch`); ``each_batch(batch, X)``, if given, is called after each, while
-        its matrices are in the buffer and the rows of its cameras in X are solved, and returns ""
-        or why the solve fails."""
+        batch (:class:`DenseBatch`). ``space`` (a :class:`~sbax.linear_solvers.cluster_coarse.
+        TwoLevelSpace`), if given, gets each batch while its matrices are in the buffer: its exact
+        blocks (``space.correct_batch(batch)``, compiled kernels, beside the split matrices) before
+        the batch's factorisations, its coarse vectors (``space.add_batch(batch, X)``, torch) after,
+        so that the compiled kernels and torch's threads take turns once per batch."""
         m, D = self.num_cameras, self.D
         g_c = x["g_c"].reshape(-1)
         width = 1 if extra is None else 1 + extra.shape[1]
@@ -592,6 +593,8 @@ class ClusterSchurSolver(LinearSolver):
             S = self._assemble_batch(x, batch, rhs)
             if S is None:
                 return None, "a virtual point block is not positive definite"
+            if space is not None:
+                space.correct_batch(batch)  # the lower triangles the factorisations do not read
             rhs[bt.diag_scalar] -= g_c[bt.diag_scalar]
             S_groups = self._dense_matrices(S, batch)
             b_groups = []
@@ -605,8 +608,8 @@ class ClusterSchurSolver(LinearSolver):
                 return None, "a cluster's reduced camera system is not positive definite"
             for g, xg in zip(bt.groups, xs):
                 X_ext[self.groups[g][3]] = xg
-            if each_batch is not None:
-                why = each_batch(batch, X)
+            if space is not None:
+                why = space.add_batch(batch, X)
                 if why:
                     return None, why
         if self._sparse is not None:
@@ -646,7 +649,7 @@ class ClusterSchurSolver(LinearSolver):
         # The shared parameters' coupling to the cameras goes through the cluster systems too (S'⁻¹S_cs).
         X, why = self.cluster_solve_many(x, lin.cost.device if lin.cost.device.type == "cuda" else "cpu",
                                          None if shared is None else shared.S_cs,
-                                         each_batch=None if space is None else space.add_batch)
+                                         space=space)
         if X is None:
             return fail(why)
         dc, Y = X[:, 0], X[:, 1:]
