@@ -110,7 +110,9 @@ class SolverOptions:
                                    + (f" (split step while η >= {self.stba.min_split_efficiency:g})"
                                       if self.stba.two_level_from == "adaptive" else "")
                                    if self.stba.coarse_vectors is not None else "-"),
-                "recluster": str(self.stba.recluster)} if self.method == Method.STBA else {}),
+                "recluster": str(self.stba.recluster),
+                **({"dense_batches": f"{self.stba.dense_batch_mb:g} MiB"} if self.stba.dense_batch_mb else {}),
+                } if self.method == Method.STBA else {}),
             **({"num_clusters": str(self.decomposition.num_clusters or "-"),
                 "max_cluster_size": str(self.decomposition.max_cluster_size or "-"),
                 "clustering": str(self.decomposition.clustering),

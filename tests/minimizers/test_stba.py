@@ -264,3 +264,23 @@ def test_two_level_from_first_rejection(ladybug_subset):
     split_costs = [it.cost for it in split.iterations[:first + 1]]
     assert [it.cost for it in mixed.iterations[:first + 1]] == pytest.approx(split_costs, rel=1e-12)
     assert mixed.final_cost <= 1.01 * f_star < split.final_cost
+
+
+def test_dense_batches_are_wired_and_change_nothing_but_memory(ladybug_subset):
+    """``--stba-batch-mb`` reaches the cluster solver, and a solve in small batches (several per
+    iteration on this subset) has the iterates of the default one batch, to the bit (the same
+    computation per cluster, the batches only take the buffer in turn)."""
+    from sbax.arguments import options_from_args
+    from sbax.cli import build_parser
+    from sbax.minimizers.stba import StbaDriver
+
+    args = build_parser().parse_args(["solve", str(ladybug_subset), "--method", "stba", "--stba-batch-mb", "0.05"])
+    opts = options_from_args(args)
+    assert opts.stba.dense_batch_mb == 0.05
+    problem = problem_from_scene(read_bal(ladybug_subset))
+    driver = StbaDriver(problem, opts.clustering, opts.stba, opts.linear_solver)
+    assert driver.solver.dense_batch_bytes == int(0.05 * 2**20)
+    base = _small_clusters(10, iterations=8)
+    _, one = solve(problem, base)
+    _, batched = solve(problem, SolverOptions(**{**vars(base), "stba": StbaOptions(dense_batch_mb=0.05)}))
+    assert [it.cost for it in batched.iterations] == [it.cost for it in one.iterations]

@@ -26,9 +26,10 @@ How the clusters are solved (``cluster_solve``):
   inside camera clusters", Sec. 5.1): one compiled kernel writes each cluster's S'_i straight
   into a column-major dense matrix in one buffer kept from iteration to iteration
   (:mod:`sbax.kernels.cluster`, in parallel over chunks of whole clusters). The clusters go in
-  batches (:class:`DenseBatch`, about ``DENSE_BATCH_BYTES`` each) that take the buffer in turn:
-  each batch is assembled, factored and, for the two-level step, given its coarse vectors before
-  the next, so the buffer holds one batch, not all clusters' matrices. The clusters are
+  batches (:class:`DenseBatch`; by default one of all clusters, ``dense_batch_bytes`` for smaller
+  ones) that take the buffer in turn: each batch is assembled, factored and, for the two-level
+  step, given its coarse vectors before the next, so the buffer holds one batch, not all
+  clusters' matrices. The clusters are
   grouped by size (on CUDA sizes above 16 are rounded up by at most 1/16, the padding rows set
   to the identity, so that each size class is one batch) and handed as zero-copy views to
   :func:`solve_cluster_systems`, a pure function of plain arrays: on CUDA one batched
@@ -80,10 +81,13 @@ from sbax.linear_solvers.base import (
 from sbax.linear_solvers.schur import HAVE_CHOLMOD, _cholmod, symmetric_block_csc
 
 MAX_SHARED_PARAMETERS = 64  # free parameters of the groups that cameras share (a few Jacobian products each per step)
-# The dense clusters are assembled and used in batches whose matrices fill at most this many bytes
-# (and at least two clusters per thread): one buffer of that size instead of all clusters' matrices
-# at once (96 MB at 2000 cameras and Γ = 100, above LM's iterative Schur solve's whole working set).
-DENSE_BATCH_BYTES = 16 * 2**20
+# The dense clusters can be assembled and used in batches whose matrices fill at most this many
+# bytes (and at least two clusters per thread): one buffer of that size instead of all clusters'
+# matrices at once (96 MB at 2000 cameras and Γ = 100). 0, the default: one batch of all clusters,
+# since batches cost time: at 1.1M observations, 16 MiB batches peak 70 MB lower and take 10-25 %
+# longer per linear solve (an assembly per batch, and a second one for the batches not in the
+# buffer when the split step is tried and not taken); ``--stba-batch-mb`` sets it.
+DENSE_BATCH_BYTES = 0
 BATCH_CLUSTERS_PER_THREAD = 2  # at least this many clusters per thread in a batch
 
 

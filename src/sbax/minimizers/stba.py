@@ -37,6 +37,9 @@ class StbaOptions:
     seed: int | None = None  # deprecated alias of SolverOptions.seed (None: that one, as a solve's plan sets it)
     cluster_solve: ClusterSolveType = ClusterSolveType.DENSE  # dense Cholesky per cluster, or one CHOLMOD factorisation
     max_dense_cluster_size: int = 256  # larger clusters (e.g. Γ = ∞) are factored by CHOLMOD
+    # The dense clusters' matrices in batches of at most this many MiB sharing one buffer (0: all at
+    # once, the fastest; see sbax.linear_solvers.cluster_schur.DENSE_BATCH_BYTES): memory for time.
+    dense_batch_mb: float = 0.0
     model: StepModel = StepModel.FULL  # which quadratic model the step quality ρ is measured against
     recluster: ReclusterRule = ReclusterRule.EVERY_ITERATION
     # The two-level step (sbax.linear_solvers.cluster_coarse): this many coarse vectors per cluster
@@ -68,6 +71,8 @@ class StbaOptions:
             raise ValueError(f"seed must be None or a non-negative integer, got {self.seed}")
         if self.max_dense_cluster_size < 1:
             raise ValueError(f"max_dense_cluster_size must be >= 1, got {self.max_dense_cluster_size}")
+        if not self.dense_batch_mb >= 0:
+            raise ValueError(f"dense_batch_mb must be >= 0, got {self.dense_batch_mb}")
         if self.coarse_vectors is not None and (int(self.coarse_vectors) != self.coarse_vectors or self.coarse_vectors < 0):
             raise ValueError(f"coarse_vectors must be None or a non-negative integer, got {self.coarse_vectors}")
         if not 0.0 <= self.min_split_efficiency <= 1.0:
@@ -98,7 +103,7 @@ class StbaDriver:
         stba.validate()
         self.solver = solver if solver is not None else ClusterSchurSolver(
             problem, linear_options, cluster_solve=stba.cluster_solve, max_dense_cluster_size=stba.max_dense_cluster_size,
-            model=stba.model, coarse_vectors=stba.coarse_vectors)
+            model=stba.model, coarse_vectors=stba.coarse_vectors, dense_batch_bytes=int(stba.dense_batch_mb * 2**20))
         cam_group = self.solver.c_name
         num = self.solver.num_cameras
         graph = camera_graph(self.solver.cam, self.solver.pt, num, weighting=clustering.edge_weighting)
