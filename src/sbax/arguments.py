@@ -120,9 +120,8 @@ def add_solve_options(p: argparse.ArgumentParser) -> None:
                    help="ddlm: where sub-problems run; stba with ray: the observations sharded over Ray actors")
     p.add_argument("--address", default=None,
                    help="--executor ray: HOST:PORT of a running Ray cluster (default: start a local one)")
-    p.add_argument("--workers", type=int_in(1, MAX_THREADS), default=None,
-                   help="ddlm: sub-problems solved at once (default: one per thread with the local executor, each "
-                        "on one thread; 1 with ray); "
+    p.add_argument("--workers", type=int_in(1, MAX_THREADS), default=1,
+                   help="ddlm: sub-problems solved at once; "
                         "--executor ray without --address: CPUs of the local Ray (stba: its shards)")
     p.add_argument("--start-timeout", type=POSITIVE, default=DEFAULT_START_TIMEOUT_S, metavar="SECONDS",
                    help="--executor ray: fail when the cluster does not answer, or no worker runs a task, "

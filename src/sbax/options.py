@@ -28,26 +28,17 @@ SPARSE_FACTORISATIONS = (LinearSolverType.SPARSE_SCHUR, LinearSolverType.SPARSE_
 class ExecutionOptions:
     num_threads: int = 2  # the one owner: a solve's plan gives it to the linear solver and the evaluator
     executor: ExecutorType = ExecutorType.LOCAL  # where independent sub-problems run (ddlm)
-    # Sub-problems at once: threads of the local executor, or Ray workers. None: ddlm's local
-    # executor takes one per thread (each sub-problem then runs on one thread: the epochs' serial
-    # parts use every core; measured on two cores, see docs/ddlm.md), anything else 1.
-    num_workers: int | None = None
+    num_workers: int = 1  # threads of the local executor, or Ray workers
     address: str | None = None  # Ray: HOST:PORT of a running cluster (None: start a local one)
     start_timeout_s: float = DEFAULT_START_TIMEOUT_S  # Ray: to reach the cluster and for its first worker to run a task
     task_timeout_s: float | None = DEFAULT_TASK_TIMEOUT_S  # Ray: longest wait with no task finished (None: no limit)
-
-    def workers(self, method: Method | str) -> int:
-        """The sub-problems ``method`` solves at once (``num_workers``, or what None stands for)."""
-        if self.num_workers is not None:
-            return self.num_workers
-        return self.num_threads if method == Method.DDLM and self.executor == ExecutorType.LOCAL else 1
 
     def validate(self) -> None:
         if self.num_threads < 1:
             raise ValueError(f"num_threads must be >= 1, got {self.num_threads}")
         ExecutorType(self.executor)
-        if self.num_workers is not None and self.num_workers < 1:
-            raise ValueError(f"num_workers must be None or >= 1, got {self.num_workers}")
+        if self.num_workers < 1:
+            raise ValueError(f"num_workers must be >= 1, got {self.num_workers}")
         if not (math.isfinite(self.start_timeout_s) and self.start_timeout_s > 0):
             raise ValueError(f"start_timeout_s must be finite and > 0, got {self.start_timeout_s}")
         if self.task_timeout_s is not None and not (math.isfinite(self.task_timeout_s) and self.task_timeout_s > 0):
@@ -122,6 +113,5 @@ class SolverOptions:
                 "acceleration_depth": str(getattr(self.decomposition, "acceleration_depth", "-")),
                 "separator_rule": str(getattr(self.decomposition, "separator_rule", "-")),
                 "max_num_epochs": self.decomposition.max_num_epochs,
-                "executor": str(self.execution.executor),
-                "workers": str(self.execution.num_workers or "auto")} if self.method == Method.DDLM else {}),
+                "executor": str(self.execution.executor)} if self.method == Method.DDLM else {}),
         }

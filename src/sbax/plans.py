@@ -187,7 +187,7 @@ def _ddlm_plan(problem, options, given, callbacks) -> MethodPlan:
     except BaseException:
         executor.close()
         raise
-    used = {**given, "linear_solver": str(options.linear_solver.type), "workers": str(executor.num_workers)}
+    used = {**given, "linear_solver": str(options.linear_solver.type)}
     return MethodPlan(Method.DDLM, options, minimizer, used, [], executor, [executor.close])
 
 
@@ -203,7 +203,7 @@ def _first_order_plan(problem, options, given, callbacks) -> MethodPlan:
 
 def _executor_arguments(options: SolverOptions) -> dict:
     ex = options.execution
-    return {"kind": ex.executor, "num_workers": ex.workers(options.method), "address": ex.address,
+    return {"kind": ex.executor, "num_workers": ex.num_workers, "address": ex.address,
             "start_timeout_s": ex.start_timeout_s, "task_timeout_s": ex.task_timeout_s}
 
 

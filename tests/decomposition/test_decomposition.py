@@ -29,7 +29,6 @@ from sbax.evaluator import Evaluator
 from sbax.execution import LocalExecutor
 from sbax.io.formats import load_scene
 from sbax.losses import parse_loss
-from sbax.options import ExecutionOptions
 from sbax.plans import make_executor
 from sbax.problem import Problem
 from sbax.residuals import autodiff_of
@@ -402,19 +401,13 @@ def test_ball_chain_stochastic_beats_fixed():
 
 
 def test_epochs_are_monotone_and_executor_threads_do_not_change_the_result(ladybug_subset):
-    """One sub-problem at a time on both threads, or by default two at once on one thread each:
-    the same epochs (the same computation: the kernels' chunks do not depend on the threads)."""
     problem = problem_from_scene(load_scene(ladybug_subset))
-    o = SolverOptions(method="ddlm", decomposition=DecompositionOptions(num_clusters=5, max_num_epochs=4),
-                      execution=ExecutionOptions(num_threads=2))
-    _, one = solve(problem, replace(o, execution=replace(o.execution, num_workers=1)))
-    _, auto = solve(problem, o)
+    o = SolverOptions(method="ddlm", decomposition=DecompositionOptions(num_clusters=5, max_num_epochs=4))
+    _, one = solve(problem, o)
+    _, two = solve(problem, replace(o, execution=replace(o.execution, num_workers=2)))
     costs = [it.cost for it in one.iterations]
     assert all(b <= a for a, b in zip(costs, costs[1:]))
-    assert [it.cost for it in auto.iterations] == costs
-    assert (one.options_used["workers"], auto.options_used["workers"]) == ("1", "2")
-    assert o.execution.workers("ddlm") == 2 and o.execution.workers("stba") == 1
-    assert replace(o.execution, executor="ray").workers("ddlm") == 1
+    assert [it.cost for it in two.iterations] == costs
 
 
 def test_ray_executor_needs_ray_or_says_so():

@@ -186,8 +186,6 @@ for _s in (
     *(SolverSpec(name, "sbax", desc, args) for name, desc, args in _ablation.solver_specs()),
     # DeepLM's stochastic domain decomposition (17 clusters = 16 blocks + separators, 20 epochs).
     SolverSpec("sbax-ddlm", "sbax", "sbax ddlm: stochastic domain decomposition, 16 blocks (Ours-B)", ("--method", "ddlm")),
-    SolverSpec("sbax-ddlm-w1", "sbax", "sbax ddlm, one sub-problem at a time on every thread (--workers 1; the default "
-               "solves one per thread at once)", ("--method", "ddlm", "--workers", "1")),
     SolverSpec("sbax-ddlm-global", "sbax", "sbax ddlm with global reinitialisation, 16 blocks (Ours-BG)",
                ("--method", "ddlm", "--global-reinit")),
     SolverSpec("sbax-ddlm-fixed", "sbax", "sbax ddlm, one decomposition for all epochs (Ours-B-Fixed)",
@@ -258,7 +256,7 @@ SUITES: dict[str, SuiteSpec] = {
     "ddlm-3m": SuiteSpec(
         "ddlm-3m", "ddlm's memory and time against sbax LM and Ceres sparse_schur on a 3000-camera / 3M-observation "
         "sequential scene, BAL-like start",
-        problems=("sequential-3000-bal",), solvers=("sbax-lm-sparse-schur", "sbax-ddlm", "sbax-ddlm-w1", "ceres-sparse-schur"),
+        problems=("sequential-3000-bal",), solvers=("sbax-lm-sparse-schur", "sbax-ddlm", "ceres-sparse-schur"),
         max_iterations=100, max_solver_time_s=600.0, timeout_s=900.0, quality_reference="sbax-lm-sparse-schur",
         speedups=(("sbax-ddlm", ("sbax-lm-sparse-schur",)),),
     ),
