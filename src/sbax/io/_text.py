@@ -62,6 +62,20 @@ def _file_kind(mode: int) -> str:
     return "a special file"
 
 
+@contextlib.contextmanager
+def _opened(path: Path):
+    """(the file's bytes as a binary stream, decompressed by suffix ``.bz2`` / ``.gz``; whether it is
+    compressed; its size on disk) of a regular file (:func:`_open_regular`)."""
+    fd, size = _open_regular(path)
+    with os.fdopen(fd, "rb") as raw:
+        if path.suffix in (".bz2", ".gz"):
+            opener = bz2.open if path.suffix == ".bz2" else gzip.open
+            with opener(raw, "rb") as f:
+                yield f, True, size
+        else:
+            yield raw, False, size
+
+
 def count_tokens(chunk: bytes, after_space: bool = True) -> tuple[int, bool]:
     """Whitespace-separated tokens starting in ``chunk`` (``after_space``: the byte before it
     was whitespace); returns the count and whether ``chunk`` ends in whitespace."""
@@ -85,13 +99,10 @@ def read_bytes(path: str | os.PathLike, *, limit=None) -> bytes:
     decompression bomb stops within a MiB of those bounds, whatever its header claims.
     """
     path = Path(path)
-    fd, size = _open_regular(path)
     try:
-        with os.fdopen(fd, "rb") as raw:
-            if path.suffix in (".bz2", ".gz"):
-                opener = bz2.open if path.suffix == ".bz2" else gzip.open
-                with opener(raw, "rb") as f:
-                    return _read_decompressed(path, f, limit, MAX_COMPRESSION_RATIO * size + _READ_CHUNK)
+        with _opened(path) as (raw, compressed, size):
+            if compressed:
+                return _read_decompressed(path, raw, limit, MAX_COMPRESSION_RATIO * size + _READ_CHUNK)
             head = raw.read(min(size, PREFIX_BYTES))
             if limit is not None and size > len(head):
                 justified = limit(head)
@@ -187,15 +198,9 @@ def read_numbers(path: str | os.PathLike, expected_count) -> np.ndarray | None:
     is not a number, another count, more bytes than :data:`MAX_BYTES_PER_NUMBER` per number or
     :data:`MAX_COMPRESSION_RATIO` times the compressed size (a decompression bomb), a read
     error. The caller then reads the file whole, whose checks say what is wrong and where."""
-    path = Path(path)
-    fd, size = _open_regular(path)
     try:
-        with os.fdopen(fd, "rb") as raw:
-            if path.suffix in (".bz2", ".gz"):
-                opener = bz2.open if path.suffix == ".bz2" else gzip.open
-                with opener(raw, "rb") as f:
-                    return _stream_numbers(f, expected_count, MAX_COMPRESSION_RATIO * size + _READ_CHUNK)
-            return _stream_numbers(raw, expected_count, size)
+        with _opened(Path(path)) as (f, compressed, size):
+            return _stream_numbers(f, expected_count, MAX_COMPRESSION_RATIO * size + _READ_CHUNK if compressed else size)
     except (OSError, EOFError, ValueError, MemoryError, zlib.error):
         return None
 
