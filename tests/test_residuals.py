@@ -85,3 +85,31 @@ def test_the_engine_call_gives_autograd_grads():
     assert got[2] is None and want[2] is None
     for g, w in zip(got[:2], want[:2]):
         assert torch.equal(g, w)
+
+
+def test_the_seeded_backward_pass_equals_the_picked_sum(monkeypatch):
+    """The replicated pass seeds the autograd engine with the one-hot gradient of the stacked
+    residuals (no graph nodes for a picked sum): the same blocks, bit for bit, as the picked sum's
+    backward pass (both run the same backward kernels on the same tensors), for two shapes in a row
+    (the cached seed is rebuilt) and an argument the residuals do not use."""
+    import sbax.residuals as residuals
+
+    gen = torch.Generator().manual_seed(5)
+    f = AutodiffResidual(lambda a, b, d: torch.stack([torch.sin(a[:, 0]) * d[:, 0], a[:, 1] ** 2 - a[:, 0] * d[:, 1], torch.atan2(a[:, 2], d[:, 1])], 1),
+                         residual_dim=3, argument_dims=(3, 2))
+    for q in (7, 2):
+        x = torch.randn(q, 3, generator=gen, dtype=torch.float64)
+        y = torch.randn(q, 2, generator=gen, dtype=torch.float64)
+        data = torch.randn(q, 2, generator=gen, dtype=torch.float64)
+        r, J = f.evaluate([x, y], data, jacobians=True)
+        assert f._seed_cache is not None and f._seed_cache.shape == (3 * q, 3)
+        with monkeypatch.context() as m:
+            m.setattr(residuals, "_engine_backward", lambda *a: None)  # the picked sum through autograd.grad
+            r_sum, J_sum = f.evaluate([x, y], data, jacobians=True)
+        assert torch.equal(r, r_sum)
+        assert torch.equal(J[1], torch.zeros(q, 3, 2, dtype=torch.float64))
+        for a, b in zip(J, J_sum):
+            assert a.shape == b.shape and torch.equal(a, b)
+        seed = f._seed_cache.view(3, q, 3)
+        assert torch.equal(seed.sum((0, 1)), torch.full((3,), float(q), dtype=torch.float64))
+        assert all(bool((seed[k, :, k] == 1).all()) for k in range(3)) and float(seed.sum()) == 3 * q

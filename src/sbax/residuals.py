@@ -118,11 +118,9 @@ class AutodiffResidual:
                 r = self._call(ys, stacked)
                 if r.shape != (R * q, R):
                     raise ValueError(r.shape)
-                # Copy k's dimension k, summed: a scalar output. (Seeding the backward pass with a
-                # one-hot grad_outputs instead saves two graph nodes, but torch then checks the seed's
-                # shape with torch.fx's symbolic shapes, whose first import costs ~0.8 s and sympy.)
-                picked = r.view(R, q, R).diagonal(dim1=0, dim2=2)  # [q, R]
-                grads = _grad_of_scalar(picked.sum(), ys)
+                grads = _engine_backward(r, self._seed(r), ys)
+                if grads is None:  # copy k's dimension k, summed: a scalar output, through autograd.grad
+                    grads = _grad_of_scalar(r.view(R, q, R).diagonal(dim1=0, dim2=2).sum(), ys)
         except (RuntimeError, ValueError, IndexError):
             self._replicate = False
             return None
@@ -130,6 +128,36 @@ class AutodiffResidual:
         blocks = [torch.zeros(q, R, y.shape[1], dtype=y.dtype, device=y.device) if g is None else g.view(R, q, -1).transpose(0, 1).contiguous()
                   for g, y in zip(grads, ys)]
         return r[:q].detach(), blocks
+
+    # the one-hot seed of the last replicated pass (its shape, dtype and device are the key)
+    _seed_cache: torch.Tensor | None = None
+
+    def _seed(self, r: torch.Tensor) -> torch.Tensor:
+        """The backward pass's seed for the stacked residuals ``r [R q, R]``: 1 at row k q + i, column
+        k (copy k's dimension k), else 0 — the gradient that the sum of those entries would pass back."""
+        seed = self._seed_cache
+        if seed is None or seed.shape != r.shape or seed.dtype != r.dtype or seed.device != r.device:
+            R = r.shape[1]
+            seed = torch.zeros(R, r.shape[0] // R, R, dtype=r.dtype, device=r.device)
+            seed[torch.arange(R), :, torch.arange(R)] = 1
+            self._seed_cache = seed = seed.view(r.shape)
+        return seed
+
+
+def _engine_backward(out: torch.Tensor, seed: torch.Tensor, inputs: list[torch.Tensor]):
+    """The gradients of Σ seed ∘ out with respect to ``inputs`` (None for an input ``out`` does not
+    use), by the autograd engine's own call with ``seed`` as the output's gradient: no graph nodes
+    for a picked sum, ~30 % of a small residual's Jacobian pass. (``torch.autograd.grad`` with
+    ``grad_outputs`` checks the seed's shape with torch.fx's symbolic shapes, whose first import
+    costs ~0.8 s and sympy; the engine checks it itself.) None where that call is not there
+    (another torch) or for tensor subclasses: the caller then takes the picked sum's gradient."""
+    engine = getattr(getattr(torch.autograd, "Variable", None), "_execution_engine", None)
+    if engine is None or type(out) is not torch.Tensor or not all(type(t) is torch.Tensor for t in inputs):
+        return None
+    try:
+        return engine.run_backward((out,), (seed,), False, False, tuple(inputs), True, False)
+    except TypeError:  # another signature
+        return None
 
 
 def _grad_of_scalar(out: torch.Tensor, inputs: list[torch.Tensor]):
