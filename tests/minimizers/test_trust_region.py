@@ -177,3 +177,18 @@ def test_float32_solve(ladybug_subset):
     problem = problem_from_scene(read_bal(ladybug_subset), BundleAdjustmentOptions(dtype=torch.float32))
     _, summary = solve(problem, SolverOptions(trust_region=TrustRegionOptions(max_num_iterations=10)))
     assert summary.final_cost < 0.05 * summary.initial_cost
+
+
+@pytest.mark.parametrize("shape", [(1, 2), (8, 2), (5, 3), (40, 9)])
+def test_finiteness_check_finds_every_nan_and_inf(shape):
+    """The loop's finiteness check (Python floats for a few entries, NumPy or torch above) is
+    True for finite blocks, huge ones included, and False for a NaN or ±Inf at any entry."""
+    from sbax.minimizers.trust_region import _all_finite
+
+    base = torch.full(shape, 1e308, dtype=torch.float64)
+    assert _all_finite({"a": base, "b": torch.zeros(0, 3, dtype=torch.float64)})
+    for bad in (float("nan"), float("inf"), -float("inf")):
+        for i in range(base.numel()):
+            v = base.clone().view(-1)
+            v[i] = bad
+            assert not _all_finite({"ok": torch.ones(2, 2, dtype=torch.float64), "bad": v.view(shape)}), (bad, i)

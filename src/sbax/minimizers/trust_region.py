@@ -27,6 +27,7 @@ Levenberg–Marquardt, Dog-leg and STBA are strategies / linear solvers of this 
 
 from __future__ import annotations
 
+import itertools
 import logging
 import math
 import signal
@@ -163,10 +164,19 @@ def _distance(a, b) -> float:
     return math.sqrt(total)
 
 
+# Up to this many entries a CPU tensor's finiteness is checked on its Python floats (``tolist``,
+# ~2 µs for a 2-parameter block against ~9 µs through NumPy; the loop checks every step and candidate).
+_FEW = 16
+
+
 def _all_finite(d) -> bool:
     for v in d.values():
-        a = _small_host(v)
-        if not (bool(np.isfinite(a).all()) if a is not None else bool(torch.isfinite(v).all())):
+        if v.dim() == 2 and v.numel() <= _FEW and v.is_cpu:
+            ok = all(map(math.isfinite, itertools.chain.from_iterable(v.tolist())))
+        else:
+            a = _small_host(v)
+            ok = bool(np.isfinite(a).all()) if a is not None else bool(torch.isfinite(v).all())
+        if not ok:
             return False
     return True
 
