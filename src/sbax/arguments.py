@@ -12,6 +12,7 @@ from dataclasses import replace
 
 from sbax.enums import (
     ClusteringType,
+    ClusterPrecision,
     ClusterSolveType,
     DampingRule,
     DescriptorType,
@@ -136,6 +137,9 @@ def add_solve_options(p: argparse.ArgumentParser) -> None:
     p.add_argument("--stba-batch-mb", type=NON_NEGATIVE, default=0.0, metavar="MB",
                    help="STBA: assemble and factor the dense clusters in batches of at most this many MiB sharing one "
                         "buffer, for less memory and more time (0: all at once)")
+    p.add_argument("--stba-precision", default=str(ClusterPrecision.FLOAT64), choices=values(ClusterPrecision),
+                   help="STBA: store and factor the dense cluster matrices in this precision (float32: half their memory; "
+                        "right-hand sides, steps and costs stay float64)")
     p.add_argument("--edge-weighting", default="covisible", choices=values(EdgeWeighting),
                    help="STBA camera graph (jaccard: public code)")
     p.add_argument("--local-softmax", action="store_true", help="STBA SGC: per-cluster softmax (public code)")
@@ -242,6 +246,7 @@ def options_from_args(args):
             max_cluster_size=(100 if args.max_cluster_size is None else args.max_cluster_size) or None,
             local_softmax=args.local_softmax, positive_gain_only=args.positive_gain_only))
     stba = StbaOptions(correction=not args.no_correction, cluster_solve=args.cluster_solve, dense_batch_mb=args.stba_batch_mb,
+                       cluster_precision=args.stba_precision,
                        recluster=args.recluster, model=args.stba_model,
                        coarse_vectors=None if args.split_step else args.coarse_vectors,
                        two_level_from=args.two_level_from, min_split_efficiency=args.min_split_efficiency,

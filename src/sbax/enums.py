@@ -102,6 +102,14 @@ class ClusterSolveType(StrEnum):
     CHOLMOD = "cholmod"  # all clusters in one sparse CHOLMOD factorisation of the block-diagonal S'
 
 
+class ClusterPrecision(StrEnum):
+    """The floating-point type STBA's dense cluster matrices S'_k are stored and factored in; the
+    right-hand sides, the steps, the model decrease and the costs are float64 either way."""
+
+    FLOAT64 = "float64"
+    FLOAT32 = "float32"  # half the buffer's bytes; a cluster whose float32 Cholesky fails is done in float64
+
+
 class StepModel(StrEnum):
     SPLIT = "split"  # the split system the step minimises (Eq. 7 without the constraints)
     FULL = "full"  # the unsplit Gauss–Newton model of J, as for LM

@@ -176,6 +176,7 @@ class ShardOptions:
     cluster_solve: ClusterSolveType = ClusterSolveType.DENSE
     max_dense_cluster_size: int = 256
     model: StepModel = StepModel.FULL
+    cluster_precision: str = "float64"  # StbaOptions.cluster_precision
     num_threads: int = 1
 
 
@@ -226,7 +227,8 @@ class ShardWorker:
         self.point_index = index_of[self.e_name]
         self.evaluator = Evaluator(p, options.evaluator, num_threads=options.linear_solver.num_threads)
         self.solver = ClusterSchurSolver(p, options.linear_solver, cluster_solve=options.cluster_solve,
-                                         max_dense_cluster_size=options.max_dense_cluster_size, model=options.model)
+                                         max_dense_cluster_size=options.max_dense_cluster_size, model=options.model,
+                                         cluster_precision=options.cluster_precision)
         self.key = None
         self.lin = None
         self._labels_key = None
@@ -644,6 +646,7 @@ def build_distributed_stba(problem: Problem, options, num_shards: int, *, backen
     shard_options = ShardOptions(evaluator=options.evaluator, linear_solver=LinearSolverOptions(
         type=ls.type, num_threads=cpus_per_shard, seed=ls.seed), cluster_solve=options.stba.cluster_solve,
         max_dense_cluster_size=options.stba.max_dense_cluster_size, model=options.stba.model,
+        cluster_precision=str(options.stba.cluster_precision),
         num_threads=cpus_per_shard if backend == "ray" else 0)
     if backend == "ray":
         ex = options.execution

@@ -70,7 +70,8 @@ SUBSPACE_ITERATIONS = 3
 def _top_generalised_eigenvectors(A: np.ndarray, B_lower: np.ndarray, count: int, *, seed: int = 0,
                                   iterations: int = SUBSPACE_ITERATIONS) -> np.ndarray | None:
     """The ``count`` eigenvectors of A z = μ B z with the largest μ > 1 (B given by its lower
-    triangle, positive definite), as columns with zᵀBz = 1; None if B is not positive definite.
+    triangle, positive definite; float32 storage is widened), as columns with zᵀBz = 1; None if B is
+    not positive definite.
     Through B = LLᵀ and the symmetric matrix M = L⁻¹AL⁻ᵀ (torch: measured faster than LAPACK's
     generalised drivers through SciPy at these sizes): its full eigendecomposition up to
     :data:`FULL_EIGENPROBLEM_MAX_SIZE`, above it ``iterations`` steps of subspace iteration
@@ -78,7 +79,8 @@ def _top_generalised_eigenvectors(A: np.ndarray, B_lower: np.ndarray, count: int
     result is deterministic) and the Rayleigh–Ritz vectors of the last subspace: 4·d²·p flops
     per step instead of ~11·d³. The μ of BA clusters spread over decades (docs/stba.md), so the
     top directions converge in a few steps."""
-    L, info = torch.linalg.cholesky_ex(torch.from_numpy(B_lower))  # a view: the factor is the only copy
+    # a view where B is float64: the factor is the only copy
+    L, info = torch.linalg.cholesky_ex(torch.from_numpy(B_lower).to(torch.float64))
     if int(info) != 0:
         return None
     At = torch.from_numpy(A)
@@ -420,7 +422,12 @@ class TwoLevelSpace:
                 U = np.zeros((d, nc))
                 U[:, 0] = X[rows, 0]
                 if self.has_split[k] and num_vectors > 0:
-                    Z = _top_generalised_eigenvectors(Sk, fine_S[g][j, :d, :d], min(num_vectors, d), seed=k)
+                    # S'_k as the split solve factored it: float64 where its float32 factorisation failed
+                    B = solver._float64_clusters.get((g, j), fine_S[g][j])[:d, :d]
+                    Z = _top_generalised_eigenvectors(Sk, B, min(num_vectors, d), seed=k)
+                    if Z is None and B.dtype != np.float64:  # not positive definite in float32 storage
+                        Z = _top_generalised_eigenvectors(Sk, solver.float64_cluster(self.x, g, j)[:d, :d],
+                                                          min(num_vectors, d), seed=k)
                     if Z is None:
                         return "a cluster's reduced camera system is not positive definite"
                     U[:, 1 : 1 + Z.shape[1]] = Z

@@ -69,6 +69,7 @@ import scipy.sparse as sp
 import torch
 
 from sbax import chunking
+from sbax.enums import ClusterPrecision as ClusterPrecision
 from sbax.enums import ClusterSolveType as ClusterSolveType
 from sbax.enums import StepModel as StepModel
 from sbax.linear_solvers.base import (
@@ -89,6 +90,8 @@ MAX_SHARED_PARAMETERS = 64  # free parameters of the groups that cameras share (
 # buffer when the split step is tried and not taken); ``--stba-batch-mb`` sets it.
 DENSE_BATCH_BYTES = 0
 BATCH_CLUSTERS_PER_THREAD = 2  # at least this many clusters per thread in a batch
+# Steps of iterative refinement (residual in float64) after a float32 cluster solve.
+CLUSTER_REFINEMENT_STEPS = 0
 
 
 @dataclass(frozen=True, eq=False)
@@ -148,18 +151,36 @@ def batch_starts(nbytes: np.ndarray, max_bytes: int, min_count: int) -> list[int
     return greedy(hi)
 
 
+def _lower_symmetric_product(A: torch.Tensor, X: torch.Tensor, work: torch.Tensor) -> torch.Tensor:
+    """A X in float64 for the symmetric matrices A [..., d, d] given by their lower triangles
+    (float32 or float64; the strict upper triangle is not read) and X [..., d, k] float64;
+    ``work`` (float64, A's shape) holds A widened."""
+    work.copy_(A)
+    work.tril_()
+    return work @ X + work.mT @ X - torch.diagonal(work, dim1=-2, dim2=-1)[..., None] * X
+
+
 def solve_cluster_systems(S_groups: list[np.ndarray], b_groups: list[np.ndarray], *, dims: list[np.ndarray] | None = None,
-                          device: str | torch.device = "cpu", batched: bool | None = None) -> tuple[list[np.ndarray], bool]:
+                          device: str | torch.device = "cpu", batched: bool | None = None, refinement_steps: int = 0,
+                          fallback=None) -> tuple[list[np.ndarray], bool]:
     """Solves S_k x_k = b_k for every cluster k by dense Cholesky.
 
-    ``S_groups[g]`` is [n_g, d_g, d_g] (float64; only the lower triangle is read), ``b_groups[g]``
-    is [n_g, d_g] (or [n_g, d_g, k]: k right-hand sides); ``dims[g][j]`` (default d_g) is the
-    size of cluster j's own system, the leading block of its padded matrix (the rest of the
-    solution is zero). Returns the solutions (shaped as ``b_groups``) and False if a matrix was
-    not positive definite or a solution not finite. A pure function of plain arrays, so it can run anywhere (a worker process, another
-    machine). ``batched`` (default: on CUDA) makes each group one batched call on the padded
-    matrices (padding rows must be the identity); otherwise each cluster is one call on its exact
-    leading block, which is faster on the CPU.
+    ``S_groups[g]`` is [n_g, d_g, d_g] (float64 or float32; only the lower triangle is read),
+    ``b_groups[g]`` is [n_g, d_g] (or [n_g, d_g, k]: k right-hand sides; float64); ``dims[g][j]``
+    (default d_g) is the size of cluster j's own system, the leading block of its padded matrix (the
+    rest of the solution is zero). Returns the solutions (shaped as ``b_groups``, float64) and False
+    if a matrix was not positive definite or a solution not finite. A pure function of plain arrays,
+    so it can run anywhere (a worker process, another machine). ``batched`` (default: on CUDA) makes
+    each group one batched call on the padded matrices (padding rows must be the identity);
+    otherwise each cluster is one call on its exact leading block, which is faster on the CPU.
+
+    A float32 matrix is factored in float32 and its triangular solves run on the right-hand side
+    rounded to float32; then ``refinement_steps`` steps of iterative refinement
+    x ← x + S⁻¹(b − S x), the residual b − S x formed in float64 from the stored matrix. Where a
+    float32 factorisation fails (not positive definite in float32 rounding), that cluster is
+    factored and solved in float64 instead, of ``fallback(g, j)`` (its [d_g, d_g] matrix in
+    float64, lower triangle read; e.g. assembled again in float64) if given, else of its stored
+    matrix widened: so a float32 matrix fails only where float64 does too.
 
     >>> S = np.array([[[4.0, 0.0], [2.0, 3.0]]]); b = np.array([[2.0, 1.0]])
     >>> x, ok = solve_cluster_systems([S], [b])
@@ -169,28 +190,60 @@ def solve_cluster_systems(S_groups: list[np.ndarray], b_groups: list[np.ndarray]
     device = torch.device(device)
     batched = device.type != "cpu" if batched is None else batched
     xs, good = [], True
+    dtype = S_groups[0].dtype if S_groups else np.dtype(np.float64)
+    if any(S.dtype != dtype for S in S_groups) or dtype not in (np.float32, np.float64):
+        raise ValueError(f"the cluster matrices must all be float64 or all float32, got {sorted({str(S.dtype) for S in S_groups})}")
+    low = dtype == np.float32
+    tdtype = torch.float32 if low else torch.float64
+    refine = int(refinement_steps) if low else 0
+
+    def widened(g: int, j: int, S_j: torch.Tensor) -> torch.Tensor:  # the float64 matrix of a float32 failure
+        return torch.from_numpy(np.asarray(fallback(g, j), dtype=np.float64)) if fallback is not None else S_j.to(torch.float64)
+
     # One factor buffer for all clusters (they are factored one after the other): few fresh pages.
-    L_buf = None if batched else torch.empty(max((S.shape[1] ** 2 for S in S_groups), default=0), dtype=torch.float64)
+    size = max((S.shape[1] ** 2 for S in S_groups), default=0)
+    L_buf = None if batched else torch.empty(size, dtype=tdtype)
+    work_buf = torch.empty(size if refine and not batched else 0, dtype=torch.float64)
     for g, (S_np, b_np) in enumerate(zip(S_groups, b_groups)):
-        S, b = torch.from_numpy(S_np), torch.from_numpy(b_np)
+        S, b = torch.from_numpy(S_np), torch.from_numpy(np.asarray(b_np, dtype=np.float64))
         many = b.dim() == 3  # several right-hand sides [n_g, d_g, k]
         if batched:
-            L, info = torch.linalg.cholesky_ex(S.to(device))
-            x = torch.cholesky_solve(b.to(device) if many else b.to(device)[..., None], L)
+            Sd, B = S.to(device), (b if many else b[..., None]).to(device)
+            L, info = torch.linalg.cholesky_ex(Sd)
+            x = torch.cholesky_solve(B.to(tdtype), L).to(torch.float64)
+            for _ in range(refine):
+                work = torch.empty(Sd.shape, dtype=torch.float64, device=device)
+                x += torch.cholesky_solve((B - _lower_symmetric_product(Sd, x, work)).to(tdtype), L).to(torch.float64)
+            if low:
+                for j in torch.nonzero(info).reshape(-1).tolist():  # float32 failures, in float64
+                    L64, info64 = torch.linalg.cholesky_ex(widened(g, j, S[j]).to(device))
+                    x[j] = torch.cholesky_solve(B[j], L64)
+                    info[j] = info64
             x = x if many else x[..., 0]
             good = good and bool((info == 0).all()) and bool(torch.isfinite(x).all())
             xs.append(x.cpu().numpy())
             continue
-        x = torch.zeros(b.shape, dtype=b.dtype)
+        x = torch.zeros(b.shape, dtype=torch.float64)
         info = torch.empty((), dtype=torch.int32)
         for j in range(S.shape[0]):
             d = int(dims[g][j]) if dims is not None else S.shape[1]
+            A = S[j, :d, :d]
+            B = b[j, :d] if many else b[j, :d, None]
             L = L_buf[: d * d].view(d, d).mT  # column-major, as LAPACK writes it
-            torch.linalg.cholesky_ex(S[j, :d, :d], out=(L, info))
-            good = good and int(info) == 0
-            # two triangular solves: measured 4x faster than cholesky_solve at these sizes on the CPU
-            y = torch.linalg.solve_triangular(L, b[j, :d] if many else b[j, :d, None], upper=False)
-            z = torch.linalg.solve_triangular(L.mT, y, upper=True)
+            torch.linalg.cholesky_ex(A, out=(L, info))
+            if low and int(info) != 0:  # not positive definite in float32: this cluster in float64
+                L64, info64 = torch.linalg.cholesky_ex(widened(g, j, S[j])[:d, :d])
+                good = good and int(info64) == 0
+                z = torch.cholesky_solve(B, L64)
+            else:
+                good = good and int(info) == 0
+                # two triangular solves: measured 4x faster than cholesky_solve at these sizes on the CPU
+                z = torch.linalg.solve_triangular(L.mT, torch.linalg.solve_triangular(L, B.to(tdtype), upper=False),
+                                                  upper=True).to(torch.float64)
+                for _ in range(refine):
+                    r = (B - _lower_symmetric_product(A, z, work_buf[: d * d].view(d, d))).to(tdtype)
+                    z += torch.linalg.solve_triangular(L.mT, torch.linalg.solve_triangular(L, r, upper=False),
+                                                       upper=True).to(torch.float64)
             x[j, :d] = z if many else z[:, 0]
         good = good and bool(torch.isfinite(x).all())
         xs.append(x.numpy())
@@ -206,14 +259,17 @@ class ClusterSchurSolver(LinearSolver):
     def __init__(self, problem, options: LinearSolverOptions | None = None, *,
                  cluster_solve: ClusterSolveType | str = ClusterSolveType.DENSE, max_dense_cluster_size: int = 256,
                  model: StepModel | str = StepModel.FULL, batched: bool | None = None, coarse_vectors: int | None = None,
-                 dense_batch_bytes: int | None = None):
+                 dense_batch_bytes: int | None = None, cluster_precision: ClusterPrecision | str = ClusterPrecision.FLOAT64,
+                 refinement_steps: int = CLUSTER_REFINEMENT_STEPS):
         """``batched``: pad the clusters to size classes and factor each class in one batched call
         (default: when the problem lives on CUDA). ``coarse_vectors``: None for the split step of the
         paper; a number for the two-level step with that many coarse vectors per cluster besides
         the cluster's own split step (:mod:`sbax.linear_solvers.cluster_coarse`).
         ``dense_batch_bytes``: the dense clusters' matrices are assembled and used in batches of
         at most about this many bytes (:class:`DenseBatch`; default :data:`DENSE_BATCH_BYTES`; 0: all
-        at once); the step does not depend on it."""
+        at once); the step does not depend on it. ``cluster_precision``: the dense cluster matrices
+        stored and factored in float64 or float32 (:func:`solve_cluster_systems`; everything else
+        stays float64), ``refinement_steps`` steps of iterative refinement after a float32 solve."""
         self.options = options or LinearSolverOptions()
         self.model = StepModel(model)
         self.cluster_solve = ClusterSolveType(cluster_solve)
@@ -223,6 +279,14 @@ class ClusterSchurSolver(LinearSolver):
         if dense_batch_bytes is not None and dense_batch_bytes < 0:
             raise ValueError(f"dense_batch_bytes must be None or >= 0, got {dense_batch_bytes}")
         self.dense_batch_bytes = DENSE_BATCH_BYTES if dense_batch_bytes is None else int(dense_batch_bytes)
+        if cluster_precision not in set(ClusterPrecision):
+            raise ValueError(f"cluster_precision must be one of {[str(k) for k in ClusterPrecision]}, got {cluster_precision!r}")
+        self.cluster_precision = ClusterPrecision(cluster_precision)
+        self.cluster_dtype = np.dtype(np.float32 if self.cluster_precision == ClusterPrecision.FLOAT32 else np.float64)
+        if refinement_steps < 0:
+            raise ValueError(f"refinement_steps must be >= 0, got {refinement_steps}")
+        self.refinement_steps = int(refinement_steps)
+        self.num_precision_fallbacks = 0  # float32 cluster factorisations that failed and were done in float64
         if coarse_vectors is not None and coarse_vectors < 0:
             raise ValueError(f"coarse_vectors must be None or >= 0, got {coarse_vectors}")
         self.coarse_vectors = coarse_vectors
@@ -270,7 +334,8 @@ class ClusterSchurSolver(LinearSolver):
         self.last_split_efficiency = float("nan")
         self._sparse_key = None
         self._sparse_cache = None
-        self._dense_buffer = np.zeros(0)  # the dense clusters' matrices, reused across iterations
+        self._dense_buffer = np.zeros(0, dtype=self.cluster_dtype)  # the dense clusters' matrices, reused across iterations
+        self._float64_clusters = {}  # (group, position) -> the float64 matrix of a float32 failure, for the batch in the buffer
         mask = problem.parameter_groups[self.c_name].constant_mask
         self.free = None if mask is None else ~mask.cpu().numpy().reshape(-1)
         # One cluster until told otherwise; prepared on first use (the loop sets a clustering first).
@@ -368,7 +433,7 @@ class ClusterSchurSolver(LinearSolver):
         threads = self.options.num_threads
         a = np.arange(D)
         floats = (D * padded) ** 2
-        first = batch_starts(8 * floats, self.dense_batch_bytes, BATCH_CLUSTERS_PER_THREAD * threads) + [Kd] if Kd else [0]
+        first = batch_starts(self.cluster_dtype.itemsize * floats, self.dense_batch_bytes, BATCH_CLUSTERS_PER_THREAD * threads) + [Kd] if Kd else [0]
         mat_off = np.zeros(Kd, dtype=np.int64)  # each cluster's offset in its batch
         for k0, k1 in zip(first[:-1], first[1:]):
             mat_off[k0:k1] = np.concatenate([[0], np.cumsum(floats[k0 : k1 - 1])])
@@ -380,6 +445,7 @@ class ClusterSchurSolver(LinearSolver):
         self.cam_ld[is_dense_cam] = D * padded[dense_lab]
         self.cam_block = loc.astype(np.int64)
         self.groups, self.batches = [], []
+        self.group_first = []  # the first cluster (in processing order) of each size class
         for k0, k1 in zip(first[:-1], first[1:]):
             end = int(mat_off[k1 - 1] + floats[k1 - 1])
             local = np.append(mat_off[k0:k1], end)
@@ -398,6 +464,7 @@ class ClusterSchurSolver(LinearSolver):
                     pad_index.append(mat_off[c] + ((pb[:, None] * D + a) * (P * D + 1)).ravel())
                 scal = np.where(members[:, :, None] >= 0, members[:, :, None] * D + a, m * D).reshape(kn - k, P * D)
                 self.groups.append((int(mat_off[k]), kn - k, P, scal, D * sizes[k:kn]))
+                self.group_first.append(k)
                 k = kn
             self.batches.append(DenseBatch(
                 groups=range(g0, len(self.groups)), clusters=range(k0, k1), size=end,
@@ -454,11 +521,13 @@ class ClusterSchurSolver(LinearSolver):
         from sbax.kernels.cluster import cluster_schur_eliminate
 
         self._ensure_prepared()
-        if self._dense_buffer.size < self.dense_size:  # grown with headroom: the next clusterings differ a little
-            self._dense_buffer = np.empty(self.dense_size + self.dense_size // 4)
+        if self._dense_buffer.size < self.dense_size or self._dense_buffer.dtype != self.cluster_dtype:
+            # grown with headroom: the next clusterings differ a little
+            self._dense_buffer = np.empty(self.dense_size + self.dense_size // 4, dtype=self.cluster_dtype)
         bt = self.batches[batch]
         S = self._dense_buffer[: bt.size]  # zeroed by the kernel, chunk by chunk
         self._buffer_batch = batch
+        self._float64_clusters = {}
         with numba.parallel_chunksize(1):  # the chunks handed out one at a time, the largest first (see the kernel)
             ok = cluster_schur_eliminate(x["W"], x["V"], x["r"], self.order, self.vptr, self.vpoint, self.cam, x["damp_p"],
                                          x["cn_p"], x["g_p"], self.correct, self.cam_base, self.cam_block, self.cam_ld,
@@ -470,10 +539,41 @@ class ClusterSchurSolver(LinearSolver):
         S[bt.pad_index] = 1.0
         return S
 
+    def float64_cluster(self, x, g: int, j: int) -> np.ndarray:
+        """Cluster ``j`` of size class ``g`` (of the batch in the buffer) assembled again, alone, in
+        float64: its [D P_g, D P_g] matrix as :meth:`_dense_matrices` gives it (lower triangle
+        filled, damped, padding rows the identity). For a cluster whose float32 factorisation
+        failed; kept for the two-level step's use of the same batch."""
+        from sbax.kernels.cluster import cluster_schur_eliminate
+
+        if (g, j) in self._float64_clusters:
+            return self._float64_clusters[g, j]
+        m, D = self.num_cameras, self.D
+        off, _, P, _, dims = self.groups[g]
+        N, c = P * D, self.group_first[g] + j
+        bt = self.batches[self._buffer_batch]
+        local = c - bt.clusters.start  # the kernel's chunk of this cluster in its batch
+        base = off + j * N * N
+        S = np.empty(N * N)
+        cams = self.cluster_cameras[self.cluster_start[c] : self.cluster_start[c + 1]]
+        with numba.parallel_chunksize(1):
+            cluster_schur_eliminate(x["W"], x["V"], x["r"], self.order, self.vptr, self.vpoint, self.cam, x["damp_p"],
+                                    x["cn_p"], x["g_p"], self.correct, self.cam_base - base, self.cam_block, self.cam_ld,
+                                    bt.chunk_ptr[local : local + 2], np.array([0, N * N], dtype=np.int64), self.max_track,
+                                    S, np.zeros(m * D))
+        rows = (self.local_index[cams][:, None] * D + np.arange(D)).ravel()
+        S[rows * (N + 1)] += x["damp_c"].reshape(-1)[(cams[:, None] * D + np.arange(D)).ravel()]
+        pad = np.arange(int(dims[j]), N)
+        S[pad * (N + 1)] = 1.0
+        self._float64_clusters[g, j] = out = S.reshape(N, N).T
+        self.num_precision_fallbacks += 1
+        return out
+
     def release_buffer(self) -> None:
         """Frees the dense clusters' buffer (made again by the next assembly)."""
-        self._dense_buffer = np.zeros(0)
+        self._dense_buffer = np.zeros(0, dtype=self.cluster_dtype)
         self._buffer_batch = None
+        self._float64_clusters = {}
 
     def _sparse_system(self, x, rhs):
         """The clusters above ``max_dense_cluster_size`` through the block-CSR Schur kernel."""
@@ -536,7 +636,7 @@ class ClusterSchurSolver(LinearSolver):
                     sub = full[j][np.ix_(keep[j], keep[j])]
                     rows.append(np.repeat(idx, idx.size))
                     cols.append(np.tile(idx, idx.size))
-                    vals.append(sub.ravel())
+                    vals.append(sub.ravel().astype(np.float64))
         if self._sparse is not None:
             A = self._sparse_system(x, rhs)
             if A is None:
@@ -607,7 +707,8 @@ class ClusterSchurSolver(LinearSolver):
                 b_groups.append(rhs_ext[scal][..., None] if extra_ext is None
                                 else np.concatenate([rhs_ext[scal][..., None], extra_ext[scal]], axis=2))
             xs, ok = solve_cluster_systems(list(S_groups.values()), b_groups, dims=[self.groups[g][4] for g in bt.groups],
-                                           device=device, batched=self.batched)
+                                           device=device, batched=self.batched, refinement_steps=self.refinement_steps,
+                                           fallback=lambda i, j, bt=bt: self.float64_cluster(x, bt.groups[i], j))
             if not ok:
                 return None, "a cluster's reduced camera system is not positive definite"
             for g, xg in zip(bt.groups, xs):

@@ -22,6 +22,7 @@ import numpy as np
 import torch
 
 from sbax.clustering import Clusterer, ClusteringOptions, camera_graph
+from sbax.enums import ClusterPrecision as ClusterPrecision
 from sbax.enums import ReclusterRule as ReclusterRule
 from sbax.enums import TwoLevelFrom as TwoLevelFrom
 from sbax.linear_solvers.cluster_schur import ClusterSchurSolver, ClusterSolveType, StepModel
@@ -40,6 +41,9 @@ class StbaOptions:
     # The dense clusters' matrices in batches of at most this many MiB sharing one buffer (0: all at
     # once, the fastest; see sbax.linear_solvers.cluster_schur.DENSE_BATCH_BYTES): memory for time.
     dense_batch_mb: float = 0.0
+    # The dense clusters' matrices S'_k stored and factored in float32 (half the buffer; the
+    # right-hand sides, steps and costs stay float64; a float32 failure is redone in float64) or float64.
+    cluster_precision: ClusterPrecision = ClusterPrecision.FLOAT64
     model: StepModel = StepModel.FULL  # which quadratic model the step quality ρ is measured against
     recluster: ReclusterRule = ReclusterRule.EVERY_ITERATION
     # The two-level step (sbax.linear_solvers.cluster_coarse): this many coarse vectors per cluster
@@ -65,6 +69,10 @@ class StbaOptions:
         if self.model not in set(StepModel):
             raise ValueError(f"model must be one of {[str(k) for k in StepModel]}, got {self.model!r}")
         object.__setattr__(self, "model", StepModel(self.model))
+        if self.cluster_precision not in set(ClusterPrecision):
+            raise ValueError(f"cluster_precision must be one of {[str(k) for k in ClusterPrecision]}, "
+                             f"got {self.cluster_precision!r}")
+        object.__setattr__(self, "cluster_precision", ClusterPrecision(self.cluster_precision))
 
     def validate(self) -> None:
         if self.seed is not None and (int(self.seed) != self.seed or self.seed < 0):
@@ -103,7 +111,8 @@ class StbaDriver:
         stba.validate()
         self.solver = solver if solver is not None else ClusterSchurSolver(
             problem, linear_options, cluster_solve=stba.cluster_solve, max_dense_cluster_size=stba.max_dense_cluster_size,
-            model=stba.model, coarse_vectors=stba.coarse_vectors, dense_batch_bytes=int(stba.dense_batch_mb * 2**20))
+            model=stba.model, coarse_vectors=stba.coarse_vectors, dense_batch_bytes=int(stba.dense_batch_mb * 2**20),
+            cluster_precision=stba.cluster_precision)
         cam_group = self.solver.c_name
         num = self.solver.num_cameras
         graph = camera_graph(self.solver.cam, self.solver.pt, num, weighting=clustering.edge_weighting)
@@ -130,8 +139,14 @@ class StbaDriver:
 
     def used_options(self) -> dict[str, object]:
         """What this component ran with, for the summary's options used."""
-        return {"linear_solver": "cluster-schur", "sparse_library": self.solver.used} if self.solver.used else {
+        used = {"linear_solver": "cluster-schur", "sparse_library": self.solver.used} if self.solver.used else {
             "linear_solver": "cluster-schur"}
+        precision = getattr(self.solver, "cluster_precision", None)
+        if precision is not None and precision != ClusterPrecision.FLOAT64:
+            fallbacks = self.solver.num_precision_fallbacks
+            used["stba_precision"] = str(precision) + (f" ({fallbacks} cluster factorisations in float64: not positive "
+                                                       "definite in float32)" if fallbacks else "")
+        return used
 
     def before_iteration(self, iteration: int, state: TrustRegionState | None, radius: float) -> float:
         """The loop's hook: draws (or keeps) this iteration's clustering from what ``state`` (the
