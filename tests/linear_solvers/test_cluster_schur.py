@@ -516,3 +516,132 @@ def test_batched_reduced_camera_system_is_the_same(ladybug_subset):
         systems.append(solver.reduced_camera_system(lin, damping))
     assert (systems[0][0] != systems[1][0]).nnz == 0
     assert np.array_equal(systems[0][1], systems[1][1])
+
+
+# ------------------------------------------------------------------------------------------------
+# float32 cluster matrices (--stba-precision float32)
+
+U32 = 2.0**-24  # float32's unit roundoff
+
+
+def _scaled_condition(A, labels):
+    """The largest 2-norm condition number of the clusters' Jacobi-scaled split systems, and their largest size."""
+    kappa, size = 0.0, 0
+    for k in np.unique(labels):
+        rows = np.flatnonzero(np.repeat(labels == k, 9))
+        Sk = A[np.ix_(rows, rows)]
+        s = 1.0 / np.sqrt(np.diag(Sk))
+        kappa, size = max(kappa, np.linalg.cond(Sk * s[:, None] * s[None, :])), max(size, rows.size)
+    return kappa, size
+
+
+@pytest.mark.parametrize("coarse_vectors", [None, 8], ids=["split", "two-level"])
+@pytest.mark.parametrize("lam", [1e-1, 1e-4])
+def test_float32_cluster_matrices_agree_with_float64_within_their_rounding(ladybug_subset, lam, coarse_vectors):
+    """S'_k stored and factored in float32 (the CPU path, and the CUDA path's batched torch calls
+    run here on the CPU) gives float64's step up to the rounding of S'_k: the assembly's and the
+    Cholesky's backward errors are a few multiples of d·u·‖S'_k‖ (d the cluster's size, u = 2⁻²⁴),
+    so to first order the step moves by at most d·u·κ of the Jacobi-scaled S'_k (measured: 0.1–0.4
+    κ·u, and κ = 56 at λ = 0.1, 4.4e4 at λ = 1e-4). Half-precision arithmetic anywhere would exceed
+    it (u = 2⁻¹¹). The fast path and the reference agree to the same bound, and the points follow
+    from the float32 camera step by Eq. 15 in float64."""
+    problem, lin, damping = _setup(ladybug_subset, lam=lam)
+    steps = {}
+    for precision, batched in (("float64", False), ("float32", False), ("float32", True)):
+        solver = ClusterSchurSolver(problem, LinearSolverOptions(num_threads=1), coarse_vectors=coarse_vectors,
+                                    cluster_precision=precision, batched=batched)
+        solver.set_clustering(LABELS_7)
+        step, summary = solver.solve(lin, damping)
+        assert summary.termination == "SUCCESS" and solver.num_precision_fallbacks == 0
+        assert solver._dense_buffer.dtype == np.dtype(precision)
+        steps[precision, batched] = step
+        if precision == "float64":
+            kappa, size = _scaled_condition(solver.reduced_camera_system(lin, damping)[0].toarray(), LABELS_7)
+    bound = size * U32 * kappa
+    assert bound < 0.2  # the comparison means something
+    ref = steps["float64", False]
+    for key in (("float32", False), ("float32", True)):
+        err = float((steps[key]["cameras"] - ref["cameras"]).norm() / ref["cameras"].norm())
+        assert 0.0 < err <= bound, (key, err, bound)  # > 0: it did run in float32
+        _, dp = _point_step_reference(problem, lin, damping, steps[key]["cameras"])
+        assert torch.allclose(steps[key]["points"], dp, rtol=1e-9, atol=1e-12)
+    fast, reference = steps["float32", False]["cameras"], steps["float32", True]["cameras"]
+    assert float((fast - reference).norm() / reference.norm()) <= bound
+
+
+def _nearly_singular_spd(d, smallest, seed=0):
+    rng = np.random.default_rng(seed)
+    Q = np.linalg.qr(rng.standard_normal((d, d)))[0]
+    return (Q * np.geomspace(1.0, smallest, d)) @ Q.T
+
+
+def test_float32_factorisation_falls_back_to_float64():
+    """A matrix positive definite in float64 whose float32 Cholesky fails (κ = 1e10, beyond
+    1/u₃₂) is solved in float64, from ``fallback``'s float64 matrix where given: the solution is
+    float64's, on both paths; without a fallback its stored float32 matrix is widened."""
+    S64 = _nearly_singular_spd(12, 1e-10)
+    S32 = S64.astype(np.float32)
+    assert int(torch.linalg.cholesky_ex(torch.from_numpy(S32)).info) != 0  # the float32 factorisation does fail
+    b = np.random.default_rng(1).standard_normal((1, 12))
+    ref = np.linalg.solve(S64, b[0])
+    calls = []
+
+    def fallback(g, j):
+        calls.append((g, j))
+        return S64
+
+    for batched in (False, True):
+        calls.clear()
+        xs, ok = solve_cluster_systems([S32[None]], [b], batched=batched, fallback=fallback)
+        assert ok and calls == [(0, 0)]
+        assert np.allclose(xs[0][0], ref, rtol=1e-5, atol=1e-5 * np.abs(ref).max())
+        xs, ok = solve_cluster_systems([S32[None]], [b], batched=batched)  # no fallback: the stored matrix in float64
+        stored = np.linalg.eigvalsh(S32.astype(np.float64)).min() > 0
+        assert ok == stored
+
+
+def test_iterative_refinement_reduces_the_residual_against_the_stored_matrix():
+    """One step of refinement (residual in float64) takes a float32 solve from ~κu to ~(κu)² of
+    the stored matrix's solution; float64 matrices are not refined."""
+    S32 = _nearly_singular_spd(30, 1e-4, seed=2).astype(np.float32)
+    A = S32.astype(np.float64)
+    b = np.random.default_rng(3).standard_normal((1, 30))
+    ref = np.linalg.solve(A, b[0])
+    for batched in (False, True):
+        errs = [np.linalg.norm(solve_cluster_systems([S32[None]], [b], batched=batched, refinement_steps=k)[0][0][0] - ref)
+                for k in (0, 1)]
+        assert errs[1] <= 0.05 * errs[0], errs
+    x0 = solve_cluster_systems([A[None]], [b])[0][0]
+    assert np.array_equal(x0, solve_cluster_systems([A[None]], [b], refinement_steps=1)[0][0])
+
+
+@pytest.mark.parametrize("coarse_vectors", [None, 8], ids=["split", "two-level"])
+def test_clusters_whose_float32_cholesky_fails_are_assembled_again_in_float64(ladybug_subset, monkeypatch, coarse_vectors):
+    """Where every float32 factorisation fails (forced here), each cluster is assembled again alone
+    in float64 and solved in float64: the split step is float64's to the bit (the same kernel on the
+    same cluster, the same right-hand side), the two-level step (whose exact blocks S_kk stay in
+    float32 storage) within float32 rounding, and the failures are counted."""
+    problem, lin, damping = _setup(ladybug_subset, lam=1e-2)
+    real = torch.linalg.cholesky_ex
+
+    def fails_in_float32(A, *args, out=None, **kw):
+        res = real(A, *args, out=out, **kw) if out is not None else real(A, *args, **kw)
+        info = out[1] if out is not None else res[1]
+        if A.dtype == torch.float32:
+            info.fill_(1)
+        return res
+
+    ref_solver = ClusterSchurSolver(problem, coarse_vectors=coarse_vectors)
+    ref_solver.set_clustering(LABELS_7)
+    ref, _ = ref_solver.solve(lin, damping)
+    monkeypatch.setattr(torch.linalg, "cholesky_ex", fails_in_float32)
+    solver = ClusterSchurSolver(problem, coarse_vectors=coarse_vectors, cluster_precision="float32")
+    solver.set_clustering(LABELS_7)
+    step, summary = solver.solve(lin, damping)
+    assert summary.termination == "SUCCESS"
+    assert solver.num_precision_fallbacks == 7
+    for k in ref:
+        if coarse_vectors is None:
+            assert torch.equal(step[k], ref[k])
+        else:
+            assert float((step[k] - ref[k]).norm() / ref[k].norm()) <= 1e-4

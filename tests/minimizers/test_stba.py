@@ -6,6 +6,7 @@ import json
 import subprocess
 import sys
 
+import numpy as np
 import pytest
 
 from sbax.ba import problem_from_scene
@@ -284,3 +285,32 @@ def test_dense_batches_are_wired_and_change_nothing_but_memory(ladybug_subset):
     _, one = solve(problem, base)
     _, batched = solve(problem, SolverOptions(**{**vars(base), "stba": StbaOptions(dense_batch_mb=0.05)}))
     assert [it.cost for it in batched.iterations] == [it.cost for it in one.iterations]
+
+
+def test_cluster_precision_is_wired_and_reported(ladybug_subset):
+    """``--stba-precision float32`` reaches the cluster solver (a float32 buffer), is recorded in the
+    options given (and not where float64, so other solves' summaries and fingerprints are unchanged)
+    and used, and an 8-iteration solve at Γ = 10 ends within 1e-6 of float64's cost: the float32
+    rounding of S'_k moves each step by about κ·2⁻²⁴ (``test_float32_cluster_matrices_...``), and
+    every cost and the step's acceptance are float64."""
+    from sbax.arguments import options_from_args
+    from sbax.cli import build_parser
+    from sbax.minimizers.stba import StbaDriver
+
+    args = build_parser().parse_args(["solve", str(ladybug_subset), "--method", "stba", "--stba-precision", "float32"])
+    opts = options_from_args(args)
+    assert opts.stba.cluster_precision == "float32" and opts.given()["stba_precision"] == "float32"
+    default = options_from_args(build_parser().parse_args(["solve", str(ladybug_subset), "--method", "stba"]))
+    assert default.stba.cluster_precision == "float64" and "stba_precision" not in default.given()
+    problem = problem_from_scene(read_bal(ladybug_subset))
+    driver = StbaDriver(problem, opts.clustering, opts.stba, opts.linear_solver)
+    assert driver.solver.cluster_dtype == np.float32
+    base = _small_clusters(10, iterations=8)
+    _, f64 = solve(problem_from_scene(read_bal(ladybug_subset)), base)
+    _, f32 = solve(problem_from_scene(read_bal(ladybug_subset)),
+                   SolverOptions(**{**vars(base), "stba": StbaOptions(cluster_precision="float32")}))
+    assert f32.options_used["stba_precision"].startswith("float32")
+    assert f32.final_cost == pytest.approx(f64.final_cost, rel=1e-6)
+    assert f32.final_cost != f64.final_cost  # it did run in float32
+    with pytest.raises(ValueError, match="cluster_precision"):
+        StbaOptions(cluster_precision="float16")
