@@ -28,6 +28,10 @@ from tests.conftest import DATA
 
 RTOL = 1e-7
 CHAOTIC = {"dogleg": (3, 1e-3)}  # method: (iterations held to RTOL, the tolerance after them)
+# Flags added to a run made before an option existed, to keep its arithmetic: STBA's cluster
+# matrices became float32 by default after decc1a0 (docs/stba.md, section 6), a deliberate change of
+# rounding (its costs here move by up to 2e-5), so the reference run is held in float64.
+SINCE = {"stba": ["--stba-precision", "float64"]}
 REFERENCE = json.loads((Path(__file__).resolve().parent / "data" / "reference_costs_ladybug49.json").read_text())
 
 
@@ -38,7 +42,8 @@ def test_costs_at_every_iteration_match_decc1a0(method, tmp_path):
         pytest.skip(f"real data not present: {path}")
     run = REFERENCE["runs"][method]
     report = tmp_path / "r.json"
-    assert main(["solve", str(path), *run["flags"], *REFERENCE["common_flags"], "--report-json", str(report)]) == 0
+    assert main(["solve", str(path), *run["flags"], *SINCE.get(method, []), *REFERENCE["common_flags"],
+                 "--report-json", str(report)]) == 0
     costs = [it["cost"] for it in json.loads(report.read_text())["iterations"]]
     assert len(costs) == len(run["costs"])
     exact, loose = CHAOTIC.get(method, (len(costs), RTOL))

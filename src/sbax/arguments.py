@@ -137,9 +137,9 @@ def add_solve_options(p: argparse.ArgumentParser) -> None:
     p.add_argument("--stba-batch-mb", type=NON_NEGATIVE, default=0.0, metavar="MB",
                    help="STBA: assemble and factor the dense clusters in batches of at most this many MiB sharing one "
                         "buffer, for less memory and more time (0: all at once)")
-    p.add_argument("--stba-precision", default=str(ClusterPrecision.FLOAT64), choices=values(ClusterPrecision),
+    p.add_argument("--stba-precision", default=str(ClusterPrecision.FLOAT32), choices=values(ClusterPrecision),
                    help="STBA: store and factor the dense cluster matrices in this precision (float32: half their memory; "
-                        "right-hand sides, steps and costs stay float64)")
+                        "right-hand sides, steps and costs stay float64; one cluster is float64)")
     p.add_argument("--edge-weighting", default="covisible", choices=values(EdgeWeighting),
                    help="STBA camera graph (jaccard: public code)")
     p.add_argument("--local-softmax", action="store_true", help="STBA SGC: per-cluster softmax (public code)")

@@ -103,9 +103,7 @@ class SolverOptions:
                                    if self.stba.coarse_vectors is not None else "-"),
                 "recluster": str(self.stba.recluster),
                 **({"dense_batches": f"{self.stba.dense_batch_mb:g} MiB"} if self.stba.dense_batch_mb else {}),
-                # only where it is not float64, so that other solves' summaries and fingerprints are unchanged
-                **({"stba_precision": str(self.stba.cluster_precision)}
-                   if self.stba.cluster_precision != "float64" else {}),
+                "stba_precision": str(self.stba.cluster_precision),
                 } if self.method == Method.STBA else {}),
             **({"num_clusters": str(self.decomposition.num_clusters or "-"),
                 "max_cluster_size": str(self.decomposition.max_cluster_size or "-"),

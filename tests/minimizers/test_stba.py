@@ -288,29 +288,34 @@ def test_dense_batches_are_wired_and_change_nothing_but_memory(ladybug_subset):
 
 
 def test_cluster_precision_is_wired_and_reported(ladybug_subset):
-    """``--stba-precision float32`` reaches the cluster solver (a float32 buffer), is recorded in the
-    options given (and not where float64, so other solves' summaries and fingerprints are unchanged)
-    and used, and an 8-iteration solve at Γ = 10 ends within 1e-6 of float64's cost: the float32
-    rounding of S'_k moves each step by about κ·2⁻²⁴ (``test_float32_cluster_matrices_...``), and
-    every cost and the step's acceptance are float64."""
+    """``--stba-precision`` (default float32) reaches the cluster solver (a float32 buffer where there
+    are several clusters), is recorded in the options given and used, and an 8-iteration solve at
+    Γ = 10 ends within 1e-6 of float64's cost: the float32 rounding of S'_k moves each step by about
+    κ·2⁻²⁴ (``test_float32_cluster_matrices_...``), and every cost and the step's acceptance are
+    float64. One cluster stays float64 (STBA with Γ = ∞ is LM exactly), and says so."""
     from sbax.arguments import options_from_args
     from sbax.cli import build_parser
     from sbax.minimizers.stba import StbaDriver
 
-    args = build_parser().parse_args(["solve", str(ladybug_subset), "--method", "stba", "--stba-precision", "float32"])
-    opts = options_from_args(args)
+    parse = lambda *extra: options_from_args(build_parser().parse_args(["solve", str(ladybug_subset), "--method", "stba", *extra]))  # noqa: E731
+    opts = parse()
     assert opts.stba.cluster_precision == "float32" and opts.given()["stba_precision"] == "float32"
-    default = options_from_args(build_parser().parse_args(["solve", str(ladybug_subset), "--method", "stba"]))
-    assert default.stba.cluster_precision == "float64" and "stba_precision" not in default.given()
+    f64_opts = parse("--stba-precision", "float64")
+    assert f64_opts.stba.cluster_precision == "float64" and f64_opts.given()["stba_precision"] == "float64"
     problem = problem_from_scene(read_bal(ladybug_subset))
     driver = StbaDriver(problem, opts.clustering, opts.stba, opts.linear_solver)
+    driver.solver.set_clustering(np.arange(49) % 7)
     assert driver.solver.cluster_dtype == np.float32
+    driver.solver.set_clustering(np.zeros(49, dtype=np.int64))
+    assert driver.solver.cluster_dtype == np.float64
     base = _small_clusters(10, iterations=8)
-    _, f64 = solve(problem_from_scene(read_bal(ladybug_subset)), base)
-    _, f32 = solve(problem_from_scene(read_bal(ladybug_subset)),
-                   SolverOptions(**{**vars(base), "stba": StbaOptions(cluster_precision="float32")}))
-    assert f32.options_used["stba_precision"].startswith("float32")
+    _, f32 = solve(problem_from_scene(read_bal(ladybug_subset)), base)
+    _, f64 = solve(problem_from_scene(read_bal(ladybug_subset)),
+                   SolverOptions(**{**vars(base), "stba": StbaOptions(cluster_precision="float64")}))
+    assert f32.options_used["stba_precision"] == "float32" and f64.options_used["stba_precision"] == "float64"
     assert f32.final_cost == pytest.approx(f64.final_cost, rel=1e-6)
     assert f32.final_cost != f64.final_cost  # it did run in float32
+    _, one = solve(problem_from_scene(read_bal(ladybug_subset)), _small_clusters(None, iterations=2))
+    assert one.options_used["stba_precision"].startswith("float64 (one cluster")
     with pytest.raises(ValueError, match="cluster_precision"):
         StbaOptions(cluster_precision="float16")

@@ -43,6 +43,15 @@ How the clusters are solved (``cluster_solve``):
   CHOLMOD (supernodal); its symbolic analysis is kept while the clustering of those cameras
   does not change (Γ = ∞: once per solve).
 
+Precision (``cluster_precision``; STBA's default float32, this class's float64): the dense
+cluster matrices can be stored, assembled (float64 arithmetic, each update rounded to the
+float32 entry) and factored in float32, half the buffer's bytes; the right-hand sides, the
+solutions, the point step, the model decrease and the costs stay float64. The step then moves by
+about κ·2⁻²⁴ (κ of the Jacobi-scaled S'_k), which LM's acceptance test, in float64, absorbs
+(measured in ``docs/stba.md``, section 6). A cluster whose float32 Cholesky fails is assembled
+again alone in float64 and solved so (:meth:`ClusterSchurSolver.float64_cluster`), so float32
+fails nowhere float64 succeeds. One cluster stays float64.
+
 With a single cluster (Γ = ∞) the virtual points are the physical ones and the step is
 exactly LM's.
 
@@ -90,7 +99,10 @@ MAX_SHARED_PARAMETERS = 64  # free parameters of the groups that cameras share (
 # buffer when the split step is tried and not taken); ``--stba-batch-mb`` sets it.
 DENSE_BATCH_BYTES = 0
 BATCH_CLUSTERS_PER_THREAD = 2  # at least this many clusters per thread in a batch
-# Steps of iterative refinement (residual in float64) after a float32 cluster solve.
+# Steps of iterative refinement (residual in float64, against the stored float32 matrix) after a
+# float32 cluster solve. None by default: the step's error is the float32 rounding of the stored
+# matrix, which refinement against that matrix cannot remove (measured on the 1800-point Ladybug
+# subset: the step's distance to float64's 1.45e-6 → 1.24e-6 at λ = 0.1, 2.8e-4 → 2.7e-4 at λ = 1e-4).
 CLUSTER_REFINEMENT_STEPS = 0
 
 
@@ -269,7 +281,9 @@ class ClusterSchurSolver(LinearSolver):
         at most about this many bytes (:class:`DenseBatch`; default :data:`DENSE_BATCH_BYTES`; 0: all
         at once); the step does not depend on it. ``cluster_precision``: the dense cluster matrices
         stored and factored in float64 or float32 (:func:`solve_cluster_systems`; everything else
-        stays float64), ``refinement_steps`` steps of iterative refinement after a float32 solve."""
+        stays float64; one cluster stays float64, so that it is LM's step exactly; float64 by default
+        here, the exact reference, float32 by STBA's default), ``refinement_steps`` steps of iterative
+        refinement after a float32 solve (default :data:`CLUSTER_REFINEMENT_STEPS`)."""
         self.options = options or LinearSolverOptions()
         self.model = StepModel(model)
         self.cluster_solve = ClusterSolveType(cluster_solve)
@@ -282,7 +296,8 @@ class ClusterSchurSolver(LinearSolver):
         if cluster_precision not in set(ClusterPrecision):
             raise ValueError(f"cluster_precision must be one of {[str(k) for k in ClusterPrecision]}, got {cluster_precision!r}")
         self.cluster_precision = ClusterPrecision(cluster_precision)
-        self.cluster_dtype = np.dtype(np.float32 if self.cluster_precision == ClusterPrecision.FLOAT32 else np.float64)
+        self.cluster_dtype = np.dtype(np.float64)  # of the current clustering's matrices (set by _prepare)
+        self.used_float32 = False  # a solve has factored float32 cluster matrices
         if refinement_steps < 0:
             raise ValueError(f"refinement_steps must be >= 0, got {refinement_steps}")
         self.refinement_steps = int(refinement_steps)
@@ -334,7 +349,7 @@ class ClusterSchurSolver(LinearSolver):
         self.last_split_efficiency = float("nan")
         self._sparse_key = None
         self._sparse_cache = None
-        self._dense_buffer = np.zeros(0, dtype=self.cluster_dtype)  # the dense clusters' matrices, reused across iterations
+        self._dense_buffer = np.zeros(0)  # the dense clusters' matrices, reused across iterations
         self._float64_clusters = {}  # (group, position) -> the float64 matrix of a float32 failure, for the batch in the buffer
         mask = problem.parameter_groups[self.c_name].constant_mask
         self.free = None if mask is None else ~mask.cpu().numpy().reshape(-1)
@@ -415,6 +430,10 @@ class ClusterSchurSolver(LinearSolver):
         cluster_vptr = np.searchsorted(vlab, np.arange(K + 1)).astype(np.int64)
         counts = np.diff(self.vptr)
         self.max_track = int(counts.max()) if nv else 1
+        # float32 where asked for and there are several clusters: one cluster is LM's reduced camera
+        # system, kept in float64 so that STBA with one cluster (Γ = ∞) is LM exactly
+        low = self.cluster_precision == ClusterPrecision.FLOAT32 and K > 1
+        self.cluster_dtype = np.dtype(np.float32 if low else np.float64)
         self._prepare_dense(sizes[:Kd], padded[:Kd], lab, loc, cam_sorted, cstart, cluster_vptr)
         self.sparse_vptr0 = int(cluster_vptr[Kd]) if K else 0
         self._prepare_sparse(lab, Kd, cam_sorted, cstart)
@@ -528,6 +547,7 @@ class ClusterSchurSolver(LinearSolver):
         S = self._dense_buffer[: bt.size]  # zeroed by the kernel, chunk by chunk
         self._buffer_batch = batch
         self._float64_clusters = {}
+        self.used_float32 = self.used_float32 or self.cluster_dtype == np.float32
         with numba.parallel_chunksize(1):  # the chunks handed out one at a time, the largest first (see the kernel)
             ok = cluster_schur_eliminate(x["W"], x["V"], x["r"], self.order, self.vptr, self.vpoint, self.cam, x["damp_p"],
                                          x["cn_p"], x["g_p"], self.correct, self.cam_base, self.cam_block, self.cam_ld,

@@ -42,8 +42,10 @@ class StbaOptions:
     # once, the fastest; see sbax.linear_solvers.cluster_schur.DENSE_BATCH_BYTES): memory for time.
     dense_batch_mb: float = 0.0
     # The dense clusters' matrices S'_k stored and factored in float32 (half the buffer; the
-    # right-hand sides, steps and costs stay float64; a float32 failure is redone in float64) or float64.
-    cluster_precision: ClusterPrecision = ClusterPrecision.FLOAT64
+    # right-hand sides, steps and costs stay float64; a float32 failure is redone in float64; one
+    # cluster stays float64, so that Γ = ∞ is LM exactly) or float64. float32 measured as accurate,
+    # lighter and a little faster (docs/stba.md, section 6).
+    cluster_precision: ClusterPrecision = ClusterPrecision.FLOAT32
     model: StepModel = StepModel.FULL  # which quadratic model the step quality ρ is measured against
     recluster: ReclusterRule = ReclusterRule.EVERY_ITERATION
     # The two-level step (sbax.linear_solvers.cluster_coarse): this many coarse vectors per cluster
@@ -141,11 +143,11 @@ class StbaDriver:
         """What this component ran with, for the summary's options used."""
         used = {"linear_solver": "cluster-schur", "sparse_library": self.solver.used} if self.solver.used else {
             "linear_solver": "cluster-schur"}
-        precision = getattr(self.solver, "cluster_precision", None)
-        if precision is not None and precision != ClusterPrecision.FLOAT64:
+        if getattr(self.solver, "cluster_precision", None) == ClusterPrecision.FLOAT32:
             fallbacks = self.solver.num_precision_fallbacks
-            used["stba_precision"] = str(precision) + (f" ({fallbacks} cluster factorisations in float64: not positive "
-                                                       "definite in float32)" if fallbacks else "")
+            used["stba_precision"] = ("float64 (one cluster: LM's reduced camera system)" if not self.solver.used_float32
+                                      else "float32" + (f" ({fallbacks} cluster factorisations in float64: not positive "
+                                                        "definite in float32)" if fallbacks else ""))
         return used
 
     def before_iteration(self, iteration: int, state: TrustRegionState | None, radius: float) -> float:
