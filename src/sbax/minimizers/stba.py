@@ -141,8 +141,9 @@ class StbaDriver:
 
     def used_options(self) -> dict[str, object]:
         """What this component ran with, for the summary's options used."""
-        used = {"linear_solver": "cluster-schur", "sparse_library": self.solver.used} if self.solver.used else {
-            "linear_solver": "cluster-schur"}
+        used: dict[str, object] = {"linear_solver": "cluster-schur"}
+        if self.solver.used:
+            used["sparse_library"] = self.solver.used
         if getattr(self.solver, "cluster_precision", None) == ClusterPrecision.FLOAT32:
             fallbacks = self.solver.num_precision_fallbacks
             used["stba_precision"] = ("float64 (one cluster: LM's reduced camera system)" if not self.solver.used_float32
