@@ -49,8 +49,11 @@ def problem():
 def stba_options(max_iterations=6, model="full", **execution):
     return SolverOptions(method="stba", trust_region=TrustRegionOptions(max_num_iterations=max_iterations),
                          clustering=ClusteringOptions(stochastic=StochasticClusteringOptions(max_cluster_size=10)),
-                         # the sharded solve takes the paper's split step
-                         stba=StbaOptions(model=model, coarse_vectors=None),
+                         # the sharded solve takes the paper's split step; float64 cluster matrices, since the
+                         # shards' arithmetic is held to the local solve's to RTOL, and float32 storage turns a
+                         # last-bit difference of a Jacobian entry into a float32 rounding (measured 2.7e-7 after
+                         # 6 iterations; float32 itself: tests/linear_solvers/test_cluster_schur.py)
+                         stba=StbaOptions(model=model, coarse_vectors=None, cluster_precision="float64"),
                          execution=ExecutionOptions(**execution))
 
 
