@@ -100,7 +100,7 @@ MAX_SHARED_PARAMETERS = 64  # free parameters of the groups that cameras share (
 DENSE_BATCH_BYTES = 0
 BATCH_CLUSTERS_PER_THREAD = 2  # at least this many clusters per thread in a batch
 # Steps of iterative refinement (residual in float64, against the stored float32 matrix) after a
-# float32 cluster solve. None by default: the step's error is the float32 rounding of the stored
+# float32 cluster solve; none by default: the step's error is the float32 rounding of the stored
 # matrix, which refinement against that matrix cannot remove (measured on the 1800-point Ladybug
 # subset: the step's distance to float64's 1.45e-6 → 1.24e-6 at λ = 0.1, 2.8e-4 → 2.7e-4 at λ = 1e-4).
 CLUSTER_REFINEMENT_STEPS = 0
