@@ -185,6 +185,8 @@ def _sbax_dispatchers():
 
 @pytest.mark.parametrize("extra", [[], ["--linear-solver", "iterative-schur"],
                                    ["--method", "stba", "--max-cluster-size", "10"],
+                                   # Γ = ∞: one cluster, float64 cluster matrices beside float32's default
+                                   ["--method", "stba", "--max-cluster-size", "0"],
                                    ["--method", "ddlm", "--num-clusters", "3", "--max-epochs", "2"],
                                    ["--dtype", "float32"]])
 @pytest.mark.parametrize("colmap", [False, True], ids=["bal", "colmap"])

@@ -122,6 +122,11 @@ def warm_up_solve(options, ba_options=None, scene=None) -> None:
     try:
         problem = problem_from_scene(_tiny_scene_like(scene), ba_options)
         solve(problem, _tiny_options(options))
+        if str(options.method) == "stba" and str(options.stba.cluster_precision) == "float32":
+            # float32 cluster matrices still assemble in float64 where a float32 factorisation fails
+            # and where a clustering has one cluster: those kernels' float64 signatures too
+            float64 = replace(options, stba=replace(options.stba, cluster_precision="float64"))
+            solve(problem_from_scene(_tiny_scene_like(scene), ba_options), _tiny_options(float64))
     finally:
         evaluator.COMPILED_MIN_ROWS = min_rows
         torch.set_num_threads(threads)
