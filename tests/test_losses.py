@@ -46,4 +46,4 @@ def test_corrected_gradient_is_the_robust_gradient(ladybug_subset, loss):
     grads = torch.autograd.grad(cost, [leaves[k] for k in values])
     for (k, _), ref in zip(values.items(), grads):
         assert torch.allclose(g[k], ref, rtol=1e-9, atol=1e-9 * float(ref.abs().max())), k
-    assert float(ev.cost(values)) == pytest.approx(float(cost), rel=1e-12)
+    assert float(ev.cost(values)) == pytest.approx(float(cost.detach()), rel=1e-12)
