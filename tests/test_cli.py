@@ -144,6 +144,7 @@ def test_every_enum_backed_option_offers_exactly_its_enums_values():
     from sbax.decomposition.descriptors import DescriptorType
     from sbax.decomposition.partition import SeparatorRule
     from sbax.enums import (
+        ClusterPrecision,
         DampingRule,
         DoglegType,
         LinearSolverType,
@@ -168,6 +169,7 @@ def test_every_enum_backed_option_offers_exactly_its_enums_values():
         ("solve", "--dogleg"): DoglegType, ("solve", "--linear-solver"): person_named_solvers,
         ("solve", "--preconditioner"): PreconditionerType, ("solve", "--ordering"): OrderingType,
         ("solve", "--damping"): DampingRule, ("solve", "--rotation-update"): RotationUpdate,
+        ("solve", "--stba-precision"): ClusterPrecision,
         ("check-jacobians", "--rotation-update"): RotationUpdate, ("synth", "--kind"): SceneKind,
         ("view", "--color"): Colouring, ("plot-scene", "--color"): Colouring,
     }
