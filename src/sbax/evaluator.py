@@ -23,6 +23,7 @@ import numpy as np
 import torch
 
 from sbax.chunking import num_chunks
+from sbax.hostmath import sum_of_products
 from sbax.kernels import use_kernels
 from sbax.losses import triggs_correction
 from sbax.manifolds import Manifold
@@ -334,7 +335,10 @@ def rows_dot(a: torch.Tensor, b: torch.Tensor) -> torch.Tensor:
         from sbax.kernels.products import rows_dot as compiled
 
         return torch.tensor(compiled(_host(a), _host(b), ROWS_CHUNK), dtype=a.dtype)
-    if a.shape[0] <= ROWS_CHUNK:  # one chunk: the arrays themselves (no slices; small problems call this per step)
+    small = sum_of_products(a, b)  # a small problem's: on the host, no torch call
+    if small is not None:
+        return torch.scalar_tensor(small, dtype=a.dtype)
+    if a.shape[0] <= ROWS_CHUNK:  # one chunk: the arrays themselves (no slices)
         return (a * b).sum(1).sum()
     total = None
     for s in range(0, a.shape[0], ROWS_CHUNK):
@@ -345,6 +349,9 @@ def rows_dot(a: torch.Tensor, b: torch.Tensor) -> torch.Tensor:
 
 def half_sum_of_squares(r: torch.Tensor) -> torch.Tensor:
     """½ Σ_i ‖r_i‖² of ``r [q, R]``, as :func:`rows_dot` sums it."""
+    small = sum_of_products(r, r)
+    if small is not None:
+        return torch.scalar_tensor(0.5 * small, dtype=r.dtype)
     return 0.5 * rows_dot(r, r)
 
 

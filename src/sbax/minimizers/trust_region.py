@@ -27,18 +27,18 @@ Levenberg–Marquardt, Dog-leg and STBA are strategies / linear solvers of this 
 
 from __future__ import annotations
 
-import itertools
 import logging
 import math
+import operator
 import signal
 import threading
 import time
 from typing import Any, Callable
 
-import numpy as np
 import torch
 
 from sbax.evaluator import rows_dot
+from sbax.hostmath import all_finite, floats, host, max_abs, sum_of_products
 from sbax.minimizers.options import StepAcceptance, TrustRegionOptions, TrustRegionStrategyType
 from sbax.minimizers.state import TrustRegionState
 from sbax.minimizers.strategies import DoglegStrategy, LevenbergMarquardtStrategy, TrustRegionStrategy
@@ -120,18 +120,6 @@ def _plus(problem, values, step):
     return out
 
 
-# Up to this many entries a CPU tensor's norm and finiteness are NumPy's: a torch call's overhead
-# is more than such a small array's arithmetic (most of a small solve's time is such calls).
-_SMALL = 4096
-
-
-def _small_host(v: torch.Tensor):
-    """The tensor as a flat NumPy array where it is a small CPU tensor, else None."""
-    if v.numel() <= _SMALL and v.is_cpu and not v.requires_grad:
-        return v.numpy().reshape(-1)
-    return None
-
-
 def _model_cost_change(lin, step) -> float:
     """The linear model's decrease −(r + ½ y)·y with y = J Δ, as Ceres computes it, summed as
     −(r·y + ½ y·y) per group with no [q, R] temporary beside y, and y dropped on return (not kept
@@ -145,8 +133,8 @@ def _model_cost_change(lin, step) -> float:
 def _norm(d) -> float:
     total = 0.0
     for v in d.values():
-        a = _small_host(v)
-        total += float(a @ a) if a is not None else float((v * v).sum())
+        small = sum_of_products(v, v)  # a small problem's on the host (see sbax.hostmath)
+        total += small if small is not None else float((v * v).sum())
     return math.sqrt(total)
 
 
@@ -154,7 +142,11 @@ def _distance(a, b) -> float:
     """‖a − b‖ of two points held as dicts of tensors with the same keys (Ceres's step norm)."""
     total = 0.0
     for n, v in a.items():
-        x, y = _small_host(v), _small_host(b[n])
+        fx, fy = floats(v), floats(b[n])
+        if fx is not None and fy is not None:
+            total += sum(d * d for d in map(operator.sub, fx, fy))
+            continue
+        x, y = host(v), host(b[n])
         if x is not None and y is not None:
             d = x - y
             total += float(d @ d)
@@ -164,22 +156,12 @@ def _distance(a, b) -> float:
     return math.sqrt(total)
 
 
-# Up to this many entries a CPU tensor's finiteness is checked on its Python floats (``tolist``,
-# ~2 µs for a 2-parameter block against ~9 µs through NumPy; the loop checks every step and candidate).
-_FEW = 16
-
-
 def _all_finite(d) -> bool:
     for v in d.values():
-        if v.dim() == 2 and v.numel() <= _FEW and v.is_cpu:
-            ok = all(map(math.isfinite, itertools.chain.from_iterable(v.tolist())))
-        else:
-            a = _small_host(v)
-            ok = bool(np.isfinite(a).all()) if a is not None else bool(torch.isfinite(v).all())
-        if not ok:
+        ok = all_finite(v)
+        if not (ok if ok is not None else bool(torch.isfinite(v).all())):
             return False
     return True
-
 
 
 def gradient_max_norm(problem, values, g) -> float:
@@ -190,8 +172,8 @@ def gradient_max_norm(problem, values, g) -> float:
         if name not in g or not g[name].numel():
             continue
         if group.manifold.is_euclidean:
-            a = _small_host(g[name])
-            worst = max(worst, float(np.abs(a).max()) if a is not None else float(g[name].abs().max()))
+            small = max_abs(g[name])
+            worst = max(worst, small if small is not None else float(g[name].abs().max()))
         else:
             moved = group.manifold.plus(values[name], -g[name])
             worst = max(worst, float((values[name] - moved).abs().max()))
