@@ -159,9 +159,35 @@ def test_float32_storage_solve_reaches_the_float64_cost(ladybug_subset, linear_s
     assert narrow.final_cost < 0.05 * narrow.initial_cost
 
 
+@pytest.mark.parametrize("path", [dict(), dict(correct=True), dict(max_dense_cluster_size=1), dict(cluster_solve="cholmod"),
+                                  dict(coarse_vectors=8), dict(batched=True)],
+                         ids=["dense", "corrected", "mixed", "cholmod", "two-level", "batched"])
+def test_stba_cluster_step_from_float32_storage(linearizations, path):
+    """STBA's cluster kernels read float32 blocks as they are (no float64 copy of them) and compute
+    in float64: the step, split or two-level, equals the one from the float64 blocks rounded to float32."""
+    from sbax.linear_solvers.cluster_schur import ClusterSchurSolver, jacobian_host
+
+    problem, _, narrow, rounded = linearizations
+    assert jacobian_host(narrow.groups[0].jacobians[0]).dtype == np.float32  # no widened copy
+    cn = rounded.jacobian_column_norms_squared()
+    damping = {k: torch.clamp(v, 1e-6, 1e32) * 0.1 for k, v in cn.items()}
+    labels = np.arange(problem.parameter_groups["cameras"].num_blocks) % 7
+    steps = []
+    for lin in (narrow, rounded):
+        kw = {k: v for k, v in path.items() if k != "correct"}
+        solver = ClusterSchurSolver(problem, **kw)
+        solver.set_clustering(labels)
+        solver.correct = path.get("correct", False)
+        step, summary = solver.solve(lin, damping)
+        assert summary.termination == "SUCCESS", summary.message
+        steps.append(step)
+    for k in steps[1]:
+        _close(steps[0][k], steps[1][k], rtol=1e-10)
+
+
 @pytest.mark.parametrize("method", ["stba", "ddlm"])
 def test_float32_storage_runs_stba_and_ddlm(ladybug_subset, method):
-    """STBA (its kernels get float64 copies of the blocks) and ddlm (its sub-problems take the same
+    """STBA (its kernels read the float32 blocks) and ddlm (its sub-problems take the same
     evaluator options): 3 iterations / epochs end at the float64 storage's cost to 1e-6."""
     scene = read_bal(ladybug_subset)
     from sbax.decomposition import DecompositionOptions

@@ -134,6 +134,23 @@ def test_sharded_stba_in_process_equals_partitioned_local_stba(problem, model):
     assert_same_costs(got, want)
 
 
+def test_sharded_stba_reads_float32_storage(problem):
+    """With float32 Jacobian storage the shards' cluster kernels read the float32 blocks (no float64
+    copy): 3 in-process shards follow the local solve on the same clusterings. To 1e-6, not RTOL: a
+    last-bit difference of a shard's float64 Jacobian entry can round to the other float32 neighbour."""
+    from dataclasses import replace
+
+    from sbax.evaluator import EvaluatorOptions
+
+    options = replace(stba_options(max_iterations=4), evaluator=EvaluatorOptions(jacobian_dtype=torch.float32))
+    parts = build_distributed_stba(problem, options, 3, backend="local")
+    got, summary = run_loop(problem, options, parts.evaluator, parts.solver, parts.driver)
+    want, _ = partitioned_local_stba(problem, options, parts.shard_of_camera)
+    assert summary.num_iterations == 4 and got[-1] < 0.05 * got[0]
+    assert len(got) == len(want)
+    assert np.all(np.abs(np.array(got) - np.array(want)) <= 1e-6 * np.array(want)), (got, want)
+
+
 def test_one_shard_is_local_stba(problem):
     options = stba_options(max_iterations=5)
     parts = build_distributed_stba(problem, options, 1, backend="local")

@@ -106,6 +106,17 @@ BATCH_CLUSTERS_PER_THREAD = 2  # at least this many clusters per thread in a bat
 CLUSTER_REFINEMENT_STEPS = 0
 
 
+def jacobian_host(J: torch.Tensor) -> np.ndarray:
+    """A stored Jacobian block as the cluster kernels read it: a contiguous CPU array in its own
+    dtype where that is float32 or float64 (float32 storage, ``--jacobian-dtype float32``, is read as
+    it is: the kernels widen each entry as they load it and compute in float64, the same numbers as
+    from a float64 copy of the rounded blocks, without that copy), else a float64 copy."""
+    J = J.detach()
+    if J.dtype not in (torch.float32, torch.float64):
+        J = J.to(torch.float64)
+    return J.to("cpu").contiguous().numpy()
+
+
 @dataclass(frozen=True, eq=False)
 class DenseBatch:
     """Consecutive dense clusters whose matrices S'_k are assembled, factored and used together, at
@@ -530,7 +541,7 @@ class ClusterSchurSolver(LinearSolver):
         host = lambda t: t.detach().to("cpu", torch.float64).contiguous().numpy()  # noqa: E731
         gl = lin.groups[0]
         cn = lin.jacobian_column_norms_squared()
-        return dict(W=host(gl.jacobians[self.c_pos]), V=host(gl.jacobians[self.e_pos]), r=host(gl.residuals),
+        return dict(W=jacobian_host(gl.jacobians[self.c_pos]), V=jacobian_host(gl.jacobians[self.e_pos]), r=host(gl.residuals),
                     damp_c=host(damping[self.c_name]), damp_p=host(damping[self.e_name]), cn_p=host(cn[self.e_name]),
                     g_c=host(lin.gradient[self.c_name]), g_p=host(lin.gradient[self.e_name]))
 
@@ -603,7 +614,9 @@ class ClusterSchurSolver(LinearSolver):
         v0 = self.sparse_vptr0
         order, ptr = sp_["order"], sp_["ptr"]
         V = x["V"]
-        vv = np.einsum("qrd,qrd->qd", V[order], V[order])
+        Vo = V[order].astype(np.float64, copy=False)  # float32 storage: the sums in float64, as the kernels' are
+        vv = np.einsum("qrd,qrd->qd", Vo, Vo)
+        del Vo
         cn_v = np.add.reduceat(vv, ptr[:-1], axis=0)
         vp = self.vpoint[v0:]
         cn_p, damp_p = x["cn_p"][vp], x["damp_p"][vp]
