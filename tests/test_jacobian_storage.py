@@ -165,7 +165,8 @@ def test_float32_storage_solve_reaches_the_float64_cost(ladybug_subset, linear_s
 def test_stba_cluster_step_from_float32_storage(linearizations, path):
     """STBA's cluster kernels read float32 blocks as they are (no float64 copy of them) and compute
     in float64: the step, split or two-level, equals the one from the float64 blocks rounded to float32."""
-    from sbax.linear_solvers.cluster_schur import ClusterSchurSolver, jacobian_host
+    from sbax.linear_solvers.cluster_schur import ClusterSchurSolver
+    from sbax.linear_solvers.schur import jacobian_host
 
     problem, _, narrow, rounded = linearizations
     assert jacobian_host(narrow.groups[0].jacobians[0]).dtype == np.float32  # no widened copy

@@ -162,16 +162,12 @@ def _engine_backward(out: torch.Tensor, seed: torch.Tensor, inputs: list[torch.T
 
 def _grad_of_scalar(out: torch.Tensor, inputs: list[torch.Tensor]):
     """``torch.autograd.grad(out, inputs, allow_unused=True)`` of a scalar ``out``: the autograd
-    engine's own call, as ``grad`` makes it after its checks of the arguments (~75 µs on a 2-core
-    EPYC, a fifth of a small residual's whole Jacobian pass); ``grad`` itself for tensor subclasses
-    (whose ``__torch_function__`` it honours) and where that call is not there (another torch)."""
-    engine = getattr(getattr(torch.autograd, "Variable", None), "_execution_engine", None)
-    if engine is not None and type(out) is torch.Tensor and all(type(t) is torch.Tensor for t in inputs):
-        try:
-            return engine.run_backward((out,), (torch.ones_like(out),), False, False, tuple(inputs), True, False)
-        except TypeError:  # another signature
-            pass
-    return torch.autograd.grad(out, inputs, allow_unused=True)
+    engine's own call (:func:`_engine_backward` with a seed of one), as ``grad`` makes it after its
+    checks of the arguments (~75 µs on a 2-core EPYC, a fifth of a small residual's whole Jacobian
+    pass); ``grad`` itself for tensor subclasses (whose ``__torch_function__`` it honours) and where
+    that call is not there (another torch)."""
+    grads = _engine_backward(out, torch.ones_like(out), inputs)
+    return grads if grads is not None else torch.autograd.grad(out, inputs, allow_unused=True)
 
 
 def autodiff_of(function) -> AutodiffResidual:

@@ -55,7 +55,8 @@ import torch
 from sbax.clustering import ModularityType, StochasticClusteringOptions, camera_graph, stochastic_graph_clustering
 from sbax.evaluator import EvaluatorOptions, widened
 from sbax.linear_solvers.base import LinearSolver, LinearSolverOptions, LinearSolverSummary, LinearSolverTermination
-from sbax.linear_solvers.cluster_schur import ClusterSchurSolver, ClusterSolveType, StepModel, jacobian_host
+from sbax.linear_solvers.cluster_schur import ClusterSchurSolver, ClusterSolveType, StepModel
+from sbax.linear_solvers.schur import float64_host, jacobian_host
 from sbax.minimizers.stba import StbaDriver
 from sbax.problem import Problem
 
@@ -284,7 +285,7 @@ class ShardWorker:
         self.solver.correct = bool(correct)
         lin = self.lin
         gl = lin.groups[0]
-        host = lambda t: t.detach().to("cpu", torch.float64).contiguous().numpy()  # noqa: E731
+        host = float64_host
         point_terms = np.asarray(point_terms, dtype=np.float64)
         x = dict(W=jacobian_host(gl.jacobians[self.c_pos]), V=jacobian_host(gl.jacobians[self.e_pos]), r=host(gl.residuals),
                  damp_c=np.asarray(damp_c, dtype=np.float64), damp_p=np.ascontiguousarray(point_terms[:, 0:3]),

@@ -88,7 +88,7 @@ from sbax.linear_solvers.base import (
     LinearSolverTermination,
     TangentLayout,
 )
-from sbax.linear_solvers.schur import HAVE_CHOLMOD, _cholmod, symmetric_block_csc
+from sbax.linear_solvers.schur import HAVE_CHOLMOD, _cholmod, float64_host, jacobian_host, symmetric_block_csc
 
 MAX_SHARED_PARAMETERS = 64  # free parameters of the groups that cameras share (a few Jacobian products each per step)
 # The dense clusters can be assembled and used in batches whose matrices fill at most this many
@@ -104,17 +104,6 @@ BATCH_CLUSTERS_PER_THREAD = 2  # at least this many clusters per thread in a bat
 # matrix, which refinement against that matrix cannot remove (measured on the 1800-point Ladybug
 # subset: the step's distance to float64's 1.45e-6 → 1.24e-6 at λ = 0.1, 2.8e-4 → 2.7e-4 at λ = 1e-4).
 CLUSTER_REFINEMENT_STEPS = 0
-
-
-def jacobian_host(J: torch.Tensor) -> np.ndarray:
-    """A stored Jacobian block as the cluster kernels read it: a contiguous CPU array in its own
-    dtype where that is float32 or float64 (float32 storage, ``--jacobian-dtype float32``, is read as
-    it is: the kernels widen each entry as they load it and compute in float64, the same numbers as
-    from a float64 copy of the rounded blocks, without that copy), else a float64 copy."""
-    J = J.detach()
-    if J.dtype not in (torch.float32, torch.float64):
-        J = J.to(torch.float64)
-    return J.to("cpu").contiguous().numpy()
 
 
 @dataclass(frozen=True, eq=False)
@@ -538,7 +527,7 @@ class ClusterSchurSolver(LinearSolver):
     # One solve
 
     def _inputs(self, lin, damping):
-        host = lambda t: t.detach().to("cpu", torch.float64).contiguous().numpy()  # noqa: E731
+        host = float64_host
         gl = lin.groups[0]
         cn = lin.jacobian_column_norms_squared()
         return dict(W=jacobian_host(gl.jacobians[self.c_pos]), V=jacobian_host(gl.jacobians[self.e_pos]), r=host(gl.residuals),

@@ -352,6 +352,19 @@ class SchurStructure:
 _KERNEL_BLOCK_DTYPES = (torch.float32, torch.float64)
 
 
+def float64_host(t: torch.Tensor) -> np.ndarray:
+    """A tensor as a contiguous float64 CPU array (a copy only where it is not one already)."""
+    return t.detach().to("cpu", torch.float64).contiguous().numpy()
+
+
+def jacobian_host(J: torch.Tensor) -> np.ndarray:
+    """Stored Jacobian blocks as the compiled kernels read them: a contiguous CPU array in their own
+    dtype where that is float64 or float32 (float32 storage, ``--jacobian-dtype float32``: the kernels
+    widen every entry they read and compute in float64, the same numbers as from a float64 copy of
+    the rounded blocks, without that copy), else a float64 copy."""
+    return J.detach().to("cpu").contiguous().numpy() if J.dtype in _KERNEL_BLOCK_DTYPES else float64_host(J)
+
+
 def eliminate(structure: SchurStructure, lin, damping, num_threads: int = 2):
     """Runs the elimination kernel. Returns (S_flat, rhs, Cinv [n, e, e], g_e [n, e], ok) in NumPy."""
     from sbax.kernels.schur import schur_eliminate, schur_eliminate_ba
@@ -359,11 +372,10 @@ def eliminate(structure: SchurStructure, lin, damping, num_threads: int = 2):
     gl = lin.groups[0]
     # CHOLMOD runs on the CPU in float64: tensors on another device or in float32 are copied. The
     # Jacobian blocks go to the kernel as stored (float64 or float32: it widens every entry it reads).
-    host = lambda t: t.detach().to("cpu", torch.float64).contiguous().numpy()  # noqa: E731
-    blocks = lambda t: t.detach().to("cpu").contiguous().numpy() if t.dtype in _KERNEL_BLOCK_DTYPES else host(t)  # noqa: E731
-    W = blocks(gl.jacobians[structure.f_pos[0]] if len(structure.f_pos) == 1
-               else torch.cat([gl.jacobians[k] for k in structure.f_pos], -1))
-    V = blocks(gl.jacobians[structure.e_pos])
+    host = float64_host
+    W = jacobian_host(gl.jacobians[structure.f_pos[0]] if len(structure.f_pos) == 1
+                      else torch.cat([gl.jacobians[k] for k in structure.f_pos], -1))
+    V = jacobian_host(gl.jacobians[structure.e_pos])
     r = host(gl.residuals)
     damp_e = host(damping[structure.e_name])
     chunks = num_chunks(structure.num_points, num_threads, parallel_from=MIN_PARALLEL_POINTS)

@@ -26,6 +26,7 @@ from dataclasses import dataclass, replace
 import numpy as np
 import torch
 
+from sbax.hostmath import SMALL
 from sbax.linear_solvers.base import LinearSolverSummary, LinearSolverTermination, dot
 from sbax.minimizers.options import DampingRule, DoglegType, TrustRegionOptions
 
@@ -67,13 +68,10 @@ class TrustRegionStrategy:
         return {n: torch.clamp(cn[n] * squared[n], o.min_lm_diagonal, o.max_lm_diagonal) for n in cn}
 
 
-# Up to this many entries a CPU tensor's elementwise arithmetic here is NumPy's (the same IEEE
-# operations, so the same numbers): a torch call costs more than such a small array's arithmetic.
-_SMALL = 4096
-
-
 def _small(t: torch.Tensor) -> bool:
-    return t.numel() <= _SMALL and t.is_cpu
+    """Up to :data:`sbax.hostmath.SMALL` entries a CPU tensor's elementwise arithmetic here is NumPy's
+    (the same IEEE operations, so the same numbers): a torch call costs more than such a small array's."""
+    return t.numel() <= SMALL and t.is_cpu
 
 
 def _unit_damping(cn: torch.Tensor, s: torch.Tensor, lo: float, hi: float) -> torch.Tensor:
