@@ -147,6 +147,19 @@ def _trust_region_plan(problem, options, given, callbacks, state_callbacks, line
     return MethodPlan(Method(options.method), options, minimizer, used, components)
 
 
+def _stba_jacobian_storage(problem, options, driver):
+    """STBA's default Jacobian storage: float32 for float64 parameters where the clustering splits the
+    cameras (Γ below their number; its kernels read the blocks as stored, docs/memory.md), so that its
+    peak is at most LM iterative Schur's; the parameters' dtype where it is one cluster (STBA is then
+    LM) or where the options name a storage (``EvaluatorOptions.jacobian_dtype``)."""
+    gamma = options.clustering.max_cluster_size
+    first = next(iter(problem.parameter_groups.values())).values
+    if (options.evaluator.jacobian_dtype is not None or driver.single or not gamma or gamma >= driver.num_cameras
+            or first.dtype != torch.float64):
+        return options
+    return replace(options, evaluator=replace(options.evaluator, jacobian_dtype=torch.float32))
+
+
 def _stba_plan(problem, options, given, callbacks, state_callbacks, before_iteration) -> MethodPlan:
     """STBA: the loop, the cluster-diagonal solver and the clustering hook; sharded with ``--executor ray``."""
     options = replace(options, linear_solver=replace(options_for(problem, options.linear_solver),
@@ -170,8 +183,9 @@ def _stba_plan(problem, options, given, callbacks, state_callbacks, before_itera
         closers.append(parts.close)
         evaluator, driver, components = parts.evaluator, parts.driver, [parts]
     else:
-        evaluator = _evaluator(problem, options)
         driver = StbaDriver(problem, options.clustering, options.stba, options.linear_solver, holds_radius=holds_radius)
+        options = _stba_jacobian_storage(problem, options, driver)
+        evaluator = _evaluator(problem, options)
         components = [driver]
     minimizer = TrustRegionMinimizer(problem, evaluator, driver.solver, options.trust_region, callbacks,
                                      before_iteration or driver.before_iteration, state_callbacks=state_callbacks,
