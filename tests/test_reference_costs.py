@@ -30,8 +30,9 @@ RTOL = 1e-7
 CHAOTIC = {"dogleg": (3, 1e-3)}  # method: (iterations held to RTOL, the tolerance after them)
 # Flags added to a run made before an option existed, to keep its arithmetic: STBA's cluster
 # matrices became float32 by default after decc1a0 (docs/stba.md, section 6), a deliberate change of
-# rounding (its costs here move by up to 2e-5), so the reference run is held in float64.
-SINCE = {"stba": ["--stba-precision", "float64"]}
+# rounding (its costs here move by up to 2e-5), and so did its Jacobian storage where it clusters
+# (docs/memory.md), so the reference run is held in float64 for both.
+SINCE = {"stba": ["--stba-precision", "float64", "--jacobian-dtype", "float64"]}
 REFERENCE = json.loads((Path(__file__).resolve().parent / "data" / "reference_costs_ladybug49.json").read_text())
 
 

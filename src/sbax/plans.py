@@ -147,15 +147,20 @@ def _trust_region_plan(problem, options, given, callbacks, state_callbacks, line
     return MethodPlan(Method(options.method), options, minimizer, used, components)
 
 
-def _stba_jacobian_storage(problem, options, driver):
+def _stba_jacobian_storage(problem, options):
     """STBA's default Jacobian storage: float32 for float64 parameters where the clustering splits the
     cameras (Γ below their number; its kernels read the blocks as stored, docs/memory.md), so that its
     peak is at most LM iterative Schur's; the parameters' dtype where it is one cluster (STBA is then
-    LM) or where the options name a storage (``EvaluatorOptions.jacobian_dtype``)."""
+    LM) or where the options name a storage (``EvaluatorOptions.jacobian_dtype``). Local and sharded
+    STBA resolve it alike."""
     gamma = options.clustering.max_cluster_size
-    first = next(iter(problem.parameter_groups.values())).values
-    if (options.evaluator.jacobian_dtype is not None or driver.single or not gamma or gamma >= driver.num_cameras
-            or first.dtype != torch.float64):
+    rg = problem.residual_groups[0] if problem.residual_groups else None
+    cameras = [n for n in (rg.arguments if rg is not None else ()) if n != problem.eliminate]
+    if options.evaluator.jacobian_dtype is not None or not gamma or problem.eliminate is None or not cameras:
+        return options
+    groups = problem.parameter_groups
+    # the clustered group: the camera-side argument with the most blocks (ClusterSchurSolver's rule)
+    if gamma >= max(groups[n].num_blocks for n in cameras) or any(g.values.dtype != torch.float64 for g in groups.values()):
         return options
     return replace(options, evaluator=replace(options.evaluator, jacobian_dtype=torch.float32))
 
@@ -164,6 +169,10 @@ def _stba_plan(problem, options, given, callbacks, state_callbacks, before_itera
     """STBA: the loop, the cluster-diagonal solver and the clustering hook; sharded with ``--executor ray``."""
     options = replace(options, linear_solver=replace(options_for(problem, options.linear_solver),
                                                      type=LinearSolverType.CLUSTER_SCHUR))
+    resolved = _stba_jacobian_storage(problem, options)
+    if resolved is not options:
+        given = {**given, "jacobian_dtype": "float32 (STBA's default where it clusters)"}
+    options = resolved
     holds_radius = options.trust_region.strategy == TrustRegionStrategyType.LEVENBERG_MARQUARDT
     closers: list[Callable[[], None]] = []
     executor = None
@@ -184,7 +193,6 @@ def _stba_plan(problem, options, given, callbacks, state_callbacks, before_itera
         evaluator, driver, components = parts.evaluator, parts.driver, [parts]
     else:
         driver = StbaDriver(problem, options.clustering, options.stba, options.linear_solver, holds_radius=holds_radius)
-        options = _stba_jacobian_storage(problem, options, driver)
         evaluator = _evaluator(problem, options)
         components = [driver]
     minimizer = TrustRegionMinimizer(problem, evaluator, driver.solver, options.trust_region, callbacks,

@@ -31,7 +31,7 @@ from sbax.distributed.stba import (
     make_shards,
     refine_labels,
 )
-from sbax.evaluator import Evaluator
+from sbax.evaluator import Evaluator, EvaluatorOptions
 from sbax.io.formats import load_scene
 from sbax.minimizers import TrustRegionMinimizer, TrustRegionOptions
 from sbax.minimizers.stba import StbaOptions
@@ -52,8 +52,10 @@ def stba_options(max_iterations=6, model="full", **execution):
                          # the sharded solve takes the paper's split step; float64 cluster matrices, since the
                          # shards' arithmetic is held to the local solve's to RTOL, and float32 storage turns a
                          # last-bit difference of a Jacobian entry into a float32 rounding (measured 2.7e-7 after
-                         # 6 iterations; float32 itself: tests/linear_solvers/test_cluster_schur.py)
+                         # 6 iterations; float32 itself: tests/linear_solvers/test_cluster_schur.py), and float64
+                         # Jacobian storage (STBA's default where it clusters is float32) for the same reason
                          stba=StbaOptions(model=model, coarse_vectors=None, cluster_precision="float64"),
+                         evaluator=EvaluatorOptions(jacobian_dtype=torch.float64),
                          execution=ExecutionOptions(**execution))
 
 
@@ -139,8 +141,6 @@ def test_sharded_stba_reads_float32_storage(problem):
     copy): 3 in-process shards follow the local solve on the same clusterings. To 1e-6, not RTOL: a
     last-bit difference of a shard's float64 Jacobian entry can round to the other float32 neighbour."""
     from dataclasses import replace
-
-    from sbax.evaluator import EvaluatorOptions
 
     options = replace(stba_options(max_iterations=4), evaluator=EvaluatorOptions(jacobian_dtype=torch.float32))
     parts = build_distributed_stba(problem, options, 3, backend="local")

@@ -8,9 +8,11 @@ import sys
 
 import numpy as np
 import pytest
+import torch
 
 from sbax.ba import problem_from_scene
 from sbax.clustering import ClusteringOptions, StochasticClusteringOptions
+from sbax.evaluator import EvaluatorOptions
 from sbax.io.bal import read_bal
 from sbax.minimizers import TrustRegionOptions
 from sbax.minimizers.stba import StbaOptions
@@ -127,6 +129,9 @@ def _lm_final(problem, iterations=100):
     _, s = solve(problem, SolverOptions(trust_region=TrustRegionOptions(max_num_iterations=iterations),
                                         execution=ONE_THREAD))
     return s.final_cost
+
+
+F64_STORAGE = EvaluatorOptions(jacobian_dtype=torch.float64)
 
 
 def _small_clusters(gamma, iterations=100, seed=0, **stba):
@@ -308,7 +313,8 @@ def test_cluster_precision_is_wired_and_reported(ladybug_subset):
     assert driver.solver.cluster_dtype == np.float32
     driver.solver.set_clustering(np.zeros(49, dtype=np.int64))
     assert driver.solver.cluster_dtype == np.float64
-    base = _small_clusters(10, iterations=8)
+    # float64 Jacobian storage in both (STBA's default where it clusters is float32: its own test below)
+    base = SolverOptions(**{**vars(_small_clusters(10, iterations=8)), "evaluator": F64_STORAGE})
     _, f32 = solve(problem_from_scene(read_bal(ladybug_subset)), base)
     _, f64 = solve(problem_from_scene(read_bal(ladybug_subset)),
                    SolverOptions(**{**vars(base), "stba": StbaOptions(cluster_precision="float64")}))
@@ -319,3 +325,31 @@ def test_cluster_precision_is_wired_and_reported(ladybug_subset):
     assert one.options_used["stba_precision"].startswith("float64 (one cluster")
     with pytest.raises(ValueError, match="cluster_precision"):
         StbaOptions(cluster_precision="float16")
+
+
+def test_float32_jacobian_storage_is_the_default_where_stba_clusters(ladybug_subset):
+    """Where the clustering splits the cameras (Γ below their number) STBA stores the Jacobian blocks
+    in float32 unless a storage is named (its kernels read them as stored: the peak memory at most LM
+    iterative Schur's, docs/memory.md), and says so in the options used; one cluster (Γ = ∞, STBA is
+    then LM) and a named ``--jacobian-dtype float64`` stay float64. Γ = 10, 8 iterations: the final
+    cost within 1e-5 of float64 storage's (measured 1.3e-6 here: the float32 rounding of each
+    Jacobian entry moves the step by about 2⁻²⁴ relative; the cost is float64 in both)."""
+    from sbax.arguments import options_from_args
+    from sbax.cli import build_parser
+
+    parse = lambda *extra: options_from_args(build_parser().parse_args(["solve", str(ladybug_subset), "--method", "stba", *extra]))  # noqa: E731
+    assert parse().evaluator.jacobian_dtype is None  # resolved by the plan, which knows the cameras
+    assert parse("--jacobian-dtype", "float64").evaluator.jacobian_dtype == torch.float64
+    assert parse("--jacobian-dtype", "float64").given()["jacobian_dtype"] == "float64"
+    base = _small_clusters(10, iterations=8)
+    _, narrow = solve(problem_from_scene(read_bal(ladybug_subset)), base)
+    _, wide = solve(problem_from_scene(read_bal(ladybug_subset)),
+                    SolverOptions(**{**vars(base), "evaluator": F64_STORAGE}))
+    assert narrow.options_used["jacobian_dtype"].startswith("float32")
+    assert wide.options_used["jacobian_dtype"] == "float64"
+    assert narrow.final_cost == pytest.approx(wide.final_cost, rel=1e-5)
+    assert narrow.final_cost != wide.final_cost  # it did store float32
+    _, one = solve(problem_from_scene(read_bal(ladybug_subset)), _small_clusters(None, iterations=2))
+    assert "jacobian_dtype" not in one.options_used
+    _, many = solve(problem_from_scene(read_bal(ladybug_subset)), _small_clusters(49, iterations=2))
+    assert "jacobian_dtype" not in many.options_used  # Γ at the number of cameras: one cluster

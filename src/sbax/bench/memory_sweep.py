@@ -23,15 +23,15 @@ from sbax.io._text import atomic_output
 SWEEP = (("memory-seq-100", 100), ("memory-seq-300", 300), ("memory-seq-1000", 1000), ("memory-seq-3000", 3000))
 EXTRA = ("community-2000-1m",)  # the community-photo scene (not in the fit)
 SOLVERS = ("sbax-lm-iterative-schur", "sbax-lm-sparse-schur", "sbax-lm-iterative-schur-f32j", "sbax-lm-sparse-schur-f32j",
-           "sbax-stba", "sbax-stba-b16", "sbax-stba-f32j", "sbax-ddlm", "ceres-iterative-schur", "ceres-sparse-schur")
+           "sbax-stba", "sbax-stba-b16", "sbax-stba-f64j", "sbax-ddlm", "ceres-iterative-schur", "ceres-sparse-schur")
 # The ratios: (sbax solver, its Ceres peer or sbax reference, the bound on the ratio); the
-# float32-storage runs (--jacobian-dtype float32) against the same peers
+# float32-storage runs (--jacobian-dtype float32) against the same peers. STBA stores float32 by
+# default where it clusters; sbax-stba-f64j (float64 storage) is there to show what that saves.
 BOUNDS = (("sbax-lm-iterative-schur", "ceres-iterative-schur", 1.1),
           ("sbax-lm-sparse-schur", "ceres-sparse-schur", 1.1),
           ("sbax-lm-iterative-schur-f32j", "ceres-iterative-schur", 1.1),
           ("sbax-lm-sparse-schur-f32j", "ceres-sparse-schur", 1.1),
-          ("sbax-stba", "sbax-lm-iterative-schur", 1.0), ("sbax-stba-b16", "sbax-lm-iterative-schur", 1.0),
-          ("sbax-stba-f32j", "sbax-lm-iterative-schur", 1.0))
+          ("sbax-stba", "sbax-lm-iterative-schur", 1.0), ("sbax-stba-b16", "sbax-lm-iterative-schur", 1.0))
 
 
 def process_costs(sbax: list[str], ladybug: Path, env: dict, runs: int = 5) -> list[dict]:

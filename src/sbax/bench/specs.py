@@ -174,8 +174,8 @@ for _s in (
     SolverSpec("ceres-dogleg", "ceres", "Ceres Dog-leg (traditional), SPARSE_SCHUR",
                ceres_options={"linear_solver": "sparse_schur", "trust_region": "dogleg"}, family="dogleg"),
     SolverSpec("sbax-stba", "sbax", "sbax STBA (stochastic graph clustering, Γ = 100, correction)", ("--method", "stba")),
-    SolverSpec("sbax-stba-f32j", "sbax", "sbax STBA, float32 Jacobian blocks (--jacobian-dtype float32: its cluster kernels "
-               "read them as stored)", ("--method", "stba", "--jacobian-dtype", "float32")),
+    SolverSpec("sbax-stba-f64j", "sbax", "sbax STBA, float64 Jacobian blocks (--jacobian-dtype float64; its default where "
+               "it clusters is float32, which its cluster kernels read as stored)", ("--method", "stba", "--jacobian-dtype", "float64")),
     SolverSpec("sbax-stba-b16", "sbax", "sbax STBA, the dense clusters in 16 MiB batches (--stba-batch-mb 16: less memory, "
                "more time)", ("--method", "stba", "--stba-batch-mb", "16")),
     SolverSpec("sbax-stba-fixed", "sbax", "sbax STBA, one clustering drawn once (STBA-fixed)",
