@@ -198,8 +198,9 @@ def add_solve_options(p: argparse.ArgumentParser) -> None:
     p.add_argument("--dtype", default="float64", choices=["float64", "float32"],
                    help="floating-point type of the solve")
     p.add_argument("--jacobian-dtype", default=None, choices=["float64", "float32"],
-                   help="storage of the Jacobian blocks (None: --dtype); float32 with --dtype float64 halves "
-                        "their memory, every product still accumulating in float64 (docs/memory.md)")
+                   help="storage of the Jacobian blocks (None: --dtype, and float32 for --method stba where it "
+                        "clusters); float32 with --dtype float64 halves their memory, every product still "
+                        "accumulating in float64 (docs/memory.md)")
     p.add_argument("--threads", type=THREADS, default=2, help="threads of the compiled kernels, torch and CHOLMOD")
     p.add_argument("--output",
                    help="write the refined problem here (in the input's format unless the suffix or an existing "
