@@ -158,6 +158,10 @@ def test_ctrl_c_in_the_loop_keeps_the_best_point(scene):
 SOLVE_ARGS = ["--max-iterations", "10", "--function-tolerance", "1e-14", "--verbose", "0", "--no-progress"]
 
 
+def _default_sigint() -> None:
+    signal.signal(signal.SIGINT, signal.SIG_DFL)
+
+
 def _sbax(*args, **kw):
     return subprocess.Popen([sys.executable, "-m", "sbax.cli", *map(str, args)], stdout=subprocess.PIPE,
                             stderr=subprocess.PIPE, text=True, **kw)
@@ -223,7 +227,10 @@ def test_sigint_ends_cleanly_and_keeps_the_best_point(unbroken, tmp_path):
     path = require(LADYBUG_SUBSET)
     ck = tmp_path / "ck"
     out = tmp_path / "out.txt"
-    proc = _sbax("solve", path, *SOLVE_ARGS, "--checkpoint", ck, "--report-json", tmp_path / "r.json", "--output", out)
+    # SIGINT at its default in the child: a test run started in the background by a shell without job
+    # control inherits it ignored, and sbax rightly leaves an ignored Ctrl-C ignored
+    proc = _sbax("solve", path, *SOLVE_ARGS, "--checkpoint", ck, "--report-json", tmp_path / "r.json", "--output", out,
+                 preexec_fn=_default_sigint)
     _wait_for_checkpoint(proc, ck, 3, poll_s=0.005)
     # Stopped first, so the signal lands while the loop runs: iterations of ~30 ms would otherwise
     # often finish the solve before it (the test skipped itself then).
