@@ -30,10 +30,10 @@ def test_fit_recovers_slope_and_intercept():
 
 def test_render_and_plot(tmp_path):
     recs = _records(400.0, 700.0, "sbax-lm-iterative-schur") + _records(800.0, 40.0, "ceres-iterative-schur")
-    recs.append({"problem": "community-2000-1m", "solver": "sbax-lm-iterative-schur", "status": "ok",
-                 "report": {"peak_rss_mb": 1200.0, "num_observations": 1_115_856}})
-    recs.append({"problem": "community-2000-1m", "solver": "ceres-iterative-schur", "status": "ok",
-                 "report": {"peak_rss_mb": 1000.0, "num_observations": 1_115_856}})
+    recs.append({"problem": mem.EXTRA[0], "solver": "sbax-lm-iterative-schur", "status": "ok",
+                 "report": {"peak_rss_mb": 1200.0, "num_observations": 1_267_722}})
+    recs.append({"problem": mem.EXTRA[0], "solver": "ceres-iterative-schur", "status": "ok",
+                 "report": {"peak_rss_mb": 1000.0, "num_observations": 1_267_722}})
     text = mem.render(recs, ["docs/bench/memory-memory.png"])
     assert "| `sbax-lm-iterative-schur` | 400 | 700 | 4 |" in text
     assert "| `ceres-iterative-schur` | 800 | 40 | 4 |" in text

@@ -21,7 +21,7 @@ from sbax.io._text import atomic_output
 
 # (name, cameras): sequential scenes of about 1000 observations per camera (225 points per camera)
 SWEEP = (("memory-seq-100", 100), ("memory-seq-300", 300), ("memory-seq-1000", 1000), ("memory-seq-3000", 3000))
-EXTRA = ("community-2000-1m",)  # the community-photo scene (not in the fit)
+EXTRA = ("community-2000-1270k",)  # the community-photo scene, 1.27M observations (not in the fit)
 SOLVERS = ("sbax-lm-iterative-schur", "sbax-lm-sparse-schur", "sbax-lm-iterative-schur-f32j", "sbax-lm-sparse-schur-f32j",
            "sbax-stba", "sbax-stba-b16", "sbax-stba-f64j", "sbax-ddlm", "ceres-iterative-schur", "ceres-sparse-schur")
 # The ratios: (sbax solver, its Ceres peer or sbax reference, the bound on the ratio); the
@@ -179,7 +179,7 @@ def plot(records: Sequence[Mapping], out_dir: str | Path) -> list[str]:
                 ax.plot([q / 1e6], [m], marker="*", markersize=12, color=line.get_color(), linestyle="none")
     ax.set_xlabel("observations (millions)")
     ax.set_ylabel("peak resident memory (MB)")
-    ax.set_title("peak memory against observations (lines: sequential scenes; ★: community-2000-1m)")
+    ax.set_title("peak memory against observations (lines: sequential scenes; ★: community-2000-1270k)")
     ax.grid(alpha=0.3)
     ax.legend(fontsize=8)
     fig.tight_layout()

@@ -121,6 +121,10 @@ for _p in (
     ProblemSpec("community-2000-1m", "synthetic community, 2000 cameras / ~1.1M observations, BAL-like start",
                 synth_args=("--kind", "community", "--cameras", "2000", "--points", "230000", "--seed", "3"),
                 point_sigma=_SIGMA_BAL, camera_sigma=_SIGMA_BAL),
+    # issue 18's community-photo scene: 2000 cameras, 1.27M observations (1,267,722)
+    ProblemSpec("community-2000-1270k", "synthetic community, 2000 cameras / ~1.27M observations, BAL-like start",
+                synth_args=("--kind", "community", "--cameras", "2000", "--points", "262000", "--seed", "3"),
+                point_sigma=_SIGMA_BAL, camera_sigma=_SIGMA_BAL),
     ProblemSpec("sequential-2000-1m", "synthetic sequential (a long street), 2000 cameras / ~1.2M observations, BAL-like start",
                 synth_args=("--kind", "sequential", "--cameras", "2000", "--points", "250000", "--seed", "3"),
                 point_sigma=_SIGMA_BAL, camera_sigma=_SIGMA_BAL),
