@@ -192,8 +192,8 @@ def _stba_plan(problem, options, given, callbacks, state_callbacks, before_itera
         closers.append(parts.close)
         evaluator, driver, components = parts.evaluator, parts.driver, [parts]
     else:
-        driver = StbaDriver(problem, options.clustering, options.stba, options.linear_solver, holds_radius=holds_radius)
         evaluator = _evaluator(problem, options)
+        driver = StbaDriver(problem, options.clustering, options.stba, options.linear_solver, holds_radius=holds_radius)
         components = [driver]
     minimizer = TrustRegionMinimizer(problem, evaluator, driver.solver, options.trust_region, callbacks,
                                      before_iteration or driver.before_iteration, state_callbacks=state_callbacks,
