@@ -278,8 +278,9 @@ def options_from_args(args):
 
     # storage in the parameters' own dtype is the default (None), so that naming it changes no fingerprint
     # (STBA's default is float32 where it clusters, so there a named float64 is kept)
-    same = args.jacobian_dtype in (None, getattr(args, "dtype", "float64")) and str(args.method) != "stba"
-    stored = None if same or args.jacobian_dtype is None else args.jacobian_dtype
+    stored = args.jacobian_dtype
+    if stored == getattr(args, "dtype", "float64") and str(args.method) != "stba":
+        stored = None
     evaluator = EvaluatorOptions(jacobian_dtype=None if stored is None else getattr(torch, stored))
     return SolverOptions(method=args.method, seed=args.seed, trust_region=tr, linear_solver=ls, execution=execution,
                          evaluator=evaluator,

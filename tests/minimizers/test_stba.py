@@ -292,17 +292,23 @@ def test_dense_batches_are_wired_and_change_nothing_but_memory(ladybug_subset):
     assert [it.cost for it in batched.iterations] == [it.cost for it in one.iterations]
 
 
+def _stba_options_parser(path):
+    """``parse(*flags)``: the SolverOptions of ``sbax solve path --method stba *flags``."""
+    from sbax.arguments import options_from_args
+    from sbax.cli import build_parser
+
+    return lambda *extra: options_from_args(build_parser().parse_args(["solve", str(path), "--method", "stba", *extra]))
+
+
 def test_cluster_precision_is_wired_and_reported(ladybug_subset):
     """``--stba-precision`` (default float32) reaches the cluster solver (a float32 buffer where there
     are several clusters), is recorded in the options given and used, and an 8-iteration solve at
     Γ = 10 ends within 1e-6 of float64's cost: the float32 rounding of S'_k moves each step by about
     κ·2⁻²⁴ (``test_float32_cluster_matrices_...``), and every cost and the step's acceptance are
     float64. One cluster stays float64 (STBA with Γ = ∞ is LM exactly), and says so."""
-    from sbax.arguments import options_from_args
-    from sbax.cli import build_parser
     from sbax.minimizers.stba import StbaDriver
 
-    parse = lambda *extra: options_from_args(build_parser().parse_args(["solve", str(ladybug_subset), "--method", "stba", *extra]))  # noqa: E731
+    parse = _stba_options_parser(ladybug_subset)
     opts = parse()
     assert opts.stba.cluster_precision == "float32" and opts.given()["stba_precision"] == "float32"
     f64_opts = parse("--stba-precision", "float64")
@@ -334,10 +340,7 @@ def test_float32_jacobian_storage_is_the_default_where_stba_clusters(ladybug_sub
     then LM) and a named ``--jacobian-dtype float64`` stay float64. Γ = 10, 8 iterations: the final
     cost within 1e-5 of float64 storage's (measured 1.3e-6 here: the float32 rounding of each
     Jacobian entry moves the step by about 2⁻²⁴ relative; the cost is float64 in both)."""
-    from sbax.arguments import options_from_args
-    from sbax.cli import build_parser
-
-    parse = lambda *extra: options_from_args(build_parser().parse_args(["solve", str(ladybug_subset), "--method", "stba", *extra]))  # noqa: E731
+    parse = _stba_options_parser(ladybug_subset)
     assert parse().evaluator.jacobian_dtype is None  # resolved by the plan, which knows the cameras
     assert parse("--jacobian-dtype", "float64").evaluator.jacobian_dtype == torch.float64
     assert parse("--jacobian-dtype", "float64").given()["jacobian_dtype"] == "float64"
