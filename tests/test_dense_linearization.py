@@ -149,3 +149,64 @@ def test_a_solve_from_values_that_require_grad_leaves_no_graph():
     assert values["x"].grad_fn is None
     assert summary.num_iterations == plain.num_iterations
     assert summary.final_cost == pytest.approx(plain.final_cost, rel=1e-12, abs=1e-300)
+
+
+def _perturbed(problem, seed):
+    gen = torch.Generator().manual_seed(seed)
+    return {n: v + 0.05 * torch.randn(v.shape, dtype=v.dtype, generator=gen) for n, v in problem.values().items()}
+
+
+def _same_linearization(a, b) -> None:
+    assert float(a.cost) == float(b.cost)
+    for ga, gb in zip(a.groups, b.groups):
+        assert torch.equal(ga.residuals, gb.residuals)
+        for ja, jb in zip(ga.jacobians, gb.jacobians):
+            assert torch.equal(ja, jb)
+
+
+@pytest.mark.parametrize("name", ["pose-graph", "pose-graph-huber", "rosenbrock-chain"])
+def test_a_cost_kept_for_the_jacobian_pass_gives_the_same_linearization(name):
+    """The cost's forward pass kept for the Jacobian pass of the same point (a small problem's accepted
+    step) gives the linearization a fresh evaluator gives, bit for bit; one of other values, or of
+    values modified in place since, is not used."""
+    problem = _problems()[name]
+    ev = Evaluator(problem, dense=True)
+    assert ev.defer_jacobians
+    ev.linearize(problem.values())  # the first Jacobian pass finds that the replicated pass works
+    a, b = _perturbed(problem, 1), _perturbed(problem, 2)
+    assert float(ev.cost(a)) == float(Evaluator(problem).cost(a))
+    assert ev._deferred is not None
+    _same_linearization(ev.linearize(a), Evaluator(problem, dense=True).linearize(a))
+    ev.cost(a)
+    _same_linearization(ev.linearize(b), Evaluator(problem, dense=True).linearize(b))  # another point
+    ev.cost(b)
+    next(iter(b.values())).add_(0.01)  # modified in place after its cost was taken
+    assert ev._take_deferred(b) is None
+    ev.cost(b)
+    _same_linearization(ev.linearize(b), Evaluator(problem, dense=True).linearize(b))
+
+
+def test_a_small_solve_calls_the_function_once_per_point(monkeypatch):
+    """Rosenbrock through the API: every point is evaluated once (an accepted step's point is not
+    evaluated again for its Jacobian), and the iterations are those of the solve without it."""
+    def solve():
+        problem = _problems()["rosenbrock-chain"]
+        fn = problem.residual_groups[0].function
+        calls, inner = [0], fn.fn
+
+        def counted(*args):
+            calls[0] += 1
+            return inner(*args)
+
+        fn.fn = counted
+        _, summary = sbax.solve(problem, sbax.SolverOptions(method="lm"))
+        return calls[0], summary
+
+    calls, summary = solve()
+    monkeypatch.setattr(Evaluator, "defer_jacobians", property(lambda self: False))
+    plain_calls, plain = solve()
+    steps = [it for it in summary.iterations if it.iteration > 0]
+    assert calls == 2 + sum(it.step_is_valid for it in steps)  # the start's cost and Jacobian pass, then one per step
+    assert plain_calls == calls + sum(it.step_is_successful for it in steps)
+    assert [it.cost for it in summary.iterations] == [it.cost for it in plain.iterations]
+    assert summary.final_cost == plain.final_cost

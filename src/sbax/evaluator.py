@@ -355,6 +355,11 @@ def half_sum_of_squares(r: torch.Tensor) -> torch.Tensor:
     return 0.5 * rows_dot(r, r)
 
 
+def _group_cost(rg: ResidualGroup, r: torch.Tensor) -> torch.Tensor:
+    """½ Σ ρ(‖r_i‖²) of one chunk of a group's raw residuals ``r``."""
+    return half_sum_of_squares(r) if rg.loss.is_trivial else 0.5 * rg.loss.evaluate((r * r).sum(1))[0].sum()
+
+
 def _host(t: torch.Tensor):
     """A CPU tensor as a contiguous NumPy array (no copy when it already is one)."""
     return t.detach().contiguous().numpy()
@@ -461,16 +466,71 @@ class Evaluator:
 
     def cost(self, values: dict[str, torch.Tensor]) -> torch.Tensor:
         """½ Σ ρ(‖r‖²) as a 0-d tensor (NaN or Inf if any residual is not finite), chunk by chunk as
-        :meth:`linearize` sums it (the same value), without the whole residual vector."""
+        :meth:`linearize` sums it (the same value), without the whole residual vector. On a small
+        problem the forward pass keeps what its Jacobian pass needs (:meth:`_deferred_cost`)."""
+        self._deferred = None
+        if self.defer_jacobians:
+            total = self._deferred_cost(values)
+            if total is not None:
+                return total
         total = None  # 0 + x is x: the first part starts the sum (one addition less per call)
         for rg in self.problem.residual_groups:
             for a, b in self._chunks(rg.num_residuals):
                 r = self._evaluate_chunk(rg, values, a, b, False)[0]
-                part = half_sum_of_squares(r) if rg.loss.is_trivial else 0.5 * rg.loss.evaluate((r * r).sum(1))[0].sum()
+                part = _group_cost(rg, r)
                 total = part if total is None else total + part
         if total is None:
             return torch.zeros((), dtype=self._dtype(), device=next(iter(values.values())).device)
         return total
+
+    # The cost's forward pass kept for the Jacobian pass of the same point (see _deferred_cost):
+    # (the values' tensors and their versions, one ``finish`` per residual group), or None.
+    _deferred: tuple | None = None
+
+    @property
+    def defer_jacobians(self) -> bool:
+        """Does :meth:`cost` keep its forward pass for :meth:`linearize`? Where the problem is small
+        (every group one chunk that its function's replicated pass takes, blocks stored as evaluated):
+        there the function's calls are most of an iteration, and an accepted step's point is then
+        evaluated once instead of twice; a rejected step's forward pass only records its small graph."""
+        found = self._defer
+        if found is None:
+            groups = self.problem.residual_groups
+            found = self._defer = bool(groups) and self.storage_dtype is None and all(
+                hasattr(rg.function, "evaluate_deferred") and getattr(rg.function, "evaluate_indexed", None) is None
+                and 0 < rg.num_residuals * rg.function.residual_dim <= getattr(rg.function, "REPLICATED_MAX_ROWS", 0)
+                and rg.num_residuals <= self.options.chunk_size for rg in groups)
+        return found
+
+    _defer: bool | None = None
+
+    def _deferred_cost(self, values) -> torch.Tensor | None:
+        """The cost of ``values`` from forward passes whose graphs are kept, so that :meth:`linearize`
+        of the same ``values`` (the same tensors, unmodified) runs only the backward passes; None
+        where a group's function does not offer it yet (then the plain forward passes)."""
+        finishes, total = [], None
+        for rg in self.problem.residual_groups:
+            args = [values[arg] if same else values[arg][idx]
+                    for arg, idx, same in zip(rg.arguments, rg.indices, _in_order(rg, values))]
+            out = rg.function.evaluate_deferred(args, rg.data)
+            if out is None:
+                return None
+            r, finish = out
+            finishes.append(finish)
+            part = _group_cost(rg, r)
+            total = part if total is None else total + part
+        self._deferred = (tuple((t, t._version) for t in values.values()), finishes)
+        return total
+
+    def _take_deferred(self, values) -> list | None:
+        """The kept Jacobian passes if they are of ``values`` (the same tensors, none modified since), else None; forgotten either way."""
+        deferred, self._deferred = self._deferred, None
+        if deferred is None:
+            return None
+        kept, finishes = deferred
+        if len(kept) != len(values) or any(t is not v or t._version != version for (t, version), v in zip(kept, values.values())):
+            return None
+        return finishes
 
     def _tangent(self, arg: str, values, idx: torch.Tensor, J: torch.Tensor) -> torch.Tensor:
         """A chunk's Jacobian block for argument ``arg`` (rows ``idx``) in its group's tangent
@@ -507,7 +567,8 @@ class Evaluator:
         narrow = self.storage_dtype
         groups = []
         total = None  # as in cost(): the first part starts the sum
-        for rg in self.problem.residual_groups:
+        deferred = self._take_deferred(values)  # the cost's forward passes of these values, one per group
+        for g, rg in enumerate(self.problem.residual_groups):
             res_parts, jac_parts = [], [[] for _ in rg.arguments]
             direct = self._linearize_narrow_direct(rg, values) if narrow is not None else None
             if direct is not None:
@@ -517,7 +578,7 @@ class Evaluator:
                 continue
             stored = [None] * len(rg.arguments)  # narrowed storage: each argument's whole block, chunk by chunk
             for a, b in self._chunks(rg.num_residuals, narrow is not None):
-                r, Js = self._evaluate_chunk(rg, values, a, b, True)
+                r, Js = deferred[g]() if deferred is not None else self._evaluate_chunk(rg, values, a, b, True)
                 if rg.loss.is_trivial:
                     part = half_sum_of_squares(r)
                 else:

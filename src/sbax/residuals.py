@@ -109,22 +109,51 @@ class AutodiffResidual:
         bit with arithmetic; torch's vectorised sin, cos, atan2 may round the last rows of an
         array by their scalar tail, so those can differ from the other path in the last bit.)
         None when the function does not accept the stacked rows (then never again)."""
-        R, q = self.residual_dim, args[0].shape[0]
-        # the copies by ``torch.cat`` (a few µs; ``Tensor.repeat`` costs ~30 µs on a small tensor)
-        ys = [torch.cat([a.detach()] * R).requires_grad_(True) for a in args]
-        stacked = torch.cat([data] * R) if data is not None else None
         try:
-            with torch.enable_grad():
-                r = self._call(ys, stacked)
-                if r.shape != (R * q, R):
-                    raise ValueError(r.shape)
-                grads = _engine_backward(r, self._seed(r), ys)
-                if grads is None:  # copy k's dimension k, summed: a scalar output, through autograd.grad
-                    grads = _grad_of_scalar(r.view(R, q, R).diagonal(dim1=0, dim2=2).sum(), ys)
+            forward = self._replicated_forward(args, data)
+            out = self._replicated_backward(*forward)
         except (RuntimeError, ValueError, IndexError):
             self._replicate = False
             return None
         self._replicate = True
+        return out
+
+    def evaluate_deferred(self, args, data):
+        """The residuals now and their Jacobian blocks on request: ``(r, finish)`` where ``finish()``
+        returns what ``evaluate(args, data, jacobians=True)`` would, from this call's forward pass (the
+        replicated one, its graph kept), so a point whose cost is taken and that is then linearized
+        (a trust-region step that is accepted) runs the function once, not twice. None where the
+        replicated pass does not apply or is not known to work (the first Jacobian pass finds out)."""
+        R, q = self.residual_dim, args[0].shape[0]
+        if self._replicate is not True or not (R > 1 and 0 < q * R <= self.REPLICATED_MAX_ROWS):
+            return None
+        try:
+            forward = self._replicated_forward(args, data)
+        except (RuntimeError, ValueError, IndexError):
+            return None
+        return forward[0][:q].detach(), lambda: self._replicated_backward(*forward)
+
+    def _replicated_forward(self, args, data):
+        """The stacked rows (leaves that record a graph) and the function's residuals of them."""
+        R = self.residual_dim
+        # the copies by ``torch.cat`` (a few µs; ``Tensor.repeat`` costs ~30 µs on a small tensor)
+        ys = [torch.cat([a.detach()] * R).requires_grad_(True) for a in args]
+        stacked = torch.cat([data] * R) if data is not None else None
+        with torch.enable_grad():
+            r = self._call(ys, stacked)
+        if r.shape != (R * args[0].shape[0], R):
+            raise ValueError(r.shape)
+        return r, ys
+
+    def _replicated_backward(self, r, ys):
+        """(residuals, Jacobian blocks) from :meth:`_replicated_forward`'s output: the one backward pass."""
+        R = self.residual_dim
+        q = r.shape[0] // R
+        grads = _engine_backward(r, self._seed(r), ys)
+        if grads is None:  # copy k's dimension k, summed: a scalar output, through autograd.grad
+            with torch.enable_grad():
+                picked = r.view(R, q, R).diagonal(dim1=0, dim2=2).sum()
+            grads = _grad_of_scalar(picked, ys)
         blocks = [torch.zeros(q, R, y.shape[1], dtype=y.dtype, device=y.device) if g is None else g.view(R, q, -1).transpose(0, 1).contiguous()
                   for g, y in zip(grads, ys)]
         return r[:q].detach(), blocks
