@@ -88,12 +88,18 @@ def _tiny_scene_like(scene):
     return replace(like, observations=pred.numpy() + noise)
 
 
-def _tiny_options(options):
-    """The solve ``options`` describe, cut to two iterations on the tiny scene, in this process."""
+def _tiny_options(options, scene=None):
+    """The solve ``options`` describe, cut to two iterations on the tiny scene, in this process. Its
+    clusters have 3 cameras, except where the real solve's are one (Γ = ∞, or Γ at least the real
+    ``scene``'s cameras): that solve is LM in float64 throughout (sbax.plans._stba_jacobian_storage),
+    whose kernels' signatures a clustered warm-up (float32 storage) would not compile."""
     from sbax.execution import ExecutorType
 
     tr = replace(options.trust_region, max_num_iterations=2, max_solver_time_in_seconds=1e9)
-    clustering = replace(options.clustering, stochastic=replace(options.clustering.stochastic, max_cluster_size=3))
+    gamma = options.clustering.max_cluster_size
+    one_cluster = not gamma or (scene is not None and gamma >= scene.num_cameras)
+    clustering = replace(options.clustering, stochastic=replace(options.clustering.stochastic,
+                                                                max_cluster_size=0 if one_cluster else 3))
     decomposition = replace(options.decomposition, num_clusters=3, max_cluster_size=None, max_num_epochs=1)
     execution = replace(options.execution, executor=ExecutorType.LOCAL, num_workers=1, address=None)
     return replace(options, trust_region=tr, clustering=clustering, decomposition=decomposition, execution=execution)
@@ -121,12 +127,12 @@ def warm_up_solve(options, ba_options=None, scene=None) -> None:
     min_rows, evaluator.COMPILED_MIN_ROWS = evaluator.COMPILED_MIN_ROWS, 1
     try:
         problem = problem_from_scene(_tiny_scene_like(scene), ba_options)
-        solve(problem, _tiny_options(options))
+        solve(problem, _tiny_options(options, scene))
         if str(options.method) == "stba" and str(options.stba.cluster_precision) == "float32":
             # float32 cluster matrices still assemble in float64 where a float32 factorisation fails
             # and where a clustering has one cluster: those kernels' float64 signatures too
             float64 = replace(options, stba=replace(options.stba, cluster_precision="float64"))
-            solve(problem_from_scene(_tiny_scene_like(scene), ba_options), _tiny_options(float64))
+            solve(problem_from_scene(_tiny_scene_like(scene), ba_options), _tiny_options(float64, scene))
     finally:
         evaluator.COMPILED_MIN_ROWS = min_rows
         torch.set_num_threads(threads)

@@ -167,6 +167,42 @@ def test_upper_scalar_csr_against_a_dense_assembly():
     assert np.array_equal(values[diag_pos], np.diag(dense))
     with pytest.raises(ValueError, match="diagonal block"):
         upper_scalar_csr(row_ptr, np.roll(col, 1), d, nb)
+    reference = upper_scalar_csr(row_ptr, col, d, nb, compiled=False)  # NumPy's scatter: the same arrays
+    for got, want in zip((indptr, indices, diag_pos), reference):
+        assert got.dtype == want.dtype and np.array_equal(got, want)
+
+
+def _observations(num_cams: int, num_points: int, q: int, seed: int):
+    """Random observations (point, camera), some cameras seen twice by a point, some points held."""
+    rng = np.random.default_rng(seed)
+    e_idx = rng.integers(0, num_points, q)
+    cam = np.minimum(rng.geometric(0.05, q) + e_idx % num_cams, num_cams - 1)  # banded, as a sequence
+    held = rng.random(num_points) < 0.2
+    return e_idx.astype(np.int64), cam.astype(np.int64), held
+
+
+@pytest.mark.parametrize("seed", [0, 1, 2])
+def test_compiled_compact_structure_equals_the_reference(seed):
+    """The kernels' observation order, point runs and camera-pair rows (both the dense table and
+    the marker sweeps) are NumPy's lexsort and SciPy's triu(M Mᵀ + I), with and without held points."""
+    from sbax.kernels import HAVE_NUMBA
+    from sbax.linear_solvers.schur import _compact_structure
+
+    if not HAVE_NUMBA:
+        pytest.skip("numba is not importable: only the reference path exists")
+    from sbax.kernels.structure import camera_pair_rows, point_major_order
+
+    num_cams, num_points = (7, 40, 300)[seed], (30, 500, 4000)[seed]
+    e_idx, cam, held = _observations(num_cams, num_points, 8 * num_points, seed)
+    for mask in (held, None):
+        want = _compact_structure(e_idx, cam, num_points, num_cams, mask, compiled=False)
+        got = _compact_structure(e_idx, cam, num_points, num_cams, mask, compiled=True)
+        for g, w in zip(got, want):
+            assert g.dtype == w.dtype and np.array_equal(g, w)
+        order, ptr, by_cam, cam_ptr = point_major_order(e_idx, cam, num_points, num_cams)
+        swept = camera_pair_rows(order, ptr, by_cam, cam_ptr, cam, e_idx,
+                                 mask if mask is not None else np.zeros(num_points, dtype=bool), num_cams, 0)
+        assert np.array_equal(swept[0], want[2]) and np.array_equal(swept[1], want[3])
 
 
 @pytest.mark.parametrize("lam", [1e-4, 1.0])

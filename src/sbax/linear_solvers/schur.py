@@ -157,7 +157,7 @@ def symmetric_block_csc(row_ptr, col, d, num_blocks):
     return perm, indices, indptr
 
 
-def upper_scalar_csr(row_ptr, col, d, num_blocks):
+def upper_scalar_csr(row_ptr, col, d, num_blocks, compiled: bool | None = None):
     """Structure of the scalar-CSR layout that ``schur_eliminate_ba(..., scalar_csr=True)`` writes:
     uniform d × d blocks of the upper block triangle (diagonal blocks whole) in block-CSR order
     (``row_ptr``, sorted ``col``). Returns (indptr, indices, diag_pos): the scalar row pointers
@@ -174,13 +174,22 @@ def upper_scalar_csr(row_ptr, col, d, num_blocks):
     index_type = np.int32 if total < np.iinfo(np.int32).max else np.int64
     indptr = np.concatenate([starts.ravel(), [total]]).astype(index_type)
     # Entry (block k, y, x) holds column col[k]·d + x; a row repeats its blocks' columns for each y.
-    block_cols = (np.asarray(col, dtype=np.int64)[:, None] * d + y[None, :])  # [blocks, d]: the x run of block k
-    rows_of = np.repeat(np.arange(num_blocks, dtype=np.int64), nb)
     indices = np.empty(total, dtype=np.int32 if num_blocks * d < np.iinfo(np.int32).max else np.int64)
-    for yy in range(d):  # d passes over the blocks, each a vectorised scatter
-        in_row = np.arange(col.size, dtype=np.int64) - row_ptr[rows_of]  # each block's place in its row
-        pos = starts[rows_of, yy][:, None] + in_row[:, None] * d + y[None, :]
-        indices[pos.ravel()] = block_cols.ravel()
+    if compiled is None:
+        from sbax.kernels import HAVE_NUMBA
+
+        compiled = HAVE_NUMBA
+    if compiled:  # one pass that writes them in order (sbax.kernels.structure), the same array
+        from sbax.kernels.structure import upper_scalar_csr_indices
+
+        upper_scalar_csr_indices(row_ptr, np.ascontiguousarray(col, dtype=np.int64), d, indices)
+    else:
+        block_cols = (np.asarray(col, dtype=np.int64)[:, None] * d + y[None, :])  # [blocks, d]: the x run of block k
+        rows_of = np.repeat(np.arange(num_blocks, dtype=np.int64), nb)
+        for yy in range(d):  # d passes over the blocks, each a vectorised scatter
+            in_row = np.arange(col.size, dtype=np.int64) - row_ptr[rows_of]  # each block's place in its row
+            pos = starts[rows_of, yy][:, None] + in_row[:, None] * d + y[None, :]
+            indices[pos.ravel()] = block_cols.ravel()
     if num_blocks and not np.array_equal(np.asarray(col)[row_ptr[:-1]], np.arange(num_blocks)):
         raise ValueError("upper_scalar_csr: every block-row must start with its diagonal block")
     diag_pos = starts.ravel() + np.tile(y, num_blocks)  # the diagonal block is its row's first
@@ -193,6 +202,39 @@ def lower_triangle_matrix(values, indptr, indices, n) -> sp.csc_matrix:
     A = sp.csc_matrix((values, indices, indptr), shape=(n, n), copy=False)
     A.has_sorted_indices = True
     return A
+
+
+def _compact_structure(e_idx, cam, num_points: int, num_cams: int, held, compiled: bool | None = None):
+    """``(order, ptr, block_row_ptr, block_col)`` of the compact path: the observations by point
+    (then camera, then their own order), each point's run in that order, and the block-CSR rows of
+    S's upper block triangle (the diagonal, and the cameras j > i that share with camera i a point not
+    ``held`` constant), sorted. By the kernels of :mod:`sbax.kernels.structure` where numba is there
+    (``compiled`` None), else, and with ``compiled=False``, by NumPy's lexsort and SciPy's M Mᵀ:
+    the reference the tests hold the kernels to."""
+    from sbax.kernels import HAVE_NUMBA
+
+    e_idx = np.ascontiguousarray(e_idx, dtype=np.int64)
+    cam = np.ascontiguousarray(cam, dtype=np.int64)
+    if compiled is None:
+        compiled = HAVE_NUMBA
+    if compiled:
+        from sbax.kernels.structure import camera_pair_rows, point_major_order
+
+        order, ptr, by_cam, cam_ptr = point_major_order(e_idx, cam, num_points, num_cams)
+        mask = held if held is not None else np.zeros(num_points, dtype=bool)
+        row_ptr, col = camera_pair_rows(order, ptr, by_cam, cam_ptr, cam, e_idx, mask, num_cams)
+        return order, ptr, row_ptr, col
+    order = np.lexsort((cam, e_idx)).astype(np.int64)
+    counts = np.bincount(e_idx, minlength=num_points).astype(np.int64)
+    ptr = np.concatenate([[0], np.cumsum(counts)]).astype(np.int64)
+    pc, pt = cam, e_idx
+    if held is not None:
+        paired = ~held[e_idx]
+        pc, pt = pc[paired], pt[paired]
+    M = sp.csr_matrix((np.ones(pt.shape[0]), (pc, pt)), shape=(num_cams, num_points))
+    G = sp.triu(M @ M.T + sp.identity(num_cams, format="csr"), format="csr")
+    G.sort_indices()
+    return order, ptr, G.indptr.astype(np.int64), G.indices.astype(np.int64)
 
 
 class SchurStructure:
@@ -260,19 +302,10 @@ class SchurStructure:
             held = mask.all(1).cpu().numpy()
             self.point_held = held if held.any() else None
         if self.compact:
-            self.order = np.lexsort((self.blk[:, 0], e_idx)).astype(np.int64)
-            counts = np.bincount(e_idx, minlength=self.num_points).astype(np.int64)
-            self.ptr = np.concatenate([[0], np.cumsum(counts)]).astype(np.int64)
+            self.order, self.ptr, self.block_row_ptr, self.block_col = _compact_structure(
+                e_idx, self.blk[:, 0], self.num_points, NB, self.point_held)
+            counts = np.diff(self.ptr)
             self.pair_ptr = self.pair_slot = None
-            cam, pt = self.blk[:, 0], e_idx
-            if self.point_held is not None:
-                paired = ~self.point_held[e_idx]
-                cam, pt = cam[paired], pt[paired]
-            M = sp.csr_matrix((np.ones(pt.shape[0]), (cam, pt)), shape=(NB, self.num_points))
-            G = sp.triu(M @ M.T + sp.identity(NB, format="csr"), format="csr")
-            G.sort_indices()
-            self.block_row_ptr = G.indptr.astype(np.int64)
-            self.block_col = G.indices.astype(np.int64)
             rows_of = np.repeat(np.arange(NB, dtype=np.int64), np.diff(self.block_row_ptr))
             uniq = rows_of * NB + self.block_col
             pairs = counts * (counts + 1) // 2
