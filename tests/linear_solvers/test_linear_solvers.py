@@ -262,3 +262,41 @@ def test_iterative_schur_keeps_no_linearization_alive(ladybug_subset):
         assert gone() is None
     finally:
         gc.enable()
+
+
+def test_banded_structure_rule():
+    """The envelope rule: a band (every row's blocks next to its diagonal) is banded, a structure with
+    far links is not, and the measure is that of the lower triangle's columns."""
+    from sbax.linear_solvers.schur import banded
+
+    def rows(blocks_per_row: list[list[int]]):
+        return np.cumsum([0] + [len(b) for b in blocks_per_row]), np.concatenate([np.array(b) for b in blocks_per_row])
+
+    assert banded(*rows([[0, 1, 2], [1, 2, 3], [2, 3], [3]]))  # envelope = its 9 blocks
+    assert not banded(*rows([[0, 3], [1], [2], [3]]))  # 4 + 1 + 1 + 1 = 7 against 5 blocks
+    assert banded(*rows([[0, 1], [1, 2], [2, 3], [3, 4], [4, 5], [5, 6], [6, 7], [7, 8], [8, 9], [9, 11], [10], [11]]))
+    assert not banded(np.zeros(1, dtype=np.int64), np.zeros(0, dtype=np.int64))
+
+
+@pytest.mark.parametrize("kind", ["sequential", "community"])
+def test_a_banded_reduced_system_is_factored_in_its_natural_order(kind):
+    """A sequential scene's reduced camera system is a band: CHOLMOD factors it in the natural order
+    (no analysis of an ordering); a community scene's is not and keeps CHOLMOD's choice. The step is
+    the one AMD's ordering gives, to rounding."""
+    from sbax.linear_solvers.schur import banded
+    from sbax.synth import SceneKind, SynthSpec, generate_scene, perturb_scene
+
+    scene = perturb_scene(generate_scene(SynthSpec(kind=SceneKind(kind), num_cameras=60, num_points=3000, seed=1)),
+                          point_sigma=0.05, camera_sigma=0.05, seed=1)
+    problem = problem_from_scene(scene)
+    lin = Evaluator(problem).linearize(problem.values())
+    damping = _damping(lin, 1e-3)
+    chosen = make_linear_solver(problem, LinearSolverOptions())
+    amd = make_linear_solver(problem, LinearSolverOptions(ordering="amd"))
+    step, summary = chosen.solve(lin, damping)
+    ref, _ = amd.solve(lin, damping)
+    st = chosen.structure
+    assert banded(st.block_row_ptr, st.block_col) == (kind == "sequential")
+    assert chosen.ordering_used == ("natural" if kind == "sequential" else "default") and amd.ordering_used == "amd"
+    for name in ref:
+        torch.testing.assert_close(step[name], ref[name], rtol=1e-9, atol=1e-12)

@@ -204,6 +204,30 @@ def lower_triangle_matrix(values, indptr, indices, n) -> sp.csc_matrix:
     return A
 
 
+#: The natural order is kept where the envelope of S's lower block triangle (each block column from its
+#: diagonal block to its last non-zero block) is within this factor of S's own blocks: a factorisation in
+#: the natural order fills only inside the envelope, so no ordering could save more than that fraction
+#: of the factor, and none is looked for. A sequential scene's cameras, in their order, are such a band
+#: (sequential-3000: envelope 1.05× S's entries; CHOLMOD's analysis 400 -> 168 ms and its factorisation
+#: 670 -> 330 ms with the same fill, in larger supernodes; a ddlm block of it 1.00×, 44 -> 30 ms); a
+#: community scene's are not, and keep CHOLMOD's own choice.
+BANDED_ENVELOPE = 1.1
+
+
+def banded(row_ptr, col) -> bool:
+    """Is the upper block triangle in block-CSR (``row_ptr``, sorted ``col``: row i's blocks from its
+    diagonal on) a band whose envelope is within :data:`BANDED_ENVELOPE` of its blocks? (Row i of the
+    upper triangle is block column i of the lower one; its envelope runs from i to its last block.)"""
+    row_ptr = np.asarray(row_ptr)
+    n = row_ptr.shape[0] - 1
+    if n <= 0 or not len(col):
+        return False
+    filled = row_ptr[1:] > row_ptr[:-1]
+    last = np.asarray(col)[row_ptr[1:][filled] - 1]
+    envelope = int((last - np.flatnonzero(filled) + 1).sum())
+    return envelope <= BANDED_ENVELOPE * len(col)
+
+
 def _compact_structure(e_idx, cam, num_points: int, num_cams: int, held, compiled: bool | None = None):
     """``(order, ptr, block_row_ptr, block_col)`` of the compact path: the observations by point
     (then camera, then their own order), each point's run in that order, and the block-CSR rows of
@@ -453,10 +477,17 @@ class SparseSchurSolver(LinearSolver):
         # CHOLMOD reads the lower triangle: it gets the kernel's output as is (no gathered copy)
         self.structure = SchurStructure(problem, scalar_csr=self.used == "cholmod")
 
+    #: The ordering CHOLMOD's analysis was given (set with the first factorisation)
+    ordering_used: str | None = None
+
     def _factorize(self, A: sp.csc_matrix):
         if self.used == "cholmod":
             if self.factor is None:
+                st = self.structure
                 ordering = OrderingType(self.options.ordering).value
+                if ordering == OrderingType.DEFAULT and st.compact and banded(st.block_row_ptr, st.block_col):
+                    ordering = OrderingType.NATURAL.value
+                self.ordering_used = ordering
                 self.factor = _cholmod.analyze(A, mode="supernodal", ordering_method=ordering)
             self.factor.cholesky_inplace(A)
             return self.factor
