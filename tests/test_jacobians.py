@@ -133,3 +133,29 @@ def test_compiled_products_equal_torch_reference(ladybug):
             close(fast[name], slow[name])
     for a, b in zip(lin.j(x), ref.j(x)):
         close(a, b)
+
+
+@pytest.mark.parametrize("model", [CameraModel.SNAVELY, CameraModel.PINHOLE, CameraModel.OPENCV])
+@pytest.mark.parametrize("num_threads", [1, 2])
+def test_fused_gradient_equals_the_chunked_one(model, num_threads, monkeypatch):
+    """The gradient by the fused pass (no Jacobian block stored; BAL's merged camera and COLMAP's
+    separate poses and intrinsics) against the chunked pass over stored blocks: the same Jᵀ r to
+    rounding, constant entries 0, and the plain pass where the fused one does not apply."""
+    from sbax.evaluator import Evaluator, EvaluatorOptions
+
+    scene = _synthetic_scene(model, seed=5, n=400)
+    problem = problem_from_scene(scene, BundleAdjustmentOptions(refine_principal_point=True))
+    group = next(n for n in problem.parameter_groups if n != problem.eliminate)
+    mask = torch.zeros_like(problem.parameter_groups[group].values, dtype=torch.bool)
+    mask[0] = True  # one camera-side block held
+    problem.parameter_groups[group].constant_mask = mask
+    values = {n: v + 1e-3 * torch.randn(v.shape, dtype=v.dtype, generator=torch.Generator().manual_seed(7))
+              for n, v in problem.values().items()}
+    ev = Evaluator(problem, EvaluatorOptions(chunk_size=257), num_threads=num_threads)
+    fused = ev.gradient(values)
+    monkeypatch.setattr(type(problem.residual_groups[0].function), "gradient_indexed", None, raising=False)
+    chunked = ev.gradient(values)
+    for name in chunked:
+        scale = float(chunked[name].abs().max())
+        assert float((fused[name] - chunked[name]).abs().max()) <= 1e-12 * scale, name
+    assert not bool(fused[group][0].any())

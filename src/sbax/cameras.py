@@ -189,6 +189,30 @@ class ReprojectionError:
     #: :meth:`evaluate_indexed` takes ``jacobian_dtype``: the blocks written narrower (float32) directly.
     writes_narrow_jacobians = True
 
+    def gradient_indexed(self, tables, indices, data, out, num_chunks: int = 1):
+        """Adds Jᵀ r to ``out`` (one float64 NumPy array per argument, shaped as its table) from whole
+        parameter tables and index arrays, without storing the Jacobian blocks (the compiled kernel
+        :func:`sbax.kernels.reprojection.reprojection_gradient`, in ``num_chunks`` ranges); returns
+        ½ Σ ‖r‖², or ``None`` where the kernel cannot serve these tensors (nothing is added then)."""
+        if not (kernels.use_kernels(*tables, data) and all(t.dtype == torch.float64 for t in (*tables, data))):
+            return None
+        from sbax.kernels.reprojection import reprojection_gradient
+
+        np_ = lambda a: a.detach().contiguous().numpy()  # noqa: E731
+        p = self.num_intrinsics
+        g2m = _gen_to_model(self.model)
+        if self.merged_camera:
+            cam, pt = (np_(t) for t in tables)
+            ci, pi = (np_(i) for i in indices)
+            g_cam, g_pt = out
+            return reprojection_gradient(cam, ci, 0, cam, ci, 6, pt, pi, np_(data), g2m, self.sign, p,
+                                         g_cam, 0, g_cam, 6, g_pt, num_chunks)
+        pose, intr, pt = (np_(t) for t in tables)
+        ci, ii, pi = (np_(i) for i in indices)
+        g_pose, g_intr, g_pt = out
+        return reprojection_gradient(pose, ci, 0, intr, ii, 0, pt, pi, np_(data), g2m, self.sign, p,
+                                     g_pose, 0, g_intr, 0, g_pt, num_chunks)
+
     def evaluate_indexed(self, tables, indices, data, jacobians: bool = False, jacobian_dtype=None):
         """Like :meth:`evaluate`, from whole parameter tables and one index array per argument; with
         ``jacobian_dtype`` (float32) the float64 Jacobian blocks are stored rounded to it as they are

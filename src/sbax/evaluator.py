@@ -549,6 +549,8 @@ class Evaluator:
         ``linearize(values).gradient``, without the whole problem's Jacobian."""
         out = {name: torch.zeros_like(values[name]) for name in self.problem.parameter_groups}
         for rg in self.problem.residual_groups:
+            if self._fused_gradient(rg, values, out):
+                continue
             for a, b in self._chunks(rg.num_residuals):
                 r, Js = self._evaluate_chunk(rg, values, a, b, True)
                 if not rg.loss.is_trivial:
@@ -562,6 +564,26 @@ class Evaluator:
                     else:
                         scatter_jt_into(out[arg], idx[a:b], J, r, False, compiled=False)
         return out
+
+    def _fused_gradient(self, rg, values, out) -> bool:
+        """Adds group ``rg``'s Jᵀ r to ``out`` by its function's fused pass (``gradient_indexed``: each
+        observation's blocks multiplied into the gradient as they are computed, none stored), where it
+        has one and it applies: a trivial loss, arguments whose tangent is their own coordinates (no
+        plus-Jacobian), CPU float64 tables. Constant entries get 0 afterwards, as the blocks' zeroed
+        columns would give them. False: nothing added, the chunked pass is the caller's."""
+        fused = getattr(rg.function, "gradient_indexed", None)
+        groups = [self.problem.parameter_groups[a] for a in rg.arguments]
+        if (fused is None or not rg.loss.is_trivial or len(set(rg.arguments)) != len(rg.arguments)
+                or any(type(g.manifold).plus_jacobian is not Manifold.plus_jacobian for g in groups)
+                or not all(out[a].dtype == torch.float64 and out[a].is_cpu and out[a].is_contiguous() for a in rg.arguments)):
+            return False
+        parts = [out[a].numpy() for a in rg.arguments]
+        if fused([values[a] for a in rg.arguments], rg.indices, rg.data, parts, num_chunks=max(1, self.num_threads)) is None:
+            return False
+        for a, g in zip(rg.arguments, groups):
+            if g.constant_mask is not None:
+                out[a][g.constant_mask] = 0.0
+        return True
 
     def linearize(self, values: dict[str, torch.Tensor]) -> Linearization:
         narrow = self.storage_dtype

@@ -311,13 +311,14 @@ class DomainDecompositionMinimizer:
 
     # -- the loop -----------------------------------------------------------------------
     def _gradient_norm(self, values) -> float:
-        """The whole problem's gradient max norm (Ceres's), one chunk's Jacobian (2¹⁷ residuals:
-        about 25 MB for BA) alive at a time."""
+        """The whole problem's gradient max norm (Ceres's): for BA by the fused pass that stores no
+        Jacobian block (:meth:`sbax.evaluator.Evaluator.gradient`), else one chunk's Jacobian (2¹⁷
+        residuals: about 25 MB for BA) alive at a time."""
         from sbax.evaluator import Evaluator, EvaluatorOptions
         from sbax.minimizers.trust_region import gradient_max_norm
 
         with self.times.phase("gradient_evaluation"), threads(self.pass_threads):
-            g = Evaluator(self.problem, EvaluatorOptions(chunk_size=GRADIENT_CHUNK)).gradient(values)
+            g = Evaluator(self.problem, EvaluatorOptions(chunk_size=GRADIENT_CHUNK), num_threads=self.pass_threads).gradient(values)
             return gradient_max_norm(self.problem, values, g)
 
     def minimize(self, values: dict[str, torch.Tensor], state: TrustRegionState | None = None, *, setup_s: float = 0.0

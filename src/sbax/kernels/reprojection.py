@@ -99,6 +99,76 @@ def _projection_derivative(inv_z, u, v, uu, vv, uv, r2, radial, sign, fx, fy, k1
             fy * dyd_du * s_z, fy * dyd_dv * s_z, fy * (dyd_du * (-u * inv_z) + dyd_dv * (-v * inv_z)))
 
 
+@nb.njit(inline="always")
+def _reprojection_row(i, a, b, c_, o, pose, pose_off, intr, intr_off, X, obs, gen_to_model, sign, want_jac,
+                      r_out, jpose_out, jpose_off, jintr_out, jintr_off, num_intr, jpt_out):
+    """Observation ``obs[o]`` of pose row a, intrinsics row b and point row c_: its residual into
+    row i of ``r_out`` and, with want_jac, its Jacobian blocks into row i of the blocks' arrays
+    (:func:`reprojection_kernel` writes row i = o of the whole arrays; :func:`reprojection_gradient`
+    row 0 of a scratch row that it multiplies into the gradient)."""
+    fx = _gen(intr, b, intr_off, gen_to_model[0])
+    fy = _gen(intr, b, intr_off, gen_to_model[1])
+    cx = _gen(intr, b, intr_off, gen_to_model[2])
+    cy = _gen(intr, b, intr_off, gen_to_model[3])
+    k1 = _gen(intr, b, intr_off, gen_to_model[4])
+    k2 = _gen(intr, b, intr_off, gen_to_model[5])
+    k3 = _gen(intr, b, intr_off, gen_to_model[6])
+    p1 = _gen(intr, b, intr_off, gen_to_model[7])
+    p2 = _gen(intr, b, intr_off, gen_to_model[8])
+    w0, w1, w2 = pose[a, pose_off], pose[a, pose_off + 1], pose[a, pose_off + 2]
+    x0, x1, x2 = X[c_, 0], X[c_, 1], X[c_, 2]
+    theta2 = w0 * w0 + w1 * w1 + w2 * w2
+    # Rotation matrix R (only needed for the Jacobians) and rotated point.
+    if theta2 > EPS:
+        theta = math.sqrt(theta2)
+        ct, st = math.cos(theta), math.sin(theta)
+        a0, a1, a2 = w0 / theta, w1 / theta, w2 / theta
+        cr0 = a1 * x2 - a2 * x1
+        cr1 = a2 * x0 - a0 * x2
+        cr2 = a0 * x1 - a1 * x0
+        tmp = (a0 * x0 + a1 * x1 + a2 * x2) * (1.0 - ct)
+        P0 = x0 * ct + cr0 * st + a0 * tmp
+        P1 = x1 * ct + cr1 * st + a1 * tmp
+        P2 = x2 * ct + cr2 * st + a2 * tmp
+    else:
+        P0 = x0 + (w1 * x2 - w2 * x1)
+        P1 = x1 + (w2 * x0 - w0 * x2)
+        P2 = x2 + (w0 * x1 - w1 * x0)
+    P0 += pose[a, pose_off + 3]
+    P1 += pose[a, pose_off + 4]
+    P2 += pose[a, pose_off + 5]
+    inv_z, u, v, uu, vv, uv, r2, radial, xd, yd = _distorted(P0, P1, P2, sign, k1, k2, k3, p1, p2)
+    r_out[i, 0] = fx * xd + cx - obs[o, 0]
+    r_out[i, 1] = fy * yd + cy - obs[o, 1]
+    if not want_jac:
+        return
+    A00, A01, A02, A10, A11, A12 = _projection_derivative(inv_z, u, v, uu, vv, uv, r2, radial, sign, fx, fy,
+                                                          k1, k2, k3, p1, p2)  # dpred/dP [2, 3]
+    R, D = _rotation_derivative(w0, w1, w2, theta2, x0, x1, x2)
+    for c in range(3):
+        jpose_out[i, 0, jpose_off + c] = A00 * D[c] + A01 * D[3 + c] + A02 * D[6 + c]
+        jpose_out[i, 1, jpose_off + c] = A10 * D[c] + A11 * D[3 + c] + A12 * D[6 + c]
+        jpt_out[i, 0, c] = A00 * R[c] + A01 * R[3 + c] + A02 * R[6 + c]
+        jpt_out[i, 1, c] = A10 * R[c] + A11 * R[3 + c] + A12 * R[6 + c]
+    jpose_out[i, 0, jpose_off + 3] = A00
+    jpose_out[i, 0, jpose_off + 4] = A01
+    jpose_out[i, 0, jpose_off + 5] = A02
+    jpose_out[i, 1, jpose_off + 3] = A10
+    jpose_out[i, 1, jpose_off + 4] = A11
+    jpose_out[i, 1, jpose_off + 5] = A12
+    r4 = r2 * r2
+    gx = (xd, 0.0, 1.0, 0.0, fx * u * r2, fx * u * r4, fx * u * r4 * r2, fx * 2.0 * uv, fx * (r2 + 2.0 * uu))
+    gy = (0.0, yd, 0.0, 1.0, fy * v * r2, fy * v * r4, fy * v * r4 * r2, fy * (r2 + 2.0 * vv), fy * 2.0 * uv)
+    for c in range(num_intr):
+        jintr_out[i, 0, jintr_off + c] = 0.0
+        jintr_out[i, 1, jintr_off + c] = 0.0
+    for k in range(9):
+        c = gen_to_model[k]
+        if c >= 0:
+            jintr_out[i, 0, jintr_off + c] += gx[k]
+            jintr_out[i, 1, jintr_off + c] += gy[k]
+
+
 @njit(fastmath=False, parallel=True)
 def reprojection_kernel(pose, pose_idx, pose_off, intr, intr_idx, intr_off, X, point_idx, obs, gen_to_model, sign,
                         want_jac, r_out, jpose_out, jpose_off, jintr_out, jintr_off, num_intr, jpt_out):
@@ -113,70 +183,53 @@ def reprojection_kernel(pose, pose_idx, pose_off, intr, intr_idx, intr_off, X, p
     """
     q = obs.shape[0]
     for i in nb.prange(q):
-        a = pose_idx[i]
-        b = intr_idx[i]
-        c_ = point_idx[i]
-        fx = _gen(intr, b, intr_off, gen_to_model[0])
-        fy = _gen(intr, b, intr_off, gen_to_model[1])
-        cx = _gen(intr, b, intr_off, gen_to_model[2])
-        cy = _gen(intr, b, intr_off, gen_to_model[3])
-        k1 = _gen(intr, b, intr_off, gen_to_model[4])
-        k2 = _gen(intr, b, intr_off, gen_to_model[5])
-        k3 = _gen(intr, b, intr_off, gen_to_model[6])
-        p1 = _gen(intr, b, intr_off, gen_to_model[7])
-        p2 = _gen(intr, b, intr_off, gen_to_model[8])
-        w0, w1, w2 = pose[a, pose_off], pose[a, pose_off + 1], pose[a, pose_off + 2]
-        x0, x1, x2 = X[c_, 0], X[c_, 1], X[c_, 2]
-        theta2 = w0 * w0 + w1 * w1 + w2 * w2
-        # Rotation matrix R (only needed for the Jacobians) and rotated point.
-        if theta2 > EPS:
-            theta = math.sqrt(theta2)
-            ct, st = math.cos(theta), math.sin(theta)
-            a0, a1, a2 = w0 / theta, w1 / theta, w2 / theta
-            cr0 = a1 * x2 - a2 * x1
-            cr1 = a2 * x0 - a0 * x2
-            cr2 = a0 * x1 - a1 * x0
-            tmp = (a0 * x0 + a1 * x1 + a2 * x2) * (1.0 - ct)
-            P0 = x0 * ct + cr0 * st + a0 * tmp
-            P1 = x1 * ct + cr1 * st + a1 * tmp
-            P2 = x2 * ct + cr2 * st + a2 * tmp
-        else:
-            P0 = x0 + (w1 * x2 - w2 * x1)
-            P1 = x1 + (w2 * x0 - w0 * x2)
-            P2 = x2 + (w0 * x1 - w1 * x0)
-        P0 += pose[a, pose_off + 3]
-        P1 += pose[a, pose_off + 4]
-        P2 += pose[a, pose_off + 5]
-        inv_z, u, v, uu, vv, uv, r2, radial, xd, yd = _distorted(P0, P1, P2, sign, k1, k2, k3, p1, p2)
-        r_out[i, 0] = fx * xd + cx - obs[i, 0]
-        r_out[i, 1] = fy * yd + cy - obs[i, 1]
-        if not want_jac:
-            continue
-        A00, A01, A02, A10, A11, A12 = _projection_derivative(inv_z, u, v, uu, vv, uv, r2, radial, sign, fx, fy,
-                                                              k1, k2, k3, p1, p2)  # dpred/dP [2, 3]
-        R, D = _rotation_derivative(w0, w1, w2, theta2, x0, x1, x2)
-        for c in range(3):
-            jpose_out[i, 0, jpose_off + c] = A00 * D[c] + A01 * D[3 + c] + A02 * D[6 + c]
-            jpose_out[i, 1, jpose_off + c] = A10 * D[c] + A11 * D[3 + c] + A12 * D[6 + c]
-            jpt_out[i, 0, c] = A00 * R[c] + A01 * R[3 + c] + A02 * R[6 + c]
-            jpt_out[i, 1, c] = A10 * R[c] + A11 * R[3 + c] + A12 * R[6 + c]
-        jpose_out[i, 0, jpose_off + 3] = A00
-        jpose_out[i, 0, jpose_off + 4] = A01
-        jpose_out[i, 0, jpose_off + 5] = A02
-        jpose_out[i, 1, jpose_off + 3] = A10
-        jpose_out[i, 1, jpose_off + 4] = A11
-        jpose_out[i, 1, jpose_off + 5] = A12
-        r4 = r2 * r2
-        gx = (xd, 0.0, 1.0, 0.0, fx * u * r2, fx * u * r4, fx * u * r4 * r2, fx * 2.0 * uv, fx * (r2 + 2.0 * uu))
-        gy = (0.0, yd, 0.0, 1.0, fy * v * r2, fy * v * r4, fy * v * r4 * r2, fy * (r2 + 2.0 * vv), fy * 2.0 * uv)
-        for c in range(num_intr):
-            jintr_out[i, 0, jintr_off + c] = 0.0
-            jintr_out[i, 1, jintr_off + c] = 0.0
-        for k in range(9):
-            c = gen_to_model[k]
-            if c >= 0:
-                jintr_out[i, 0, jintr_off + c] += gx[k]
-                jintr_out[i, 1, jintr_off + c] += gy[k]
+        _reprojection_row(i, pose_idx[i], intr_idx[i], point_idx[i], i, pose, pose_off, intr, intr_off, X, obs,
+                          gen_to_model, sign, want_jac, r_out, jpose_out, jpose_off, jintr_out, jintr_off, num_intr,
+                          jpt_out)
+
+
+@njit(fastmath=False, parallel=True)
+def reprojection_gradient(pose, pose_idx, pose_off, intr, intr_idx, intr_off, X, point_idx, obs, gen_to_model, sign,
+                          num_intr, g_pose, g_pose_off, g_intr, g_intr_off, g_pt, num_chunks):
+    """Jᵀ r of :func:`reprojection_kernel`'s residuals and blocks, added into the gradient tables
+    without storing the blocks: each observation's blocks go to a scratch row and are multiplied into
+    the gradient at once. Observations are split into ``num_chunks`` ranges, each summing into its own
+    copy of the tables (``g_pose`` [poses, ·] at columns g_pose_off..+5, ``g_intr`` at g_intr_off..,
+    ``g_pt`` [points, 3]; the pose and intrinsics tables may be one array), added to the given tables
+    in chunk order at the end: the same sums for a given chunk count, run after run. Returns ½ Σ ‖r‖²
+    (each chunk's sum in order, then the chunks')."""
+    q = obs.shape[0]
+    parts_pose = np.zeros((num_chunks, g_pose.shape[0], g_pose.shape[1]))
+    parts_intr = np.zeros((num_chunks, g_intr.shape[0], g_intr.shape[1]))
+    parts_pt = np.zeros((num_chunks, g_pt.shape[0], 3))
+    costs = np.zeros(num_chunks)
+    for c in nb.prange(num_chunks):
+        r = np.empty((1, 2))
+        jpose = np.empty((1, 2, 6))
+        jintr = np.empty((1, 2, max(num_intr, 1)))
+        jpt = np.empty((1, 2, 3))
+        gp, gi, gx = parts_pose[c], parts_intr[c], parts_pt[c]
+        total = 0.0
+        for o in range((q * c) // num_chunks, (q * (c + 1)) // num_chunks):
+            a, b, k = pose_idx[o], intr_idx[o], point_idx[o]
+            _reprojection_row(0, a, b, k, o, pose, pose_off, intr, intr_off, X, obs, gen_to_model, sign, True,
+                              r, jpose, 0, jintr, 0, num_intr, jpt)
+            r0, r1 = r[0, 0], r[0, 1]
+            total += r0 * r0 + r1 * r1
+            for d in range(6):
+                gp[a, g_pose_off + d] += jpose[0, 0, d] * r0 + jpose[0, 1, d] * r1
+            for d in range(num_intr):
+                gi[b, g_intr_off + d] += jintr[0, 0, d] * r0 + jintr[0, 1, d] * r1
+            for d in range(3):
+                gx[k, d] += jpt[0, 0, d] * r0 + jpt[0, 1, d] * r1
+        costs[c] = total
+    cost = 0.0
+    for c in range(num_chunks):
+        g_pose += parts_pose[c]
+        g_intr += parts_intr[c]
+        g_pt += parts_pt[c]
+        cost += costs[c]
+    return 0.5 * cost
 
 
 @njit(fastmath=False, parallel=True)
