@@ -249,38 +249,44 @@ class DomainDecompositionMinimizer:
         flat = np.concatenate([partition.labels[name] for name in g.offsets])
         is_sep = flat == SEPARATOR
         n = g.num_variables
-        us, vs, rows_of = [], [], []
+        us, vs, rows_of, firsts = [], [], [], []
         for k, rv in enumerate(g.residual_vars):
             sep = is_sep[rv]
             touching = np.flatnonzero(sep.any(1))
             rows_of.append(touching)
+            sub = rv[touching]
+            ssub = sep[touching]
+            first = np.where(ssub, sub, -1).max(1)  # one separator of each row
+            firsts.append(first)
             if rv.shape[1] >= 2 and touching.size:
-                sub = rv[touching]
-                ssub = sep[touching]
-                first = np.where(ssub, sub, -1).max(1)  # one separator of each row
                 for j in range(rv.shape[1]):
                     both = ssub[:, j] & (sub[:, j] != first)
                     us.append(first[both])
                     vs.append(sub[both, j])
         u = np.concatenate(us) if us else np.zeros(0, np.int64)
         v = np.concatenate(vs) if vs else np.zeros(0, np.int64)
-        adj = sp.coo_matrix((np.ones(u.size), (u, v)), shape=(n, n))
-        _, comp = connected_components(adj, directed=False)
+        if u.size:
+            adj = sp.coo_matrix((np.ones(u.size), (u, v)), shape=(n, n))
+            _, comp = connected_components(adj, directed=False)
+        else:  # no row links two separators (cameras are never separators): every separator is its own piece
+            comp = np.arange(n)
         # Rows per component (by one of their separator variables), packed into chunks.
-        row_comp = []
-        for rv, rows in zip(g.residual_vars, rows_of):
-            sep = is_sep[rv[rows]]
-            first = np.where(sep, rv[rows], -1).max(1)
-            row_comp.append(comp[first])
+        row_comp = [comp[first] for first in firsts]
         counts = np.bincount(np.concatenate(row_comp), minlength=n) if row_comp else np.zeros(n, np.int64)
         comps = np.flatnonzero(counts)
         chunk_of_comp = np.zeros(n, np.int64)
         cum = np.cumsum(counts[comps])
         chunk_of_comp[comps] = (cum - 1) // self.dd.max_separator_residuals
         num_chunks = int(chunk_of_comp[comps].max()) + 1 if comps.size else 0
-        chunks = []
-        for c in range(num_chunks):
-            chunks.append([rows[chunk_of_comp[rc] == c] for rows, rc in zip(rows_of, row_comp)])
+        if num_chunks <= 1:
+            return [rows_of] if num_chunks else []
+        chunks = [[] for _ in range(num_chunks)]
+        for rows, rc in zip(rows_of, row_comp):  # each group's rows split by chunk in one stable sort
+            chunk = chunk_of_comp[rc]
+            order = np.argsort(chunk, kind="stable")
+            bounds = np.searchsorted(chunk[order], np.arange(num_chunks + 1))
+            for c in range(num_chunks):
+                chunks[c].append(rows[order[bounds[c]:bounds[c + 1]]])
         return chunks
 
     def separator_step(self, values, partition: Partition, radius: float):
