@@ -171,7 +171,8 @@ def add_solve_options(p: argparse.ArgumentParser) -> None:
     p.add_argument("--preconditioner", default="schur-jacobi", choices=values(PreconditionerType),
                    help="PCG preconditioner (iterative-schur, cg)")
     p.add_argument("--ordering", default="default", choices=values(OrderingType),
-                   help="CHOLMOD ordering (default: the better of AMD and METIS)")
+                   help="CHOLMOD ordering (default: the cameras' own order where the reduced camera system is a band, "
+                        "as in a sequence, else the better of AMD and METIS)")
     p.add_argument("--sparse-library", default="cholmod", choices=["cholmod", "scipy"],
                    help="sparse Schur factorisation: CHOLMOD (scikit-sparse), "
                         "or SciPy's SuperLU where CHOLMOD is not installed")

@@ -30,7 +30,7 @@ class LinearSolverOptions:
 
     type: LinearSolverType = LinearSolverType.SPARSE_SCHUR
     preconditioner: PreconditionerType = PreconditionerType.SCHUR_JACOBI
-    ordering: OrderingType = OrderingType.DEFAULT  # CHOLMOD tries AMD and METIS and keeps the sparser factor
+    ordering: OrderingType = OrderingType.DEFAULT  # a banded S in its own order (schur.banded), else CHOLMOD tries AMD and METIS
     sparse_library: str = "cholmod"  # cholmod | scipy
     min_num_iterations: int = 0  # PCG
     max_num_iterations: int = 500  # PCG, Ceres's max_linear_solver_iterations
