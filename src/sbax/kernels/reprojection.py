@@ -100,6 +100,22 @@ def _projection_derivative(inv_z, u, v, uu, vv, uv, r2, radial, sign, fx, fy, k1
 
 
 @nb.njit(inline="always")
+def _rotated(w0, w1, w2, x0, x1, x2):
+    """(θ², R(ω) X): Rodrigues' rotation of X by ω, with Ceres's first-order branch below θ² = eps."""
+    theta2 = w0 * w0 + w1 * w1 + w2 * w2
+    if theta2 > EPS:
+        theta = math.sqrt(theta2)
+        ct, st = math.cos(theta), math.sin(theta)
+        a0, a1, a2 = w0 / theta, w1 / theta, w2 / theta
+        cr0 = a1 * x2 - a2 * x1
+        cr1 = a2 * x0 - a0 * x2
+        cr2 = a0 * x1 - a1 * x0
+        tmp = (a0 * x0 + a1 * x1 + a2 * x2) * (1.0 - ct)
+        return theta2, x0 * ct + cr0 * st + a0 * tmp, x1 * ct + cr1 * st + a1 * tmp, x2 * ct + cr2 * st + a2 * tmp
+    return theta2, x0 + (w1 * x2 - w2 * x1), x1 + (w2 * x0 - w0 * x2), x2 + (w0 * x1 - w1 * x0)
+
+
+@nb.njit(inline="always")
 def _reprojection_row(i, a, b, c_, o, pose, pose_off, intr, intr_off, X, obs, gen_to_model, sign, want_jac,
                       r_out, jpose_out, jpose_off, jintr_out, jintr_off, num_intr, jpt_out):
     """Observation ``obs[o]`` of pose row a, intrinsics row b and point row c_: its residual into
@@ -117,23 +133,7 @@ def _reprojection_row(i, a, b, c_, o, pose, pose_off, intr, intr_off, X, obs, ge
     p2 = _gen(intr, b, intr_off, gen_to_model[8])
     w0, w1, w2 = pose[a, pose_off], pose[a, pose_off + 1], pose[a, pose_off + 2]
     x0, x1, x2 = X[c_, 0], X[c_, 1], X[c_, 2]
-    theta2 = w0 * w0 + w1 * w1 + w2 * w2
-    # Rotation matrix R (only needed for the Jacobians) and rotated point.
-    if theta2 > EPS:
-        theta = math.sqrt(theta2)
-        ct, st = math.cos(theta), math.sin(theta)
-        a0, a1, a2 = w0 / theta, w1 / theta, w2 / theta
-        cr0 = a1 * x2 - a2 * x1
-        cr1 = a2 * x0 - a0 * x2
-        cr2 = a0 * x1 - a1 * x0
-        tmp = (a0 * x0 + a1 * x1 + a2 * x2) * (1.0 - ct)
-        P0 = x0 * ct + cr0 * st + a0 * tmp
-        P1 = x1 * ct + cr1 * st + a1 * tmp
-        P2 = x2 * ct + cr2 * st + a2 * tmp
-    else:
-        P0 = x0 + (w1 * x2 - w2 * x1)
-        P1 = x1 + (w2 * x0 - w0 * x2)
-        P2 = x2 + (w0 * x1 - w1 * x0)
+    theta2, P0, P1, P2 = _rotated(w0, w1, w2, x0, x1, x2)
     P0 += pose[a, pose_off + 3]
     P1 += pose[a, pose_off + 4]
     P2 += pose[a, pose_off + 5]
@@ -258,22 +258,7 @@ def rig_reprojection_kernel(frame, frame_idx, intr, intr_idx, X, point_idx, data
         p2 = _gen(intr, b, 0, gen_to_model[8])
         w0, w1, w2 = frame[a, 0], frame[a, 1], frame[a, 2]
         x0, x1, x2 = X[c_, 0], X[c_, 1], X[c_, 2]
-        theta2 = w0 * w0 + w1 * w1 + w2 * w2
-        if theta2 > EPS:
-            theta = math.sqrt(theta2)
-            ct, st = math.cos(theta), math.sin(theta)
-            a0, a1, a2 = w0 / theta, w1 / theta, w2 / theta
-            cr0 = a1 * x2 - a2 * x1
-            cr1 = a2 * x0 - a0 * x2
-            cr2 = a0 * x1 - a1 * x0
-            tmp = (a0 * x0 + a1 * x1 + a2 * x2) * (1.0 - ct)
-            Q0 = x0 * ct + cr0 * st + a0 * tmp
-            Q1 = x1 * ct + cr1 * st + a1 * tmp
-            Q2 = x2 * ct + cr2 * st + a2 * tmp
-        else:
-            Q0 = x0 + (w1 * x2 - w2 * x1)
-            Q1 = x1 + (w2 * x0 - w0 * x2)
-            Q2 = x2 + (w0 * x1 - w1 * x0)
+        theta2, Q0, Q1, Q2 = _rotated(w0, w1, w2, x0, x1, x2)
         Q0 += frame[a, 3]
         Q1 += frame[a, 4]
         Q2 += frame[a, 5]

@@ -15,35 +15,31 @@ from sbax.kernels.jit import njit
 
 
 @njit()
+def _stable_by(keys, num_keys, order):
+    """``order`` (indices into ``keys``) sorted stably by ``keys``, by counting: ``(sorted, ptr)`` with key
+    k's run at ``ptr[k]:ptr[k + 1]``."""
+    ptr = np.zeros(num_keys + 1, np.int64)
+    for s in range(order.shape[0]):
+        ptr[keys[order[s]] + 1] += 1
+    for k in range(num_keys):
+        ptr[k + 1] += ptr[k]
+    fill = ptr[:-1].copy()
+    out = np.empty(order.shape[0], np.int64)
+    for s in range(order.shape[0]):
+        i = order[s]
+        out[fill[keys[i]]] = i
+        fill[keys[i]] += 1
+    return out, ptr
+
+
+@njit()
 def point_major_order(e_idx, cam, num_points, num_cams):
     """``(order, ptr, by_cam, cam_ptr)``: ``order`` = ``np.lexsort((cam, e_idx))`` (the observations by
     point, then camera, then their own order) by two stable counting sorts; ``ptr`` [points + 1] the
     start of each point's run in ``order``; ``by_cam`` the observations by camera (stable) and
     ``cam_ptr`` [cameras + 1] the start of each camera's run in it."""
-    q = e_idx.shape[0]
-    cam_ptr = np.zeros(num_cams + 1, np.int64)
-    for i in range(q):
-        cam_ptr[cam[i] + 1] += 1
-    for c in range(num_cams):
-        cam_ptr[c + 1] += cam_ptr[c]
-    fill = cam_ptr[:-1].copy()
-    by_cam = np.empty(q, np.int64)
-    for i in range(q):
-        c = cam[i]
-        by_cam[fill[c]] = i
-        fill[c] += 1
-    ptr = np.zeros(num_points + 1, np.int64)
-    for i in range(q):
-        ptr[e_idx[i] + 1] += 1
-    for p in range(num_points):
-        ptr[p + 1] += ptr[p]
-    at = ptr[:-1].copy()
-    order = np.empty(q, np.int64)
-    for k in range(q):  # in camera order, so each point's run is sorted by camera (stably)
-        i = by_cam[k]
-        p = e_idx[i]
-        order[at[p]] = i
-        at[p] += 1
+    by_cam, cam_ptr = _stable_by(cam, num_cams, np.arange(e_idx.shape[0]))
+    order, ptr = _stable_by(e_idx, num_points, by_cam)  # in camera order: each point's run sorted by camera
     return order, ptr, by_cam, cam_ptr
 
 
