@@ -157,6 +157,7 @@ def _perturbed(problem, seed):
 
 
 def _same_linearization(a, b) -> None:
+    """Two linearizations by the same replicated pass of the same rows: equal to the bit on any CPU."""
     assert float(a.cost) == float(b.cost)
     for ga, gb in zip(a.groups, b.groups):
         assert torch.equal(ga.residuals, gb.residuals)
@@ -174,7 +175,9 @@ def test_a_cost_kept_for_the_jacobian_pass_gives_the_same_linearization(name):
     assert ev.defer_jacobians
     ev.linearize(problem.values())  # the first Jacobian pass finds that the replicated pass works
     a, b = _perturbed(problem, 1), _perturbed(problem, 2)
-    assert float(ev.cost(a)) == float(Evaluator(problem).cost(a))
+    # the kept pass is the replicated rows' (as the Jacobian pass evaluates them): the plain pass's cost to
+    # rounding (vectorised sin and cos may round an array's tail rows apart on another CPU)
+    assert float(ev.cost(a)) == pytest.approx(float(Evaluator(problem).cost(a)), rel=1e-13)
     assert ev._deferred is not None
     _same_linearization(ev.linearize(a), Evaluator(problem, dense=True).linearize(a))
     ev.cost(a)
@@ -208,5 +211,5 @@ def test_a_small_solve_calls_the_function_once_per_point(monkeypatch):
     steps = [it for it in summary.iterations if it.iteration > 0]
     assert calls == 2 + sum(it.step_is_valid for it in steps)  # the start's cost and Jacobian pass, then one per step
     assert plain_calls == calls + sum(it.step_is_successful for it in steps)
-    assert [it.cost for it in summary.iterations] == [it.cost for it in plain.iterations]
-    assert summary.final_cost == plain.final_cost
+    assert [it.cost for it in summary.iterations] == pytest.approx([it.cost for it in plain.iterations], rel=1e-13)
+    assert summary.final_cost == pytest.approx(plain.final_cost, rel=1e-12, abs=1e-30)
