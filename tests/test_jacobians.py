@@ -159,3 +159,48 @@ def test_fused_gradient_equals_the_chunked_one(model, num_threads, monkeypatch):
         scale = float(chunked[name].abs().max())
         assert float((fused[name] - chunked[name]).abs().max()) <= 1e-12 * scale, name
     assert not bool(fused[group][0].any())
+
+
+@pytest.mark.parametrize("num_threads", [1, 2])
+def test_held_entries_zeroed_in_place_equal_the_masked_product(num_threads, monkeypatch):
+    """A linearization's blocks with constant entries (ddlm's held points, some whole blocks and
+    single coordinates) zeroed in place by the compiled kernel equal ``J * ~mask`` of the product
+    path: the same blocks and residuals; and a residual function that does not say it owns its
+    blocks gets the product, so blocks it keeps are never written."""
+    from sbax.evaluator import Evaluator
+    from sbax.problem import Problem
+    from sbax.residuals import AutodiffResidual
+
+    scene = _synthetic_scene(CameraModel.PINHOLE, seed=3, n=300)
+    problem = problem_from_scene(scene)
+    points = problem.parameter_groups[problem.eliminate]
+    mask = torch.zeros_like(points.values, dtype=torch.bool)
+    mask[::3] = True  # whole blocks held
+    mask[1::7, 2] = True  # single coordinates held
+    points.constant_mask = mask
+    values = problem.values()
+    fast = Evaluator(problem, num_threads=num_threads).linearize(values)
+    monkeypatch.setattr("sbax.evaluator._owns_jacobians", lambda rg: False)
+    slow = Evaluator(problem, num_threads=num_threads).linearize(values)
+    for a, b in zip(fast.groups[0].jacobians, slow.groups[0].jacobians):
+        assert torch.equal(a, b)
+    held = fast.groups[0].jacobians[-1][mask[problem.residual_groups[0].indices[-1]][:, None, :].expand(-1, 2, -1)]
+    assert held.numel() and not bool(held.any())
+    monkeypatch.undo()
+
+    kept = torch.ones(1, 2, 2, dtype=torch.float64)  # a function that returns a block it keeps
+
+    class Linear:
+        residual_dim, argument_dims = 2, (2,)
+
+        def evaluate(self, args, data, jacobians=False):
+            return args[0] @ kept[0].T, [kept.expand(args[0].shape[0], -1, -1)] if jacobians else None
+
+    for function in (Linear(), AutodiffResidual(lambda x: x @ kept[0].T, residual_dim=2, argument_dims=(2,))):
+        p = Problem()
+        p.add_parameter_group("x", torch.ones(1, 2, dtype=torch.float64),
+                              constant_mask=torch.tensor([[True, False]]))
+        p.add_residual_group("r", function, ["x"], [torch.zeros(1, dtype=torch.int64)])
+        J = Evaluator(p).linearize(p.values()).groups[0].jacobians[0]
+        assert J[0].tolist() == [[0.0, 1.0], [0.0, 1.0]]
+    assert bool((kept == 1).all())

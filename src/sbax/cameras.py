@@ -188,6 +188,8 @@ class ReprojectionError:
 
     #: :meth:`evaluate_indexed` takes ``jacobian_dtype``: the blocks written narrower (float32) directly.
     writes_narrow_jacobians = True
+    #: The Jacobian blocks returned are new tensors: the evaluator may write into them (zero a held block's columns).
+    owns_jacobians = True
 
     def gradient_indexed(self, tables, indices, data, out, num_chunks: int = 1):
         """Adds Jᵀ r to ``out`` (one float64 NumPy array per argument, shaped as its table) from whole
@@ -311,6 +313,9 @@ class RigReprojectionError:
         rig_reprojection_kernel(frame, fi, intr, ii, X, pi, np_(data), _gen_to_model(self.model), self.sign,
                                 jacobians, r.numpy(), J[0].numpy(), J[1].numpy(), self.num_intrinsics, J[2].numpy())
         return r, (J if jacobians else None)
+
+    #: The Jacobian blocks returned are new tensors: the evaluator may write into them.
+    owns_jacobians = True
 
     def evaluate_indexed(self, tables, indices, data, jacobians: bool = False):
         """Like :meth:`evaluate`, from whole parameter tables and one index array per argument;

@@ -360,6 +360,12 @@ def _group_cost(rg: ResidualGroup, r: torch.Tensor) -> torch.Tensor:
     return half_sum_of_squares(r) if rg.loss.is_trivial else 0.5 * rg.loss.evaluate((r * r).sum(1))[0].sum()
 
 
+def _owns_jacobians(rg: ResidualGroup) -> bool:
+    """Are the Jacobian blocks ``rg``'s function returns new tensors, the caller's to write into (its
+    ``owns_jacobians``)? False for a function that does not say so: it may return blocks it keeps."""
+    return getattr(rg.function, "owns_jacobians", False) is True
+
+
 def _host(t: torch.Tensor):
     """A CPU tensor as a contiguous NumPy array (no copy when it already is one)."""
     return t.detach().contiguous().numpy()
@@ -532,16 +538,25 @@ class Evaluator:
             return None
         return finishes
 
-    def _tangent(self, arg: str, values, idx: torch.Tensor, J: torch.Tensor) -> torch.Tensor:
+    def _tangent(self, arg: str, values, idx: torch.Tensor, J: torch.Tensor, owned: bool = False) -> torch.Tensor:
         """A chunk's Jacobian block for argument ``arg`` (rows ``idx``) in its group's tangent
-        space, with the constant entries' columns zeroed."""
+        space, with the constant entries' columns zeroed. ``owned``: ``J`` is the caller's to write
+        into (the residual function's ``owns_jacobians``), so the columns are zeroed in place by the
+        compiled kernel where it serves them (a ddlm block's held points: a third of its Jacobian
+        pass when masked by a product)."""
         group = self.problem.parameter_groups[arg]
         plus_jac = group.manifold.plus_jacobian(values[arg])
         if plus_jac is not None:
-            J = J @ plus_jac[idx]
-        if group.constant_mask is not None:
-            J = J * (~group.constant_mask[idx])[:, None, :].to(J.dtype)
-        return J
+            J, owned = J @ plus_jac[idx], True
+        mask = group.constant_mask
+        if mask is None:
+            return J
+        if owned and J.dtype in (torch.float32, torch.float64) and J.is_contiguous() and use_kernels(J, idx, mask):
+            from sbax.kernels.products import zero_constant_columns
+
+            zero_constant_columns(J.numpy(), _host(idx), _host(mask))
+            return J
+        return J * (~mask[idx])[:, None, :].to(J.dtype)
 
     def gradient(self, values: dict[str, torch.Tensor]) -> dict[str, torch.Tensor]:
         """g = Σ ρ'(s) Jᵀ r per parameter group, in each group's tangent space (constant entries 0),
@@ -556,7 +571,7 @@ class Evaluator:
                 if not rg.loss.is_trivial:
                     r = rg.loss.evaluate((r * r).sum(1))[1][:, None] * r  # ∂(½ρ(‖r‖²))/∂r = ρ'(s) r
                 for arg, idx, J in zip(rg.arguments, rg.indices, Js):
-                    J = self._tangent(arg, values, idx[a:b], J)
+                    J = self._tangent(arg, values, idx[a:b], J, _owns_jacobians(rg))
                     if use_kernels(J, r, out[arg]) and J.dtype == r.dtype == out[arg].dtype:
                         from sbax.kernels.products import scatter_jt_add
 
@@ -611,8 +626,9 @@ class Evaluator:
                     Js = [sqrt_rho1[:, None, None] * (J - alpha_sq[:, None, None] * r[:, :, None] * torch.einsum("qr,qrd->qd", r, J)[:, None, :]) for J in Js]
                     r = scaling[:, None] * r
                 total = part if total is None else total + part
+                owned = _owns_jacobians(rg) or not rg.loss.is_trivial  # the loss's correction made new blocks
                 for k, (arg, idx, J) in enumerate(zip(rg.arguments, rg.indices, Js)):
-                    J = self._tangent(arg, values, idx[a:b], J)
+                    J = self._tangent(arg, values, idx[a:b], J, owned)
                     if narrow is None:
                         jac_parts[k].append(J)
                         continue

@@ -56,6 +56,9 @@ class AutodiffResidual:
         self.argument_dims = tuple(int(d) for d in argument_dims)
         self.chunk_size = int(chunk_size)
 
+    #: The Jacobian blocks returned are new tensors (the backward passes' own): the evaluator may write into them.
+    owns_jacobians = True
+
     def __repr__(self) -> str:
         return f"AutodiffResidual({getattr(self.fn, '__name__', 'fn')}, residual_dim={self.residual_dim})"
 

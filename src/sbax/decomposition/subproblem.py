@@ -134,12 +134,14 @@ def _border_only(sub, free_local, eliminate) -> bool:
 
 def _relabel(idx: torch.Tensor, num_blocks: int) -> tuple[torch.Tensor, torch.Tensor]:
     """``(ids, inverse)`` with ``ids`` the sorted distinct values of ``idx`` and ``ids[inverse] = idx``
-    (``torch.unique``'s answer, by a mark array: O(k + q) instead of a sort)."""
+    (``torch.unique``'s answer, by a mark array: O(k + q) instead of a sort; the local numbers written
+    at the marked blocks only, not by a running count over all k)."""
     idx_np = idx.numpy()
     mark = np.zeros(num_blocks, dtype=bool)
     mark[idx_np] = True
     ids = np.flatnonzero(mark)
-    local = np.cumsum(mark, dtype=np.int64) - 1
+    local = np.empty(num_blocks, dtype=np.int64)
+    local[ids] = np.arange(ids.size)
     return torch.from_numpy(ids), torch.from_numpy(local[idx_np])
 
 

@@ -56,6 +56,21 @@ def scatter_jt(J, y, idx, num_blocks, squared, num_chunks):
     return parts[0]
 
 
+@njit(parallel=True)
+def zero_constant_columns(J, idx, mask):
+    """J[i, :, c] = 0 where ``mask[idx[i], c]`` (the constant entries of residual i's parameter block),
+    in place: the masked product ``J * ~mask[idx]`` without its [q, D] mask, its widened copy and a new J."""
+    q = J.shape[0]
+    R = J.shape[1]
+    D = J.shape[2]
+    for i in nb.prange(q):
+        k = idx[i]
+        for d in range(D):
+            if mask[k, d]:
+                for rr in range(R):
+                    J[i, rr, d] = 0.0
+
+
 @njit(parallel=True, fastmath={"contract", "reassoc"})
 def gather_j(J, x, idx, y):
     """y_i += J_i x[idx[i]] for every residual i (y [q, R], x [num_blocks, D])."""
