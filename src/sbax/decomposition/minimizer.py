@@ -113,7 +113,7 @@ class DecompositionOptions:
     acceleration_depth: int = 2  # epochs spanning the secant extrapolation (0: none, as the paper)
     function_tolerance: float = 1e-6  # stop when |Δcost| / cost of an epoch is below this
     cluster_group: str | None = None  # default: the cameras in BA
-    max_separator_residuals: int = 1 << 16  # a chunk costs about what LM costs per residual (~1 KB)
+    max_separator_residuals: int = 1 << 18  # a chunk costs about what LM costs per residual (~1 KB); from 2^17 on its solve runs on every thread
     seed: int | None = None  # deprecated alias of SolverOptions.seed (None: that one, as a solve's plan sets it)
 
     def __post_init__(self):
