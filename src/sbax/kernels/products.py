@@ -60,9 +60,7 @@ def scatter_jt(J, y, idx, num_blocks, squared, num_chunks):
 def zero_constant_columns(J, idx, mask):
     """J[i, :, c] = 0 where ``mask[idx[i], c]`` (the constant entries of residual i's parameter block),
     in place: the masked product ``J * ~mask[idx]`` without its [q, D] mask, its widened copy and a new J."""
-    q = J.shape[0]
-    R = J.shape[1]
-    D = J.shape[2]
+    q, R, D = J.shape
     for i in nb.prange(q):
         k = idx[i]
         for d in range(D):
