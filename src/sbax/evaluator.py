@@ -289,14 +289,16 @@ def widened(J: torch.Tensor, like: torch.Tensor) -> torch.Tensor:
 
 
 def j_rows(J: torch.Tensor, x: torch.Tensor, idx: torch.Tensor, *, chunk: int = 1 << 18) -> torch.Tensor:
-    """J_i x[idx[i]] for every residual i, ``[q, R]`` in x's dtype. Blocks in x's dtype: torch's
-    ``einsum`` on the gathered rows, as the solvers always did. Blocks stored narrower (float32): the
-    compiled kernel for CPU tensors of at least ``COMPILED_MIN_ROWS`` rows (no ``[q, d]`` gather),
-    else torch ``chunk`` rows at a time, each chunk widened: no wide copy of a whole block."""
-    if J.dtype == x.dtype:
+    """J_i x[idx[i]] for every residual i, ``[q, R]`` in x's dtype: the compiled kernel for CPU tensors
+    of at least ``COMPILED_MIN_ROWS`` rows (no ``[q, d]`` gather of x: 223 MB for BA's cameras at 3.1M
+    observations, and a third of LM's back-substitution); else, blocks in x's dtype, torch's ``einsum``
+    on the gathered rows (the reference, and the CUDA path); blocks stored narrower (float32), torch
+    ``chunk`` rows at a time, each chunk widened: no wide copy of a whole block."""
+    compiled = idx.shape[0] >= COMPILED_MIN_ROWS and use_kernels(J, x) and x.dtype in (torch.float32, torch.float64)
+    if J.dtype == x.dtype and not compiled:
         return torch.einsum("qrd,qd->qr", J, x[idx])
     y = torch.zeros(J.shape[0], J.shape[1], dtype=x.dtype, device=x.device)
-    if idx.shape[0] >= COMPILED_MIN_ROWS and use_kernels(J, x) and x.dtype in (torch.float32, torch.float64):
+    if compiled:
         from sbax.kernels.products import gather_j
 
         gather_j(_host(J), _host(x), _host(idx), y.numpy())
@@ -309,10 +311,11 @@ def j_rows(J: torch.Tensor, x: torch.Tensor, idx: torch.Tensor, *, chunk: int = 
 
 def jt_rows_into(out: torch.Tensor, idx: torch.Tensor, J: torch.Tensor, y: torch.Tensor, *,
                  num_threads: int = 1) -> None:
-    """out[idx[i]] += J_iᵀ y_i. Blocks in out's dtype: ``index_add_`` of torch's ``einsum``, as the
-    solvers always did; blocks stored narrower: :func:`scatter_jt_into` (compiled, or torch chunk by
-    chunk, each chunk widened)."""
-    if J.dtype == out.dtype:
+    """out[idx[i]] += J_iᵀ y_i: :func:`scatter_jt_into` (the compiled kernel for CPU tensors of at least
+    ``COMPILED_MIN_ROWS`` rows, no ``[q, d]`` product array); else, blocks in out's dtype, ``index_add_``
+    of torch's ``einsum`` (the reference, and the CUDA path), blocks stored narrower torch chunk by chunk."""
+    if J.dtype == out.dtype and not (idx.shape[0] >= COMPILED_MIN_ROWS and use_kernels(J, y, out)
+                                     and out.dtype in (torch.float32, torch.float64)):
         out.index_add_(0, idx, torch.einsum("qrd,qr->qd", J, y))
     else:
         scatter_jt_into(out, idx, J, y, False, num_threads=num_threads)
