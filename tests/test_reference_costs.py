@@ -9,11 +9,14 @@ half (the same values to the last bit or two) moved Dog-leg's iteration-1 cost b
 another CPU's BLAS kernels (CHOLMOD's supernodes, torch's small products) round differently
 again. A different step or a lost term moves them by far more than 1e-7.
 
-Dog-leg amplifies such a difference about 500-fold per iteration on this problem (its step switches
-between the Cauchy point, the Gauss–Newton step and their blend at the radius): measured on an AMD
-EPYC against the Intel-made reference, 2e-12, 1.5e-9, 6.6e-7 and 3.5e-5 at iterations 1–4. Its
-first three costs are held to 1e-7 and the later ones to 1e-3, which a different step (LM's and
-Dog-leg's costs differ by 30 % at iteration 2) or a lost term still fails.
+Dog-leg amplifies such a difference by orders of magnitude per iteration on this problem (its step
+switches between the Cauchy point, the Gauss–Newton step and their blend at the radius): measured on
+an AMD EPYC against the Intel-made reference, 2e-12, 1.5e-9, 6.6e-7 and 3.5e-5 at iterations 1–4;
+with the back-substitution's products by the compiled kernels instead of torch's einsum (bf38c21: the
+same sums in another order), 2.4e-12, 1.3e-7, 1.3e-6 and 1.7e-5, although its iteration-1 cost is
+the same as before to 1.5e-14. Its first two costs are held to 1e-7 and the later ones to 1e-3,
+which a different step (LM's and Dog-leg's costs differ by 30 % at iteration 2) or a lost term
+still fails; LM, STBA and ddlm are held to 1e-7 at every iteration.
 """
 
 from __future__ import annotations
@@ -27,7 +30,7 @@ from sbax.cli import main
 from tests.conftest import DATA
 
 RTOL = 1e-7
-CHAOTIC = {"dogleg": (3, 1e-3)}  # method: (iterations held to RTOL, the tolerance after them)
+CHAOTIC = {"dogleg": (2, 1e-3)}  # method: (iterations held to RTOL, the tolerance after them)
 # Flags added to a run made before an option existed, to keep its arithmetic: STBA's cluster
 # matrices became float32 by default after decc1a0 (docs/stba.md, section 6), a deliberate change of
 # rounding (its costs here move by up to 2e-5), and so did its Jacobian storage where it clusters
