@@ -311,14 +311,10 @@ def j_rows(J: torch.Tensor, x: torch.Tensor, idx: torch.Tensor, *, chunk: int = 
 
 def jt_rows_into(out: torch.Tensor, idx: torch.Tensor, J: torch.Tensor, y: torch.Tensor, *,
                  num_threads: int = 1) -> None:
-    """out[idx[i]] += J_iᵀ y_i: :func:`scatter_jt_into` (the compiled kernel for CPU tensors of at least
-    ``COMPILED_MIN_ROWS`` rows, no ``[q, d]`` product array); else, blocks in out's dtype, ``index_add_``
-    of torch's ``einsum`` (the reference, and the CUDA path), blocks stored narrower torch chunk by chunk."""
-    if J.dtype == out.dtype and not (idx.shape[0] >= COMPILED_MIN_ROWS and use_kernels(J, y, out)
-                                     and out.dtype in (torch.float32, torch.float64)):
-        out.index_add_(0, idx, torch.einsum("qrd,qr->qd", J, y))
-    else:
-        scatter_jt_into(out, idx, J, y, False, num_threads=num_threads)
+    """out[idx[i]] += J_iᵀ y_i by :func:`scatter_jt_into`: the compiled kernel for CPU tensors of at least
+    ``COMPILED_MIN_ROWS`` rows (no ``[q, d]`` product array), else ``index_add_`` of torch's ``einsum``
+    chunk by chunk (the reference, and the CUDA path), each chunk widened where the blocks are stored narrower."""
+    scatter_jt_into(out, idx, J, y, False, num_threads=num_threads)
 
 
 ROWS_CHUNK = 1 << 16
