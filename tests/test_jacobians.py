@@ -167,19 +167,27 @@ def test_held_entries_zeroed_in_place_equal_the_masked_product(num_threads, monk
     single coordinates) zeroed in place by the compiled kernel equal ``J * ~mask`` of the product
     path: the same blocks and residuals; and a residual function that does not say it owns its
     blocks gets the product, so blocks it keeps are never written."""
+    import sbax.evaluator as evaluator
     from sbax.evaluator import Evaluator
     from sbax.problem import Problem
     from sbax.residuals import AutodiffResidual
 
-    scene = _synthetic_scene(CameraModel.PINHOLE, seed=3, n=300)
+    scene = _synthetic_scene(CameraModel.PINHOLE, seed=3, n=1100)
     problem = problem_from_scene(scene)
+    assert problem.residual_groups[0].num_residuals >= evaluator.COMPILED_MIN_ROWS  # the kernel's size
     points = problem.parameter_groups[problem.eliminate]
     mask = torch.zeros_like(points.values, dtype=torch.bool)
     mask[::3] = True  # whole blocks held
     mask[1::7, 2] = True  # single coordinates held
     points.constant_mask = mask
     values = problem.values()
+    import sbax.kernels.products as products
+
+    calls = []
+    kernel = products.zero_constant_columns
+    monkeypatch.setattr(products, "zero_constant_columns", lambda *a: (calls.append(1), kernel(*a))[1])
     fast = Evaluator(problem, num_threads=num_threads).linearize(values)
+    assert calls  # the in-place kernel zeroed them
     monkeypatch.setattr("sbax.evaluator._owns_jacobians", lambda rg: False)
     slow = Evaluator(problem, num_threads=num_threads).linearize(values)
     for a, b in zip(fast.groups[0].jacobians, slow.groups[0].jacobians):

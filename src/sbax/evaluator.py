@@ -550,7 +550,8 @@ class Evaluator:
         mask = group.constant_mask
         if mask is None:
             return J
-        if owned and J.dtype in (torch.float32, torch.float64) and J.is_contiguous() and use_kernels(J, idx, mask):
+        if (owned and idx.shape[0] >= COMPILED_MIN_ROWS and J.dtype in (torch.float32, torch.float64) and J.is_contiguous()
+                and use_kernels(J, idx, mask)):  # below, the product: a parallel kernel's launch costs more
             from sbax.kernels.products import zero_constant_columns
 
             zero_constant_columns(J.numpy(), _host(idx), _host(mask))
